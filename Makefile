@@ -1,0 +1,42 @@
+# Set-up is part of every target: a .venv in the checkout, installed from pyproject.toml
+# with the tested pins in constraints/dev.txt (a local CPU torch, never a CUDA download).
+# The stamp file makes a second run skip the install.
+
+PYTHON ?= python3.11
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+EXTRAS := sim,train,server,client,dev
+export MUJOCO_GL ?= egl
+export PYTHONUNBUFFERED := 1
+
+.PHONY: setup test test-fast lint demo bench clean
+
+$(STAMP): pyproject.toml constraints/dev.txt
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)" >&2; exit 1; }
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints/dev.txt -e ".[$(EXTRAS)]"
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+test: $(STAMP) lint
+	$(PY) -m pytest
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow"
+
+demo: $(STAMP)
+	$(PY) -m csp_sim.demo
+
+bench: $(STAMP)
+	$(PY) bench/bench_spectral.py
+	$(PY) bench/bench_sim.py
+
+clean:
+	rm -rf $(VENV) demo_out .pytest_cache .ruff_cache

@@ -1,0 +1,134 @@
+"""What every console script shares (CONTRACTS §2).
+
+* exit 0 on success, 2 on usage errors, 1 on runtime errors;
+* errors are one line ``error: ...`` on stderr, a traceback only with ``--debug``;
+* with ``--json`` the last line on stdout is one JSON object; progress goes to stderr.
+
+Commands build an :class:`argparse.ArgumentParser` with :func:`add_common_flags`, and hand
+their handler to :func:`run`, which owns the error policy so no command re-implements it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
+
+__all__ = [
+    "CliError",
+    "UsageError",
+    "add_common_flags",
+    "dispatch",
+    "emit",
+    "parse_int_list",
+    "parser",
+    "progress",
+    "run",
+]
+
+
+class CliError(Exception):
+    """A runtime failure the user can act on (exit 1)."""
+
+    exit_code = 1
+
+
+class UsageError(CliError):
+    """Bad flags or arguments (exit 2)."""
+
+    exit_code = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(2, f"error: {message}\n")
+
+
+def parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """An ArgumentParser whose usage errors print one ``error:`` line and exit 2."""
+    return _Parser(prog=prog, description=description)
+
+
+def add_common_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line on stdout")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if hasattr(obj, "item"):
+        return obj.item()
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def emit(summary: dict[str, Any], as_json: bool, human: str | None = None) -> None:
+    """Print the run's summary: a JSON line with ``--json``, else the human text."""
+    if as_json:
+        print(json.dumps(_jsonable(summary), allow_nan=False), flush=True)
+    elif human is not None:
+        print(human, flush=True)
+
+
+def progress(iterable: Any = None, *, total: int | None = None, desc: str = "", enable: bool = True) -> Any:
+    """A tqdm bar on stderr (falls back to the plain iterable without tqdm)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is in every extra that has long jobs
+        return iterable
+    return tqdm(
+        iterable, total=total, desc=desc, file=sys.stderr, disable=not enable, leave=False, dynamic_ncols=True
+    )
+
+
+def parse_int_list(text: str, name: str) -> list[int]:
+    """``"0,2,4"`` -> ``[0, 2, 4]``; a UsageError naming the flag otherwise."""
+    try:
+        values = [int(x) for x in text.split(",") if x.strip() != ""]
+    except ValueError:
+        raise UsageError(f"{name} must be a comma-separated list of integers, got {text!r}") from None
+    if not values:
+        raise UsageError(f"{name} is empty")
+    return values
+
+
+def run(handler: Callable[[argparse.Namespace], int | None], args: argparse.Namespace) -> int:
+    """Call ``handler(args)`` under the shared error policy; returns the exit code."""
+    try:
+        code = handler(args)
+        return 0 if code is None else int(code)
+    except CliError as exc:
+        if getattr(args, "debug", False):
+            traceback.print_exc()
+        print(f"error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if getattr(args, "debug", False):
+            traceback.print_exc()
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"error: {msg}", file=sys.stderr)
+        return 1
+
+
+def dispatch(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
+    """Parse ``argv`` and run the sub-command stored in ``args.handler``."""
+    args = p.parse_args(argv)
+    handler = getattr(args, "handler", None)
+    if handler is None:
+        p.print_help(sys.stderr)
+        return 2
+    return run(handler, args)

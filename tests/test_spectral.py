@@ -1,0 +1,73 @@
+"""The DCT convention every part of the project relies on."""
+
+import numpy as np
+import pytest
+import scipy.fft
+from csp_core import spectral
+
+
+@pytest.mark.parametrize("k", [1, 2, 7, 16, 64])
+def test_dct_matches_scipy_ortho_and_round_trips(k):
+    rng = np.random.default_rng(k)
+    a = rng.normal(size=(3, k, 5))
+    c = spectral.dct(a)
+    np.testing.assert_allclose(c, scipy.fft.dct(a, type=2, norm="ortho", axis=-2), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(spectral.idct(c), a, atol=1e-12, rtol=0)
+
+
+def test_basis_is_orthonormal_and_preserves_squared_error():
+    f = spectral.dct_basis(16)
+    np.testing.assert_allclose(f @ f.T, np.eye(16), atol=1e-12)
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(2, 16, 6))
+    assert np.isclose(np.sum((a - b) ** 2), np.sum((spectral.dct(a) - spectral.dct(b)) ** 2))
+
+
+def test_float32_input_stays_float32():
+    a = np.ones((16, 6), dtype=np.float32)
+    assert spectral.dct(a).dtype == np.float32
+    assert spectral.idct(spectral.dct(a)).dtype == np.float32
+
+
+def test_split_and_merge_are_inverse():
+    c = np.arange(16 * 2, dtype=float).reshape(16, 2)
+    low, high = spectral.split_coefficients(c, 5)
+    assert low.shape == (5, 2) and high.shape == (11, 2)
+    np.testing.assert_array_equal(spectral.merge_coefficients(low, high), c)
+    coarse = spectral.merge_coefficients(low, None, k=16)
+    np.testing.assert_array_equal(coarse[:5], low)
+    assert not coarse[5:].any()
+    with pytest.raises(ValueError, match="split"):
+        spectral.split_coefficients(c, 16)
+
+
+def test_truncate_high_zeroes_only_the_highest_coefficients_of_the_chosen_dims():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(16, 3))
+    out = spectral.truncate_high(a, 4, dims=[0, 1])
+    c = spectral.dct(out)
+    assert np.allclose(c[12:, :2], 0.0)
+    np.testing.assert_allclose(c[:12, :2], spectral.dct(a)[:12, :2], atol=1e-12)
+    np.testing.assert_array_equal(out[:, 2], a[:, 2])  # gripper channel untouched
+    np.testing.assert_array_equal(spectral.truncate_high(a, 0), a)
+    dc_only = spectral.truncate_high(a, 15)
+    np.testing.assert_allclose(dc_only, np.broadcast_to(a.mean(axis=0), a.shape), atol=1e-12)
+
+
+def test_cosine_series_interpolates_through_the_samples():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(16, 2))
+    c = spectral.dct(a)
+    np.testing.assert_allclose(spectral.cosine_series(c, np.arange(16)), a, atol=1e-12)
+    # a pure low-frequency cosine is reproduced between the ticks too
+    k = 16
+    t = np.arange(k)
+    smooth = np.cos(np.pi / k * (t + 0.5) * 2)[:, None]
+    mid = spectral.cosine_series(spectral.dct(smooth), 3.5)
+    assert np.isclose(mid[0], np.cos(np.pi / k * 4.0 * 2))
+
+
+def test_chunk_actions_pads_by_repeating_the_last_action():
+    a = np.arange(10, dtype=float).reshape(5, 2)
+    chunk = spectral.chunk_actions(a, 4, start=3)
+    np.testing.assert_array_equal(chunk, a[[3, 4, 4, 4]])
