@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from csp_core.bundle import BundleError, Manifest, ObservationSpec, read_manifest, write_manifest
 from csp_core.spectral import dct
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from csp_core.noise import REGIMES, TeleopNoise, noise_regime
 from csp_core.spectral import dct
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import scipy.fft
+
 from csp_core import spectral
 
 

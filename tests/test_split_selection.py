@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from csp_core.split_selection import episode_chunks, mean_power_spectrum, select_split
 
 
