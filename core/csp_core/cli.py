@@ -126,7 +126,10 @@ def run(handler: Callable[[argparse.Namespace], int | None], args: argparse.Name
 
 def dispatch(p: argparse.ArgumentParser, argv: Sequence[str] | None) -> int:
     """Parse ``argv`` and run the sub-command stored in ``args.handler``."""
-    args = p.parse_args(argv)
+    try:
+        args = p.parse_args(argv)
+    except SystemExit as exc:  # usage error (2) or --help (0): return instead of exiting
+        return int(exc.code or 0)
     handler = getattr(args, "handler", None)
     if handler is None:
         p.print_help(sys.stderr)

@@ -47,7 +47,7 @@
       <geom name="link0_column" fromto="-0.03 0 0.1 0 0 0.22" size="0.07"/>
 
       <body name="link1" pos="0 0 0.333">
-        <inertial pos="0.0039 0.0021 -0.0476" mass="4.97" diaginertia="0.70 0.70 0.0092"/>
+        <inertial pos="0.0039 0.0021 -0.0476" mass="4.97" diaginertia="0.042 0.042 0.0092"/>
         <joint name="joint1" range="-2.8973 2.8973"/>
         <geom name="link1_column" fromto="0 0 -0.19 0 0 -0.06" size="0.065"/>
         <geom name="link1_shoulder" type="cylinder" quat="0.7071068 0.7071068 0 0" size="0.065 0.06"/>
@@ -130,19 +130,15 @@
 
   <actuator>
     <!-- Stiff joint position servos (kp in N m/rad, kv in N m s/rad); torque limits as on the real arm. -->
-    <position name="actuator1" class="arm" joint="joint1" kp="4000" kv="400" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="actuator2" class="arm" joint="joint2" kp="4000" kv="400" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
-    <position name="actuator3" class="arm" joint="joint3" kp="3500" kv="350" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="actuator4" class="arm" joint="joint4" kp="3500" kv="350" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
-    <position name="actuator5" class="arm" joint="joint5" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
-    <position name="actuator6" class="arm" joint="joint6" kp="2000" kv="200" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
-    <position name="actuator7" class="arm" joint="joint7" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="actuator1" class="arm" joint="joint1" kp="4000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="actuator2" class="arm" joint="joint2" kp="4000" kv="200" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
+    <position name="actuator3" class="arm" joint="joint3" kp="3500" kv="150" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="actuator4" class="arm" joint="joint4" kp="3500" kv="150" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
+    <position name="actuator5" class="arm" joint="joint5" kp="2000" kv="50" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="actuator6" class="arm" joint="joint6" kp="2000" kv="50" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
+    <position name="actuator7" class="arm" joint="joint7" kp="2000" kv="50" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
     <!-- Gripper: ctrl is the target opening of EACH finger in metres (0 closed .. 0.04 open). -->
-    <position name="gripper" class="arm" tendon="finger_mean" kp="3000" kv="60" ctrlrange="0 0.04" forcerange="-60 60"/>
+    <position name="gripper" class="arm" tendon="finger_mean" kp="8000" kv="100" ctrlrange="0 0.04" forcerange="-80 80"/>
   </actuator>
 
-  <keyframe>
-    <key name="home" qpos="0 -0.785 0 -2.356 0 1.571 0.785 0.04 0.04"
-         ctrl="0 -0.785 0 -2.356 0 1.571 0.785 0.04"/>
-  </keyframe>
 </mujoco>

@@ -1,0 +1,96 @@
+"""Optional offscreen RGB cameras.
+
+Two cameras are always present in the model (cheap: they cost nothing until rendered):
+
+* ``agentview``: fixed, in front of the table, looking back at the workspace and the robot.
+* ``eye_in_hand``: on the hand, looking down past the fingertips.
+
+Rendering uses ``mujoco.Renderer`` created lazily on the first frame, so environments without
+cameras never touch OpenGL.  Headless Linux needs ``MUJOCO_GL=egl``, which must be set before MuJoCo is first
+imported; ``csp_sim.env``, ``csp_sim.robot`` and this module set it as a default when there is no
+display.  With software GL every effect costs, so shadows, reflections and the skybox are off and
+images are small (96x96 or 128x128).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first ``import mujoco``
+
+import mujoco
+import numpy as np
+
+from .robot import RobotNames
+
+CAMERA_NAMES = ("agentview", "eye_in_hand")
+OBS_KEYS = {"agentview": "agentview_image", "eye_in_hand": "robot0_eye_in_hand_image"}
+
+AGENTVIEW_POS = np.array([1.05, 0.0, 0.62])
+AGENTVIEW_LOOKAT = np.array([0.48, 0.0, 0.1])
+
+
+def _look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up: np.ndarray) -> list[float]:
+    """MuJoCo ``xyaxes`` for a camera at ``pos`` looking at ``target`` (cameras look along -z)."""
+    z = pos - target
+    z = z / np.linalg.norm(z)
+    x = np.cross(up, z)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return [*x.tolist(), *y.tolist()]
+
+
+def add_cameras(spec: mujoco.MjSpec, names: RobotNames) -> None:
+    """Add both cameras to an uncompiled spec (works for either robot source)."""
+    spec.worldbody.add_camera(
+        name="agentview",
+        pos=AGENTVIEW_POS.tolist(),
+        xyaxes=_look_at_xyaxes(AGENTVIEW_POS, AGENTVIEW_LOOKAT, np.array([0.0, 0.0, 1.0])),
+        fovy=45.0,
+    )
+    # In the hand frame +z points from the hand towards the fingertips; the camera sits on the hand's
+    # +x side and looks along +z, tilted slightly back towards the fingers (image "up" = hand +x).
+    spec.body(names.hand_body).add_camera(
+        name="eye_in_hand",
+        pos=[0.065, 0.0, 0.02],
+        xyaxes=[0.0, 1.0, 0.0, 1.0, 0.0, 0.28],
+        fovy=75.0,
+    )
+
+
+class CameraRenderer:
+    """Lazily created offscreen renderer for square images of side ``size``."""
+
+    def __init__(self, model: mujoco.MjModel, size: int) -> None:
+        if size <= 0:
+            raise ValueError(f"image_size must be positive, got {size}")
+        self.model = model
+        self.size = int(size)
+        self._renderer: mujoco.Renderer | None = None
+
+    def _get(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            vis = self.model.vis.global_
+            vis.offwidth = max(int(vis.offwidth), self.size)
+            vis.offheight = max(int(vis.offheight), self.size)
+            self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+        return self._renderer
+
+    def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
+        """HxWx3 uint8 image from ``camera`` (one of ``CAMERA_NAMES``)."""
+        if camera not in CAMERA_NAMES:
+            raise ValueError(f"unknown camera {camera!r}; valid: {list(CAMERA_NAMES)}")
+        renderer = self._get()
+        renderer.update_scene(data, camera=camera)
+        flags = renderer.scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+        return np.ascontiguousarray(renderer.render(), dtype=np.uint8)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,261 @@
+"""``csp-sim``: list tasks, record demonstrations, analyse their spectrum, truncate and replay."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csp_core import cli
+from csp_core.dataset import DatasetError, DatasetFile
+from csp_core.noise import NOISE_CHOICES
+from csp_core.split_selection import DEFAULT_SNAP_VALUES, episode_chunks, mean_power_spectrum, select_split
+
+CAMERAS = ("agentview", "eye_in_hand")
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def _writable_out(path: str, flag: str) -> Path:
+    out = Path(path)
+    if not out.parent.exists():
+        raise cli.UsageError(f"{flag} {out}: directory {out.parent} does not exist")
+    return out
+
+
+# -- tasks ------------------------------------------------------------------------------
+def cmd_tasks(args: argparse.Namespace) -> int:
+    from csp_sim.env import list_tasks
+
+    tasks = list_tasks()
+    rows = [
+        {"name": t.name, "instruction": t.instruction, "variants": list(t.variants), "max_steps": t.max_steps}
+        for t in tasks
+    ]
+    human = "\n".join(
+        f"{r['name']:<12} {r['instruction']!r}"
+        + (f"  variants: {','.join(r['variants'])}" if r["variants"] else "")
+        for r in rows
+    )
+    cli.emit({"tasks": rows}, args.json, human)
+    return 0
+
+
+# -- record -----------------------------------------------------------------------------
+def _check_task(task: str, variant: str | None) -> None:
+    """Unknown task or variant is a usage error (exit 2), named with the valid choices."""
+    from csp_sim.env import list_tasks
+
+    tasks = {t.name: t for t in list_tasks()}
+    if task not in tasks:
+        raise cli.UsageError(f"unknown task {task!r}; choose from {', '.join(tasks)}")
+    variants = list(tasks[task].variants)
+    if variant is not None and variant not in variants:
+        choices = ", ".join(variants) if variants else "none (this task has no variants)"
+        raise cli.UsageError(f"unknown variant {variant!r} for task {task}; choose from {choices}")
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from csp_sim.record import record_dataset
+
+    _check_task(args.task, args.variant)
+    out = _writable_out(args.out, "--out")
+    cameras = [c for c in (args.cameras.split(",") if args.cameras else []) if c]
+    for c in cameras:
+        if c not in CAMERAS:
+            raise cli.UsageError(f"unknown camera {c!r}; choose from {', '.join(CAMERAS)}")
+    bar = cli.progress(total=args.episodes, desc=f"record {args.task} ({args.noise})", enable=not args.quiet)
+    kept = [0]
+
+    def tick(rec: Any) -> None:
+        kept[0] += int(rec.success)
+        bar.update(1)
+        bar.set_postfix(kept=kept[0])
+
+    try:
+        summary = record_dataset(
+            task=args.task,
+            variant=args.variant,
+            episodes=args.episodes,
+            seed=args.seed,
+            noise=args.noise,
+            out=out,
+            cameras=cameras,
+            image_size=args.image_size,
+            workers=args.workers,
+            on_episode=tick,
+        )
+    finally:
+        bar.close()
+    s = summary.to_json()
+    human = (
+        f"recorded {s['episodes_kept']}/{s['episodes_attempted']} successful episodes of {s['task']} "
+        f"({s['instruction']!r}, noise {s['noise']}) -> {s['out']} "
+        f"[{s['seconds']:.1f}s, kept fraction {s['expert_success_rate']:.2f}]"
+    )
+    cli.emit(s, args.json, human)
+    return 0
+
+
+# -- spectrum ---------------------------------------------------------------------------
+def _load_actions(paths: Sequence[str]) -> tuple[list[np.ndarray], int]:
+    episodes: list[np.ndarray] = []
+    dim = None
+    for p in paths:
+        with DatasetFile(p) as f:
+            a_dim = f.action_dim()
+            if dim is not None and a_dim != dim:
+                raise DatasetError(f"{p}: actions have {a_dim} dims, earlier files {dim}")
+            dim = a_dim
+            episodes.extend(f.load(n, obs_keys=[]).actions for n in f.demo_names)
+    assert dim is not None
+    return episodes, dim
+
+
+def cmd_spectrum(args: argparse.Namespace) -> int:
+    episodes, a_dim = _load_actions(args.dataset)
+    dims = cli.parse_int_list(args.dims, "--dims") if args.dims else list(range(a_dim - 1))
+    if any(not 0 <= d < a_dim for d in dims):
+        raise cli.UsageError(f"--dims {dims} out of range for {a_dim}-D actions")
+    chunks = episode_chunks(episodes, args.chunk, dims=dims, stride=args.stride)
+    result = select_split(
+        mean_power_spectrum(chunks),
+        alpha=args.alpha,
+        smooth=args.smooth,
+        snap=DEFAULT_SNAP_VALUES if args.snap else None,
+    )
+    summary = {
+        **result.to_json(),
+        "chunks": int(chunks.shape[0]),
+        "dims": dims,
+        "datasets": list(args.dataset),
+    }
+    if args.plot:
+        from csp_sim.plots import plot_spectrum
+
+        summary["plot"] = str(plot_spectrum(result, _writable_out(args.plot, "--plot")))
+    human = (
+        f"K={result.chunk} over {chunks.shape[0]} chunks: energy cutoff {result.energy_cutoff} "
+        f"(alpha {result.alpha}), elbow {result.elbow} -> split {result.split}"
+        + (f"; plot {summary['plot']}" if args.plot else "")
+    )
+    cli.emit(summary, args.json, human)
+    return 0
+
+
+# -- truncate ---------------------------------------------------------------------------
+def cmd_truncate(args: argparse.Namespace) -> int:
+    from csp_sim.replay import truncation_sweep
+
+    cuts = cli.parse_int_list(args.cut, "--cut")
+    for c in cuts:
+        if not 0 <= c < args.chunk:
+            raise cli.UsageError(f"--cut {c} is out of range for --chunk {args.chunk} (0 <= cut < K)")
+    plot_out = _writable_out(args.plot, "--plot") if args.plot else None
+    with DatasetFile(args.dataset) as f:
+        n = min(len(f), args.max_episodes) if args.max_episodes else len(f)
+        task = f.env_args.get("env_kwargs", {}).get("task", "?")
+    bar = cli.progress(total=n * len(cuts), desc=f"truncate K={args.chunk}", enable=not args.quiet)
+    try:
+        rows, outcomes = truncation_sweep(
+            args.dataset,
+            k=args.chunk,
+            cuts=cuts,
+            max_episodes=args.max_episodes,
+            workers=args.workers,
+            on_result=lambda _: bar.update(1),
+        )
+    finally:
+        bar.close()
+    results = [{**r.to_json(), "chunk": args.chunk} for r in rows]
+    exact = all(o.success for o in outcomes if o.cut == 0)
+    summary: dict[str, Any] = {"chunk": args.chunk, "task": task, "dataset": args.dataset, "results": results}
+    if 0 in cuts:
+        summary["replay_exact"] = exact
+        if not exact:
+            bad = [o.demo for o in outcomes if o.cut == 0 and not o.success]
+            print(
+                f"warning: unmodified replay failed on {len(bad)} demo(s) ({', '.join(bad[:5])}): "
+                "the sim is not deterministic; this is a bug",
+                file=sys.stderr,
+            )
+    if plot_out is not None:
+        from csp_sim.plots import plot_truncation
+
+        summary["plot"] = str(plot_truncation({f"{task} K={args.chunk}": results}, plot_out))
+    lines = [f"{'cut':>4} {'success':>8} {'episodes':>8} {'median err (mm)':>16}"]
+    for r in results:
+        e = r["precision_error_median"]
+        err = "-" if e is None else f"{1000 * e:.1f}"
+        lines.append(f"{r['cut']:>4} {r['success_rate']:>8.2f} {r['episodes']:>8} {err:>16}")
+    cli.emit(summary, args.json, "\n".join(lines))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = cli.parser("csp-sim", "MuJoCo Franka Panda tasks: demonstrations and spectral analysis.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("tasks", help="list tasks, instructions and variants")
+    cli.add_common_flags(t)
+    t.set_defaults(handler=cmd_tasks)
+
+    r = sub.add_parser("record", help="record scripted-expert demonstrations to HDF5")
+    r.add_argument("--task", required=True)
+    r.add_argument("--variant", default=None, help="task variant (e.g. the key for press_key)")
+    r.add_argument(
+        "--episodes", type=_positive, default=50, help="episodes to attempt (failures are dropped)"
+    )
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--noise", choices=NOISE_CHOICES, default="none")
+    r.add_argument("--out", required=True, help="output .hdf5 (written atomically)")
+    r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {', '.join(CAMERAS)}")
+    r.add_argument("--image-size", type=_positive, default=96)
+    r.add_argument("--workers", type=_positive, default=1, help="parallel processes")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    cli.add_common_flags(r)
+    r.set_defaults(handler=cmd_record)
+
+    s = sub.add_parser("spectrum", help="mean DCT power spectrum and the frequency split")
+    s.add_argument("--dataset", nargs="+", required=True)
+    s.add_argument("--chunk", type=_positive, required=True)
+    s.add_argument("--alpha", type=float, default=0.9)
+    s.add_argument("--smooth", type=_positive, default=1, help="moving-average window (odd)")
+    s.add_argument("--snap", action="store_true", help=f"snap the split to {DEFAULT_SNAP_VALUES}")
+    s.add_argument("--dims", default=None, help="action dims through the DCT (default: all but the last)")
+    s.add_argument("--stride", type=_positive, default=None, help="chunk stride (default K)")
+    s.add_argument("--plot", default=None, help="write a PNG of the spectrum")
+    cli.add_common_flags(s)
+    s.set_defaults(handler=cmd_spectrum)
+
+    u = sub.add_parser("truncate", help="replay demos with the highest H coefficients zeroed")
+    u.add_argument("--dataset", required=True)
+    u.add_argument("--chunk", type=_positive, required=True)
+    u.add_argument("--cut", required=True, help="comma-separated numbers of removed coefficients, e.g. 0,4,8")
+    u.add_argument("--max-episodes", type=_positive, default=None)
+    u.add_argument("--workers", type=_positive, default=1)
+    u.add_argument("--plot", default=None, help="write a PNG of success vs cut")
+    u.add_argument("--quiet", action="store_true")
+    cli.add_common_flags(u)
+    u.set_defaults(handler=cmd_truncate)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return cli.dispatch(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
