@@ -12,11 +12,13 @@ export PYTHONUNBUFFERED := 1
 
 .PHONY: setup test test-fast lint demo bench clean
 
-$(STAMP): pyproject.toml constraints/dev.txt
+$(STAMP): pyproject.toml setup.py constraints/dev.txt protos/csp/v1/policy.proto
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)" >&2; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -c constraints/dev.txt -e ".[$(EXTRAS)]"
+	@# openpi-client declares numpy<2 but runs with numpy 2: the openpi WebSocket tests use it as is
+	$(PY) -m pip install --quiet --no-deps -c constraints/dev.txt openpi-client
 	@touch $(STAMP)
 
 setup: $(STAMP)
@@ -37,6 +39,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_spectral.py
 	$(PY) bench/bench_sim.py
+	$(PY) bench/bench_server.py
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache .ruff_cache

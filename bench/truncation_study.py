@@ -2,7 +2,8 @@
 
 For each precision task, records ``--episodes`` demonstrations (clean by default), then
 replays them open-loop at K=16 and K=64 with the highest H coefficients of every chunk
-zeroed. Writes a markdown table (success rate and median precision error per cut) and one
+zeroed (demos shorter than K=64 are padded with their last action, as the last partial
+chunk of any demo is). Writes a markdown table (success rate and median precision error per cut) and one
 PNG with all curves.
 
     python bench/truncation_study.py --out docs/figures [--episodes 30] [--tasks press_key,peg_insert]
@@ -46,7 +47,7 @@ def main() -> None:
             )
             print(f"{task}: kept {s.episodes_kept}/{s.episodes_attempted}", file=sys.stderr, flush=True)
         for k, cuts in CUTS.items():
-            rows, _ = truncation_sweep(data, k=k, cuts=cuts, workers=args.workers)
+            rows, _ = truncation_sweep(data, k=k, cuts=cuts, pad_short=True, workers=args.workers)
             result = [{**r.to_json(), "chunk": k} for r in rows]
             curves[f"{task} K={k}"] = result
             for r in result:

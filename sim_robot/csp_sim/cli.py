@@ -174,6 +174,7 @@ def cmd_truncate(args: argparse.Namespace) -> int:
             k=args.chunk,
             cuts=cuts,
             max_episodes=args.max_episodes,
+            pad_short=args.pad_short,
             workers=args.workers,
             on_result=lambda _: bar.update(1),
         )
@@ -246,6 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--cut", required=True, help="comma-separated numbers of removed coefficients, e.g. 0,4,8")
     u.add_argument("--max-episodes", type=_positive, default=None)
     u.add_argument("--workers", type=_positive, default=1)
+    u.add_argument("--pad-short", action="store_true", help="pad demos shorter than K with their last action")
     u.add_argument("--plot", default=None, help="write a PNG of success vs cut")
     u.add_argument("--quiet", action="store_true")
     cli.add_common_flags(u)

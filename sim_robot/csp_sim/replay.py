@@ -139,10 +139,15 @@ def truncation_sweep(
     cuts: Sequence[int],
     dims: Sequence[int] | None = None,
     max_episodes: int | None = None,
+    pad_short: bool = False,
     workers: int = 1,
     on_result: Callable[[ReplayOutcome], None] | None = None,
 ) -> tuple[list[TruncationRow], list[ReplayOutcome]]:
-    """Replay every demo at every cut; per-cut success rate and precision error."""
+    """Replay every demo at every cut; per-cut success rate and precision error.
+
+    A demo shorter than K is an error unless ``pad_short``: then its single chunk is padded
+    with its last action, exactly like the last partial chunk of a longer demo.
+    """
     if k < 2:
         raise ValueError(f"--chunk must be >= 2, got {k}")
     for c in cuts:
@@ -156,8 +161,11 @@ def truncation_sweep(
         demos = []
         for name in names:
             d = f.load(name, obs_keys=[], require_states=True)
-            if len(d) < k:
-                raise DatasetError(f"{f.path}: {name} has {len(d)} steps, shorter than the chunk K={k}")
+            if len(d) < k and not pad_short:
+                raise DatasetError(
+                    f"{f.path}: {name} has {len(d)} steps, shorter than the chunk K={k} "
+                    "(--pad-short pads it with its last action)"
+                )
             if "seed" not in d.attrs:
                 raise DatasetError(f"{f.path}: {name} has no 'seed' attr; cannot rebuild its layout")
             demos.append((name, int(d.attrs["seed"]), d.states[0], d.actions))

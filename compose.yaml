@@ -1,0 +1,4 @@
+# `docker compose up server` from the repository root. The stack is defined in docker/compose.yaml
+# (paths there are relative to docker/); see that file for profiles (sim, router, gpu).
+include:
+  - docker/compose.yaml

@@ -1,0 +1,371 @@
+"""The one codec between numpy and the ``csp.v1`` messages (tensors, images, observations).
+
+Why one module: the server validates what arrives and the client builds what it sends; if
+the two had their own ideas of byte order, dtype names or image layout, every mismatch would
+be a silent wrong action. Both import this module.
+
+Rules (also in ``policy.proto``):
+
+* a ``Tensor`` is little-endian, C-order; ``len(data)`` must equal ``prod(shape) * itemsize``;
+* images decode to ``(H, W, 3)`` uint8 **RGB** (OpenCV decodes BGR; we convert once here);
+  JPEG/PNG headers are read *before* decoding, so an oversize image is refused without
+  allocating it;
+* every refusal is a :class:`CodecError` whose ``field`` names the offending part
+  (``state.<key>``, ``images.<key>``, ``instruction``) so transports can map it to
+  INVALID_ARGUMENT with a useful message. Nothing here unpickles anything.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+try:
+    from csp_protos.v1 import policy_pb2 as pb
+except ImportError as exc:  # pragma: no cover - only on a checkout that was never built
+    raise ImportError(str(exc)) from None
+
+__all__ = [
+    "CodecError",
+    "FieldSpec",
+    "Limits",
+    "ObservationSchema",
+    "decode_chunk",
+    "decode_image",
+    "dtype_from_proto",
+    "dtype_to_proto",
+    "encode_image",
+    "from_tensor",
+    "image_header_size",
+    "make_observation",
+    "pb",
+    "to_tensor",
+]
+
+_NP_BY_PROTO: dict[int, np.dtype] = {
+    pb.FLOAT32: np.dtype("<f4"),
+    pb.FLOAT64: np.dtype("<f8"),
+    pb.FLOAT16: np.dtype("<f2"),
+    pb.UINT8: np.dtype("u1"),
+    pb.INT8: np.dtype("i1"),
+    pb.INT32: np.dtype("<i4"),
+    pb.INT64: np.dtype("<i8"),
+    pb.BOOL: np.dtype("?"),
+}
+_PROTO_BY_NAME: dict[str, int] = {np.dtype(v).name: k for k, v in _NP_BY_PROTO.items()}
+
+
+class CodecError(ValueError):
+    """A malformed message part. ``code`` is a gRPC status name, ``field`` the part's path."""
+
+    def __init__(self, field: str, message: str, code: str = "INVALID_ARGUMENT") -> None:
+        super().__init__(f"{field}: {message}" if field else message)
+        self.field = field
+        self.detail = message
+        self.code = code
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Upper bounds on what one observation may make the receiver allocate."""
+
+    max_tensor_bytes: int = 16 << 20
+    max_image_bytes: int = 8 << 20  # encoded size
+    max_image_pixels: int = 4096 * 4096
+
+
+DEFAULT_LIMITS = Limits()
+
+
+def dtype_to_proto(dtype: np.dtype | str | type) -> int:
+    name = np.dtype(dtype).name
+    try:
+        return _PROTO_BY_NAME[name]
+    except KeyError:
+        raise CodecError("", f"dtype {name} has no csp.v1.DType") from None
+
+
+def dtype_from_proto(code: int, field: str = "") -> np.dtype:
+    try:
+        return _NP_BY_PROTO[code]
+    except KeyError:
+        raise CodecError(field, f"unknown or unspecified dtype {code}") from None
+
+
+def to_tensor(array: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
+    """numpy -> ``Tensor`` (fills ``out`` in place when given, e.g. a map entry)."""
+    a = np.asarray(array)
+    code = dtype_to_proto(a.dtype)
+    le = _NP_BY_PROTO[code]
+    if a.dtype != le or not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a, dtype=le)
+    msg = pb.Tensor() if out is None else out
+    msg.dtype = code  # type: ignore[assignment]
+    del msg.shape[:]
+    msg.shape.extend(a.shape)
+    msg.data = a.tobytes()
+    return msg
+
+
+def from_tensor(msg: pb.Tensor, field: str = "tensor", limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
+    """``Tensor`` -> read-only numpy view of its bytes (no copy), after checking its size."""
+    dtype = dtype_from_proto(msg.dtype, field)
+    shape = tuple(int(s) for s in msg.shape)
+    if any(s < 0 for s in shape):
+        raise CodecError(field, f"negative dimension in shape {list(shape)}")
+    n = math.prod(shape)
+    expected = n * dtype.itemsize
+    if expected > limits.max_tensor_bytes:
+        raise CodecError(field, f"{expected} bytes exceeds the limit of {limits.max_tensor_bytes}")
+    if len(msg.data) != expected:
+        raise CodecError(
+            field, f"has {len(msg.data)} bytes but shape {list(shape)} of {dtype.name} needs {expected}"
+        )
+    return np.frombuffer(msg.data, dtype=dtype).reshape(shape)
+
+
+# -- images ---------------------------------------------------------------------------------
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def image_header_size(data: bytes, encoding: int) -> tuple[int, int] | None:
+    """``(height, width)`` from a PNG IHDR or JPEG SOF header, without decoding pixels."""
+    if encoding == pb.Image.PNG:
+        if len(data) < 24 or not data.startswith(_PNG_SIG) or data[12:16] != b"IHDR":
+            return None
+        w, h = struct.unpack(">II", data[16:24])
+        return int(h), int(w)
+    if encoding == pb.Image.JPEG:
+        if len(data) < 4 or data[:2] != b"\xff\xd8":
+            return None
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                return None
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
+            if marker in _JPEG_SOF:
+                if i + 9 > len(data):
+                    return None
+                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+                return int(h), int(w)
+            i += 2 + length
+        return None
+    return None
+
+
+def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> pb.Image:
+    """``(H, W, 3)`` uint8 RGB -> ``Image`` (``"jpeg"``, ``"png"`` or ``"raw"``)."""
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
+        raise CodecError("image", f"expected (H, W, 3) uint8, got {a.shape} {a.dtype}")
+    h, w, c = a.shape
+    if encoding == "raw":
+        return pb.Image(
+            encoding=pb.Image.RAW, data=np.ascontiguousarray(a).tobytes(), height=h, width=w, channels=c
+        )
+    import cv2
+
+    bgr = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    if encoding == "jpeg":
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        enc = pb.Image.JPEG
+    elif encoding == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        enc = pb.Image.PNG
+    else:
+        raise CodecError("image", f"unknown encoding {encoding!r} (jpeg, png, raw)")
+    if not ok:
+        raise CodecError("image", f"{encoding} encoding failed")
+    return pb.Image(encoding=enc, data=buf.tobytes(), height=h, width=w, channels=c)
+
+
+def decode_image(
+    msg: pb.Image,
+    field: str = "image",
+    expected_shape: tuple[int, ...] | None = None,
+    limits: Limits = DEFAULT_LIMITS,
+) -> np.ndarray:
+    """``Image`` -> ``(H, W, 3)`` uint8 RGB, refusing oversize, undecodable or mis-sized images."""
+    data = msg.data
+    if len(data) > limits.max_image_bytes:
+        raise CodecError(field, f"{len(data)} encoded bytes exceeds the limit of {limits.max_image_bytes}")
+    if msg.encoding == pb.Image.RAW:
+        h, w, c = int(msg.height), int(msg.width), int(msg.channels or 3)
+        if c != 3:
+            raise CodecError(field, f"raw images must have 3 channels (RGB), got {c}")
+        if h * w > limits.max_image_pixels:
+            raise CodecError(field, f"{h}x{w} exceeds the limit of {limits.max_image_pixels} pixels")
+        if len(data) != h * w * c:
+            raise CodecError(field, f"raw image has {len(data)} bytes, {h}x{w}x{c} needs {h * w * c}")
+        img = np.frombuffer(data, dtype=np.uint8).reshape(h, w, c)
+    elif msg.encoding in (pb.Image.JPEG, pb.Image.PNG):
+        size = image_header_size(data, msg.encoding)
+        kind = "JPEG" if msg.encoding == pb.Image.JPEG else "PNG"
+        if size is None:
+            raise CodecError(field, f"not a decodable {kind} image")
+        if size[0] * size[1] > limits.max_image_pixels:
+            raise CodecError(
+                field, f"{size[0]}x{size[1]} exceeds the limit of {limits.max_image_pixels} pixels"
+            )
+        if expected_shape is not None and size != tuple(expected_shape[:2]):
+            raise CodecError(
+                field, f"image is {size[0]}x{size[1]}, expected {expected_shape[0]}x{expected_shape[1]}"
+            )
+        import cv2
+
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise CodecError(field, f"not a decodable {kind} image")
+        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    else:
+        raise CodecError(field, "image encoding must be RAW, JPEG or PNG")
+    if msg.height and msg.width and (img.shape[0], img.shape[1]) != (msg.height, msg.width):
+        raise CodecError(
+            field, f"decoded {img.shape[0]}x{img.shape[1]} but the message says {msg.height}x{msg.width}"
+        )
+    if expected_shape is not None and img.shape != tuple(expected_shape):
+        raise CodecError(field, f"image has shape {list(img.shape)}, expected {list(expected_shape)}")
+    return img
+
+
+# -- observations ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class FieldSpec:
+    key: str
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    is_image: bool
+
+
+class ObservationSchema:
+    """What a policy expects: per key its shape and dtype. Built from a manifest or a spec."""
+
+    def __init__(self, fields: Iterable[FieldSpec]) -> None:
+        self.fields: dict[str, FieldSpec] = {f.key: f for f in fields}
+        self.state_keys = [k for k, f in self.fields.items() if not f.is_image]
+        self.image_keys = [k for k, f in self.fields.items() if f.is_image]
+
+    @classmethod
+    def from_manifest(cls, manifest: Any) -> ObservationSchema:
+        """From a :class:`csp_core.bundle.Manifest` (duck-typed: ``.observation`` specs)."""
+        return cls(
+            FieldSpec(o.key, tuple(o.shape), np.dtype(o.dtype), bool(o.is_image))
+            for o in manifest.observation
+        )
+
+    @classmethod
+    def from_spec(cls, spec: pb.PolicySpec) -> ObservationSchema:
+        return cls(
+            FieldSpec(f.key, tuple(int(s) for s in f.shape), dtype_from_proto(f.dtype, f.key), f.is_image)
+            for f in spec.observation
+        )
+
+    def _check_keys(self, given: Iterable[str], expected: list[str], prefix: str) -> None:
+        given_set = set(given)
+        unknown = sorted(given_set - set(expected))
+        if unknown:
+            raise CodecError(f"{prefix}.{unknown[0]}", f"unknown key (expected {prefix} keys {expected})")
+        missing = [k for k in expected if k not in given_set]
+        if missing:
+            raise CodecError(f"{prefix}.{missing[0]}", "missing")
+
+    def check_array(self, key: str, array: np.ndarray, field: str, *, cast: bool = False) -> np.ndarray:
+        """Check one array against its spec. ``cast=True`` accepts any real dtype (openpi
+        clients send float64) and converts; otherwise the dtype must match exactly."""
+        spec = self.fields[key]
+        a = np.asarray(array)
+        if a.dtype != spec.dtype:
+            if not cast or a.dtype.kind not in "biuf" or (spec.dtype.kind == "u" and a.dtype.kind == "f"):
+                raise CodecError(field, f"dtype {a.dtype.name}, expected {spec.dtype.name}")
+            a = a.astype(spec.dtype)
+        if a.shape != spec.shape:
+            raise CodecError(field, f"shape {list(a.shape)}, expected {list(spec.shape)}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise CodecError(field, "contains NaN or inf")
+        return a
+
+    def decode(self, msg: pb.Observation, limits: Limits = DEFAULT_LIMITS) -> dict[str, np.ndarray]:
+        """``Observation`` -> ``{key: array}`` with every key of the schema, each checked."""
+        self._check_keys(msg.state.keys(), self.state_keys, "state")
+        self._check_keys(msg.images.keys(), self.image_keys, "images")
+        out: dict[str, np.ndarray] = {}
+        for key in self.state_keys:
+            field = f"state.{key}"
+            out[key] = self.check_array(key, from_tensor(msg.state[key], field, limits), field)
+        for key in self.image_keys:
+            field = f"images.{key}"
+            out[key] = self.check_array(
+                key, decode_image(msg.images[key], field, self.fields[key].shape, limits), field
+            )
+        return out
+
+    def check_mapping(self, obs: Mapping[str, Any], *, cast: bool = True) -> dict[str, np.ndarray]:
+        """A plain ``{key: array}`` (openpi requests) -> checked arrays; same rules as decode."""
+        self._check_keys(obs.keys(), list(self.fields), "obs")
+        return {k: self.check_array(k, np.asarray(obs[k]), f"obs.{k}", cast=cast) for k in self.fields}
+
+
+def make_observation(
+    state: Mapping[str, np.ndarray],
+    images: Mapping[str, np.ndarray | pb.Image] | None = None,
+    *,
+    instruction: str = "",
+    session_id: str = "",
+    tick: int = 0,
+    coarse_first: bool = False,
+    return_coefficients: bool = False,
+    request_id: int = 0,
+    timeout_ms: int = 0,
+    image_encoding: str = "jpeg",
+) -> pb.Observation:
+    """Build an ``Observation`` (the client side of :meth:`ObservationSchema.decode`)."""
+    msg = pb.Observation(
+        session_id=session_id,
+        tick=tick,
+        instruction=instruction,
+        coarse_first=coarse_first,
+        return_coefficients=return_coefficients,
+        request_id=request_id,
+        timeout_ms=timeout_ms,
+    )
+    for key, value in state.items():
+        to_tensor(np.asarray(value), msg.state[key])
+    for key, img in (images or {}).items():
+        msg.images[key].CopyFrom(img if isinstance(img, pb.Image) else encode_image(img, image_encoding))
+    return msg
+
+
+def decode_chunk(msg: pb.ActionChunk) -> dict[str, Any]:
+    """``ActionChunk`` -> plain dict with numpy arrays (``coeff_*`` only when present)."""
+    out: dict[str, Any] = {
+        "start_tick": int(msg.start_tick),
+        "actions": from_tensor(msg.actions, "actions"),
+        "stage": pb.Stage.Name(msg.stage),
+        "model_version": msg.model_version,
+        "session_id": msg.session_id,
+        "request_id": int(msg.request_id),
+        "timings": {
+            "queue_ms": msg.timings.queue_ms,
+            "infer_ms": msg.timings.infer_ms,
+            "total_ms": msg.timings.total_ms,
+            "batch_size": int(msg.timings.batch_size),
+        },
+    }
+    if msg.HasField("coeff_low"):
+        out["coeff_low"] = from_tensor(msg.coeff_low, "coeff_low")
+    if msg.HasField("coeff_high"):
+        out["coeff_high"] = from_tensor(msg.coeff_high, "coeff_high")
+    return out

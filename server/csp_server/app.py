@@ -1,0 +1,217 @@
+"""One server process: every transport on one event loop over one inference core.
+
+Start order is chosen for probes: the manifest is read first (a bad bundle fails before any
+port is bound), then HTTP and gRPC come up so ``/livez`` answers and health says NOT_SERVING
+while the model loads and warms up, then openpi and Zenoh, then everything reports ready.
+Stop order is the reverse, and graceful: readiness goes false, listeners stop accepting,
+in-flight requests finish (up to ``grace_s``), then the engine drains and the process exits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from csp_core.bundle import BundleError
+from csp_core.cli import CliError
+from csp_protos.codec import Limits
+from csp_server.config import ServerConfig, is_loopback, parse_hostport
+from csp_server.engine import EngineConfig, PolicyEngine
+from csp_server.errors import ServeError
+from csp_server.grpc_transport import GrpcOptions, GrpcTransport
+from csp_server.http_transport import HttpTransport, create_app
+from csp_server.metrics import Metrics
+from csp_server.openpi_transport import OpenpiTransport
+from csp_server.service import PolicyService
+from csp_server.zenoh_transport import ZenohOptions, ZenohTransport
+
+__all__ = ["ServerApp", "read_token"]
+
+log = logging.getLogger("csp_server")
+
+
+def read_token(path: str | None) -> str | None:
+    if not path:
+        return None
+    p = Path(path)
+    try:
+        token = p.read_text().strip()
+    except OSError as exc:
+        raise CliError(f"--token-file {path}: {exc.strerror or exc}") from None
+    if not token:
+        raise CliError(f"--token-file {path} is empty")
+    return token
+
+
+class ServerApp:
+    """Owns the engine and the transports of one ``csp-server``."""
+
+    def __init__(self, cfg: ServerConfig) -> None:
+        self.cfg = cfg
+        self.metrics = Metrics()
+        self.token = read_token(cfg.token_file)
+        engine_cfg = EngineConfig(
+            providers=cfg.providers,
+            intra_op_threads=cfg.intra_threads,
+            inter_op_threads=cfg.inter_threads,
+            global_thread_pool=cfg.global_threadpool,
+            max_batch=cfg.max_batch,
+            max_wait_ms=cfg.max_wait_ms,
+            warmup_iters=cfg.warmup_iters,
+        )
+        try:
+            self.engine = PolicyEngine(cfg.bundle, engine_cfg, self.metrics)
+        except (BundleError, ServeError, OSError) as exc:
+            raise CliError(str(exc)) from None
+        limits = Limits(
+            max_tensor_bytes=int(cfg.max_message_mb * (1 << 20)),
+            max_image_bytes=int(cfg.max_image_mb * (1 << 20)),
+        )
+        self.service = PolicyService(self.engine, self.token, limits)
+        self.grpc: GrpcTransport | None = None
+        self.http: HttpTransport | None = None
+        self.openpi: OpenpiTransport | None = None
+        self.zenoh: ZenohTransport | None = None
+        self.endpoints: dict[str, Any] = {}
+        self.started_at = 0.0
+        self._stopping = False
+
+    def is_ready(self) -> bool:
+        return self.engine.ready and not self._stopping
+
+    def _info(self) -> dict[str, Any]:
+        return {"model_version": self.engine.manifest.model_version, "bundle": str(self.cfg.bundle)}
+
+    def _warn_exposed(self, name: str, host: str) -> None:
+        if not is_loopback(host) and self.token is None:
+            log.warning(
+                "%s listens on %s without --token-file: anyone who can reach it can drive the robot",
+                name,
+                host,
+            )
+
+    async def start(self) -> dict[str, Any]:
+        cfg = self.cfg
+        self.started_at = time.monotonic()
+        await self.engine.start()
+        try:
+            if cfg.enabled("http"):
+                host, port = parse_hostport(cfg.http, "--http")
+                self._warn_exposed("HTTP", host)
+                app = create_app(self.service, self.is_ready, self._info)
+                self.http = HttpTransport(app, host, port)
+                self.endpoints["http"] = f"http://{host}:{await self.http.start()}"
+            if cfg.enabled("grpc"):
+                host, _ = parse_hostport(cfg.grpc, "--grpc")
+                self._warn_exposed("gRPC", host)
+                opts = GrpcOptions(
+                    max_message_bytes=int(cfg.max_message_mb * (1 << 20)),
+                    tls_cert=cfg.tls_cert,
+                    tls_key=cfg.tls_key,
+                    tls_client_ca=cfg.tls_client_ca,
+                    grace_s=cfg.grace_s,
+                )
+                self.grpc = GrpcTransport(self.service, cfg.grpc, opts)
+                port = await self.grpc.start()
+                self.endpoints["grpc"] = f"grpc://{host}:{port}"
+                self.endpoints["grpc_security"] = (
+                    "mtls" if cfg.tls_client_ca else "tls" if cfg.tls_cert else "insecure"
+                )
+            await self.engine.load_async()
+            if cfg.enabled("openpi"):
+                host, port = parse_hostport(cfg.openpi, "--openpi")
+                self._warn_exposed("openpi WebSocket", host)
+                self.openpi = OpenpiTransport(self.service, host, port, int(cfg.max_message_mb * (1 << 20)))
+                self.endpoints["openpi"] = f"ws://{host}:{await self.openpi.start()}"
+            if cfg.enabled("zenoh"):
+                self.zenoh = ZenohTransport(
+                    self.service,
+                    ZenohOptions(
+                        listen=cfg.zenoh_listen,
+                        connect=cfg.zenoh_connect,
+                        scout=cfg.zenoh_scout,
+                        mode=cfg.zenoh_mode,
+                        prefix=cfg.zenoh_prefix,
+                    ),
+                )
+                await self.zenoh.start()
+                self.endpoints["zenoh"] = {
+                    "listen": cfg.zenoh_listen,
+                    "connect": cfg.zenoh_connect,
+                    "scouting": cfg.zenoh_scout,
+                    "keys": [self.zenoh.key_infer, self.zenoh.key_spec, self.zenoh.key_obs],
+                }
+            if self.grpc is not None:
+                await self.grpc.set_serving(True)
+        except OSError as exc:
+            await self.stop()
+            raise CliError(f"cannot start: {exc.strerror or exc}") from None
+        except Exception as exc:
+            await self.stop()
+            if isinstance(exc, CliError):
+                raise
+            raise CliError(f"cannot start: {exc}") from None
+        return self.endpoints
+
+    def startup_line(self) -> str:
+        m = self.engine.manifest
+        parts = []
+        for name in ("grpc", "http", "openpi"):
+            if name in self.endpoints:
+                extra = f" ({self.endpoints['grpc_security']})" if name == "grpc" else ""
+                parts.append(f"{name} {self.endpoints[name]}{extra}")
+        if "zenoh" in self.endpoints:
+            z = self.endpoints["zenoh"]
+            where = ",".join(z["listen"] + [f"->{c}" for c in z["connect"]]) or "no endpoints"
+            parts.append(
+                f"zenoh {where} (scouting {'on' if z['scouting'] else 'off'}; keys {' '.join(z['keys'])})"
+            )
+        return (
+            f"csp-server ready: bundle {self.cfg.bundle} ({m.method}, K={m.chunk}, split={m.split}, "
+            f"model {m.model_version}, graphs {sorted(m.graphs)}, providers {self.engine.providers}); "
+            f"{'; '.join(parts)}; batching max {self.cfg.max_batch} / {self.cfg.max_wait_ms:g} ms; "
+            f"auth {'token' if self.token else 'none'}"
+        )
+
+    async def stop(self) -> None:
+        """Graceful: not ready, stop accepting, finish in-flight work, then close everything."""
+        if self._stopping:
+            return
+        self._stopping = True
+        grace = self.cfg.grace_s
+        if self.grpc is not None:
+            with contextlib.suppress(Exception):
+                await self.grpc.set_serving(False)
+        stops = []
+        if self.zenoh is not None:
+            stops.append(self.zenoh.stop(grace))
+        if self.openpi is not None:
+            stops.append(self.openpi.stop(grace))
+        if self.grpc is not None:
+            stops.append(self.grpc.stop(grace))
+        results = await asyncio.gather(*stops, return_exceptions=True)
+        for r in results:
+            if isinstance(r, Exception):
+                log.warning("transport stop failed: %s", r)
+        await self.engine.close(grace)
+        if self.http is not None:
+            with contextlib.suppress(Exception):
+                await self.http.stop()
+
+    def summary(self) -> dict[str, Any]:
+        served: dict[str, float] = {}
+        for metric in self.metrics.requests.collect():
+            for s in metric.samples:
+                if s.name.endswith("_total"):
+                    served[s.labels["transport"]] = s.value
+        return {
+            "bundle": str(self.cfg.bundle),
+            "model_version": self.engine.manifest.model_version,
+            "endpoints": self.endpoints,
+            "requests": served,
+            "uptime_s": round(time.monotonic() - self.started_at, 3),
+        }

@@ -1,0 +1,208 @@
+"""gRPC (grpc.aio): ``csp.v1.PolicyService`` plus the standard ``grpc.health.v1.Health``.
+
+* deadlines: the call's remaining time becomes the request's deadline; the engine drops work
+  whose deadline passed, and gRPC cancelling the handler cancels the queued request;
+* auth: ``authorization: Bearer <token>`` metadata on every PolicyService call (Health is
+  exempt, like ``/readyz``: it says SERVING/NOT_SERVING and nothing else);
+* TLS and mutual TLS from PEM files; message size limits and keepalive as channel options;
+* StreamInfer is pipelined: observations are read as they come, each answered when ready
+  (COARSE then FINAL when asked), and a bad observation gets a ``StreamReply.error`` while
+  the stream goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import logging
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+from csp_protos.codec import pb
+from csp_protos.v1 import policy_pb2_grpc as pb_grpc
+from csp_server.errors import ServeError
+from csp_server.service import PolicyService
+
+__all__ = ["GrpcOptions", "GrpcTransport"]
+
+log = logging.getLogger("csp_server.grpc")
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name  # "csp.v1.PolicyService"
+
+
+@dataclass
+class GrpcOptions:
+    max_message_bytes: int = 32 << 20
+    keepalive_time_ms: int = 20_000
+    keepalive_timeout_ms: int = 10_000
+    tls_cert: str | None = None
+    tls_key: str | None = None
+    tls_client_ca: str | None = None  # set: clients must present a certificate signed by it
+    grace_s: float = 10.0
+
+
+class _Servicer(pb_grpc.PolicyServiceServicer):
+    def __init__(self, service: PolicyService) -> None:
+        self.service = service
+        self._streams = itertools.count(1)
+
+    async def _check(self, context: grpc.aio.ServicerContext) -> None:
+        if not self.service.engine.ready:
+            self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
+            await context.abort(grpc.StatusCode.UNAVAILABLE, "model is not loaded yet")
+        if self.service.auth_required:
+            header = None
+            for key, value in context.invocation_metadata() or ():
+                if key == "authorization":
+                    header = value
+                    break
+            if not self.service.authorized(header):
+                self.service.metrics.errors.labels("grpc", "UNAUTHENTICATED").inc()
+                await context.abort(
+                    grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (authorization: Bearer ...)"
+                )
+
+    async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException) -> None:
+        err = self.service.failed("grpc", exc)
+        await context.abort(grpc.StatusCode[err.code], str(err))
+
+    async def GetSpec(self, request: pb.GetSpecRequest, context: grpc.aio.ServicerContext) -> pb.PolicySpec:
+        await self._check(context)
+        return self.service.spec
+
+    async def Infer(self, request: pb.Observation, context: grpc.aio.ServicerContext) -> pb.ActionChunk:
+        arrival = time.perf_counter()
+        await self._check(context)
+        try:
+            req = self.service.prepare(
+                request, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
+            )
+            res = await self.service.final(req, "grpc")
+        except ServeError as exc:
+            await self._abort(context, exc)
+            raise  # unreachable: abort raises
+        return self.service.chunk_message(res, request)
+
+    async def StreamInfer(
+        self, request_iterator: AsyncIterator[pb.Observation], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.StreamReply]:
+        await self._check(context)
+        default_session = f"{context.peer()}#{next(self._streams)}"
+        out: asyncio.Queue[pb.StreamReply | None] = asyncio.Queue()
+        pending: set[asyncio.Task[None]] = set()
+
+        async def answer(msg: pb.Observation, arrival: float) -> None:
+            try:
+                req = self.service.prepare(
+                    msg,
+                    "grpc_stream",
+                    default_session,
+                    self.service.deadline(context.time_remaining()),
+                    arrival,
+                )
+                async for res in self.service.results(req, "grpc_stream"):
+                    out.put_nowait(pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
+            except ServeError as exc:
+                err = self.service.failed("grpc_stream", exc)
+                out.put_nowait(pb.StreamReply(error=self.service.error_message(err, msg, default_session)))
+
+        async def reader() -> None:
+            try:
+                async for msg in request_iterator:
+                    t = asyncio.create_task(answer(msg, time.perf_counter()))
+                    pending.add(t)
+                    t.add_done_callback(pending.discard)
+                if pending:
+                    await asyncio.gather(*list(pending), return_exceptions=True)
+            finally:
+                out.put_nowait(None)
+
+        read_task = asyncio.create_task(reader())
+        try:
+            while (item := await out.get()) is not None:
+                yield item
+        finally:
+            read_task.cancel()
+            for t in list(pending):
+                t.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await read_task
+            self.service.engine.sessions.forget(default_session)
+
+
+def _read(path: str | None) -> bytes | None:
+    return Path(path).read_bytes() if path else None
+
+
+class GrpcTransport:
+    """Owns the grpc.aio server; ``start`` binds, ``set_serving`` flips health, ``stop`` drains."""
+
+    def __init__(self, service: PolicyService, address: str, options: GrpcOptions | None = None) -> None:
+        self.service = service
+        self.address = address
+        self.options = options or GrpcOptions()
+        self.port: int | None = None
+        self.health = health.aio.HealthServicer()
+        self._server: grpc.aio.Server | None = None
+
+    def channel_options(self) -> list[tuple[str, Any]]:
+        o = self.options
+        return [
+            ("grpc.max_receive_message_length", o.max_message_bytes),
+            ("grpc.max_send_message_length", o.max_message_bytes),
+            ("grpc.keepalive_time_ms", o.keepalive_time_ms),
+            ("grpc.keepalive_timeout_ms", o.keepalive_timeout_ms),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_recv_ping_interval_without_data_ms", 5_000),
+            ("grpc.http2.max_ping_strikes", 2),
+            ("grpc.so_reuseport", 0),
+        ]
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.options.tls_cert)
+
+    async def start(self) -> int:
+        server = grpc.aio.server(options=self.channel_options())
+        pb_grpc.add_PolicyServiceServicer_to_server(_Servicer(self.service), server)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
+        o = self.options
+        if o.tls_cert:
+            if not o.tls_key:
+                raise ValueError("--tls-cert needs --tls-key")
+            creds = grpc.ssl_server_credentials(
+                [(_read(o.tls_key), _read(o.tls_cert))],
+                root_certificates=_read(o.tls_client_ca),
+                require_client_auth=o.tls_client_ca is not None,
+            )
+            port = server.add_secure_port(self.address, creds)
+        else:
+            port = server.add_insecure_port(self.address)
+        if port == 0:
+            raise OSError(f"gRPC could not bind {self.address}")
+        await self.set_serving(False)
+        await server.start()
+        self._server = server
+        self.port = port
+        return port
+
+    async def set_serving(self, serving: bool) -> None:
+        status = (
+            health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
+        )
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, status)
+
+    async def stop(self, grace_s: float | None = None) -> None:
+        """Refuse new calls and give in-flight ones ``grace_s`` to finish."""
+        if self._server is None:
+            return
+        await self.set_serving(False)
+        await self._server.stop(self.options.grace_s if grace_s is None else grace_s)
+        self._server = None

@@ -1,0 +1,233 @@
+"""What every transport does the same way, so each wire is only framing.
+
+Validation (through the one codec, :mod:`csp_protos.codec`), instruction -> embedding with
+per-session memory, deadlines, the token check, the spec, turning engine results into
+``ActionChunk`` messages, and the metrics for all of it. A transport calls
+:meth:`PolicyService.prepare` (or :meth:`prepare_mapping` for openpi dicts), then iterates
+:meth:`PolicyService.results`, and reports failures through :meth:`PolicyService.failed`.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Mapping
+from typing import Any
+
+import numpy as np
+from google.protobuf import json_format
+
+from csp_protos.codec import Limits, ObservationSchema, dtype_to_proto, pb, to_tensor
+from csp_server.engine import ChunkResult, InferRequest, PolicyEngine
+from csp_server.errors import ServeError, as_serve_error
+
+__all__ = ["PolicyService", "build_spec"]
+
+log = logging.getLogger("csp_server.service")
+
+
+def build_spec(engine: PolicyEngine) -> pb.PolicySpec:
+    m = engine.manifest
+    names = m.extra.get("action_names") or m.extra.get("action_layout") or []
+    return pb.PolicySpec(
+        method=m.method,
+        chunk=m.chunk,
+        split=m.split or 0,
+        control_hz=m.control_hz,
+        action_dim=m.action_dim,
+        spectral_dims=m.spectral_dims,
+        gripper_dims=m.gripper_dims,
+        observation=[
+            pb.ObservationField(
+                key=o.key, dtype=dtype_to_proto(o.dtype), shape=list(o.shape), is_image=o.is_image
+            )
+            for o in m.observation
+        ],
+        instructions=m.instructions,
+        model_version=m.model_version,
+        coarse_available=engine.has_stages,
+        max_batch=engine.config.max_batch,
+        action_names=[str(n) for n in names] if isinstance(names, list) else [],
+    )
+
+
+class PolicyService:
+    """The transport-independent request path over one :class:`PolicyEngine`."""
+
+    def __init__(self, engine: PolicyEngine, token: str | None = None, limits: Limits | None = None) -> None:
+        self.engine = engine
+        self.metrics = engine.metrics
+        self.limits = limits or Limits()
+        self.schema = ObservationSchema.from_manifest(engine.manifest)
+        self.spec = build_spec(engine)
+        self.spec_dict: dict[str, Any] = json_format.MessageToDict(
+            self.spec, always_print_fields_with_no_presence=True, preserving_proto_field_name=True
+        )
+        self._token = token.encode() if token else None
+
+    # -- auth -----------------------------------------------------------------------------------
+    @property
+    def auth_required(self) -> bool:
+        return self._token is not None
+
+    def authorized(self, header: str | bytes | None, scheme: str = "Bearer") -> bool:
+        """``header`` is the whole ``Authorization`` value, e.g. ``"Bearer <token>"``.
+
+        Constant-time comparison (hmac.compare_digest) so the check leaks nothing through timing.
+        """
+        if self._token is None:
+            return True
+        if header is None:
+            return False
+        raw = header.encode() if isinstance(header, str) else header
+        prefix = scheme.encode() + b" "
+        if raw[: len(prefix)].lower() != prefix.lower():
+            return False
+        return hmac.compare_digest(raw[len(prefix) :].strip(), self._token)
+
+    # -- requests -------------------------------------------------------------------------------
+    @staticmethod
+    def deadline(timeout_s: float | None, timeout_ms: int = 0) -> float | None:
+        """Absolute ``time.monotonic()`` deadline from a call timeout and a per-message budget."""
+        now = time.monotonic()
+        d = math.inf
+        if timeout_s is not None:
+            d = now + max(0.0, timeout_s)
+        if timeout_ms:
+            d = min(d, now + timeout_ms / 1000.0)
+        return None if d == math.inf else d
+
+    def prepare(
+        self,
+        msg: pb.Observation,
+        transport: str,
+        default_session: str,
+        deadline: float | None = None,
+        arrival: float | None = None,
+    ) -> InferRequest:
+        """Validate an ``Observation`` -> a request for the engine; raises ServeError (field named)."""
+        self.metrics.requests.labels(transport).inc()
+        try:
+            obs = self.schema.decode(msg, self.limits)
+            _, lang = self.engine.sessions.touch(msg.session_id or default_session, msg.instruction, msg.tick)
+        except Exception as exc:
+            raise as_serve_error(exc) from None
+        if msg.timeout_ms:
+            budget = time.monotonic() + msg.timeout_ms / 1000.0
+            deadline = budget if deadline is None else min(deadline, budget)
+        return InferRequest(
+            obs,
+            lang,
+            want_coarse=msg.coarse_first,
+            deadline=deadline,
+            arrival=time.perf_counter() if arrival is None else arrival,
+        )
+
+    def prepare_mapping(
+        self,
+        obs: Mapping[str, Any],
+        transport: str,
+        session_id: str,
+        instruction: str,
+        arrival: float | None = None,
+    ) -> InferRequest:
+        """Validate a plain ``{key: array}`` (openpi) -> a request; dtypes are cast when lossless enough."""
+        self.metrics.requests.labels(transport).inc()
+        try:
+            arrays = self.schema.check_mapping(obs, cast=True)
+            _, lang = self.engine.sessions.touch(session_id, instruction, 0)
+        except Exception as exc:
+            raise as_serve_error(exc) from None
+        return InferRequest(arrays, lang, arrival=time.perf_counter() if arrival is None else arrival)
+
+    async def results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
+        """Submit, then yield the coarse chunk (when asked and available) and the final one."""
+        try:
+            self.engine.submit(req)
+        except Exception as exc:
+            raise as_serve_error(exc) from None
+        assert req.final is not None
+        try:
+            if req.coarse is not None:
+                try:
+                    coarse = await req.coarse
+                except ServeError:
+                    coarse = None  # the final future carries the same error
+                if coarse is not None:
+                    self.metrics.latency.labels(transport, "COARSE").observe(coarse.total_ms / 1000.0)
+                    yield coarse
+            final = await req.final
+        except BaseException as exc:
+            req.final.cancel()  # the client is gone or the call was cancelled: drop the work
+            if isinstance(exc, Exception):
+                raise as_serve_error(exc) from None
+            raise
+        self.metrics.latency.labels(transport, "FINAL").observe(final.total_ms / 1000.0)
+        yield final
+
+    async def final(self, req: InferRequest, transport: str) -> ChunkResult:
+        """Only the final chunk (unary calls)."""
+        req.want_coarse = False
+        last: ChunkResult | None = None
+        async for res in self.results(req, transport):
+            last = res
+        assert last is not None
+        return last
+
+    def failed(self, transport: str, exc: BaseException) -> ServeError:
+        """Count an error and return its ServeError form (unexpected ones are logged)."""
+        err = as_serve_error(exc)
+        if err.code == "INTERNAL" and not isinstance(exc, ServeError):
+            log.error("%s: unexpected error", transport, exc_info=exc)
+        self.metrics.errors.labels(transport, err.code).inc()
+        return err
+
+    # -- replies --------------------------------------------------------------------------------
+    def chunk_message(
+        self,
+        res: ChunkResult,
+        msg: pb.Observation | None = None,
+        session_id: str = "",
+        with_coeffs: bool = False,
+    ) -> pb.ActionChunk:
+        out = pb.ActionChunk(
+            start_tick=msg.tick if msg is not None else 0,
+            stage=pb.COARSE if res.stage == "COARSE" else pb.FINAL,
+            model_version=self.engine.manifest.model_version,
+            session_id=(msg.session_id if msg is not None and msg.session_id else session_id),
+            request_id=msg.request_id if msg is not None else 0,
+        )
+        to_tensor(res.actions, out.actions)
+        if with_coeffs or (msg is not None and msg.return_coefficients):
+            if res.coeff_low is not None:
+                to_tensor(res.coeff_low, out.coeff_low)
+            if res.coeff_high is not None:
+                to_tensor(res.coeff_high, out.coeff_high)
+        t = out.timings
+        t.queue_ms = res.queue_ms
+        t.infer_ms = res.infer_ms
+        t.total_ms = res.total_ms
+        t.batch_size = res.batch_size
+        return out
+
+    @staticmethod
+    def error_message(err: ServeError, msg: pb.Observation | None = None, session_id: str = "") -> pb.Error:
+        return pb.Error(
+            code=err.code,
+            message=str(err),
+            field=err.field,
+            request_id=msg.request_id if msg is not None else 0,
+            session_id=(msg.session_id if msg is not None and msg.session_id else session_id),
+        )
+
+    def openpi_reply(self, res: ChunkResult) -> dict[str, Any]:
+        """The dict an openpi client gets back: ``actions`` (K, A) plus timing like openpi's server."""
+        return {
+            "actions": np.ascontiguousarray(res.actions, dtype=np.float32),
+            "stage": res.stage,
+            "model_version": self.engine.manifest.model_version,
+            "server_timing": {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": res.total_ms},
+            "policy_timing": {"infer_ms": res.infer_ms, "batch_size": res.batch_size},
+        }

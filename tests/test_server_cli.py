@@ -1,0 +1,148 @@
+"""csp-server: flags/env/file settings, exit codes, startup line, graceful SIGTERM."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+
+import grpc
+import httpx
+import pytest
+
+from csp_core.bundle import read_manifest
+from csp_core.cli import UsageError
+from csp_protos.codec import make_observation, pb
+from csp_protos.v1 import policy_pb2_grpc as pb_grpc
+from csp_server.config import ServerConfig, load_config, parse_hostport
+from csp_server.fixtures import FixtureConfig, build_bundle, free_port, sample_inputs
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundle")
+    build_bundle(d, FixtureConfig(hidden=16))
+    return d
+
+
+def cli(*args, timeout=60):
+    return subprocess.run(
+        [sys.executable, "-m", "csp_server.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_help_and_usage_errors(tmp_path):
+    out = cli("--help")
+    assert out.returncode == 0 and "--zenoh-listen" in out.stdout and "--token-file" in out.stdout
+    out = cli()
+    assert out.returncode == 2 and out.stderr.strip().splitlines()[-1].startswith(
+        "error: --bundle is required"
+    )
+    out = cli("--bundle", str(tmp_path), "--grpc", "nonsense")
+    assert out.returncode == 2 and "error: --grpc must be HOST:PORT" in out.stderr
+    out = cli("--bundle", str(tmp_path / "missing"))
+    assert (
+        out.returncode == 1 and out.stderr.strip() == f"error: {tmp_path / 'missing'}: not a bundle directory"
+    )
+    assert "Traceback" not in out.stderr
+
+
+def test_settings_precedence_flags_env_file(tmp_path):
+    f = tmp_path / "server.json"
+    f.write_text(
+        json.dumps({"bundle": "/from/file", "max_batch": 4, "max-wait-ms": 3, "zenoh_listen": ["tcp/a:1"]})
+    )
+    env = {
+        "CSP_SERVER_MAX_BATCH": "8",
+        "CSP_SERVER_NO_ZENOH": "true",
+        "CSP_SERVER_ZENOH_CONNECT": "tcp/r:1,tcp/s:2",
+    }
+    cfg = load_config({"max_batch": None, "grpc": "0.0.0.0:1"}, env, str(f))
+    assert (cfg.bundle, cfg.max_batch, cfg.max_wait_ms, cfg.grpc) == ("/from/file", 8, 3.0, "0.0.0.0:1")
+    assert cfg.no_zenoh and cfg.zenoh_connect == ["tcp/r:1", "tcp/s:2"] and cfg.zenoh_listen == ["tcp/a:1"]
+    assert load_config({"max_batch": 2}, env, str(f)).max_batch == 2
+    defaults = ServerConfig()
+    assert (defaults.grpc, defaults.http, defaults.openpi) == (
+        "127.0.0.1:50051",
+        "127.0.0.1:8000",
+        "127.0.0.1:8001",
+    )
+    assert defaults.zenoh_listen == ["tcp/127.0.0.1:7447"] and not defaults.zenoh_scout
+    with pytest.raises(UsageError, match="unknown setting 'bogus'"):
+        f.write_text(json.dumps({"bogus": 1}))
+        load_config({}, {}, str(f))
+    with pytest.raises(UsageError, match="CSP_SERVER_MAX_BATCH: invalid value"):
+        load_config({"bundle": "b"}, {"CSP_SERVER_MAX_BATCH": "many"})
+    assert parse_hostport("[::1]:50051") == ("::1", 50051)
+
+
+@pytest.mark.slow
+def test_serves_then_stops_gracefully_on_sigterm(bundle):
+    zport = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "csp_server.cli", "--bundle", str(bundle), "--json", "--grpc", "127.0.0.1:0",
+         "--http", "127.0.0.1:0", "--openpi", "127.0.0.1:0", "--zenoh-listen", f"tcp/127.0.0.1:{zport}",
+         "--warmup-iters", "1", "--grace-s", "10"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "CSP_SERVER_MAX_BATCH": "4"},
+    )  # fmt: skip
+    try:
+        ready = json.loads(proc.stdout.readline())
+        assert ready["event"] == "ready" and ready["zenoh"]["listen"] == [f"tcp/127.0.0.1:{zport}"]
+        with httpx.Client(base_url=ready["http"], timeout=5) as http:
+            assert http.get("/readyz").status_code == 200
+        state, _ = sample_inputs(read_manifest(bundle))
+        release = threading.Event()
+
+        def observations():
+            yield make_observation(state, instruction="press the C key", request_id=1)
+            release.wait(10)  # SIGTERM arrives while this stream is still open
+            for i in (2, 3):
+                yield make_observation(state, request_id=i)
+
+        with grpc.insecure_channel(ready["grpc"].removeprefix("grpc://")) as ch:
+            stub = pb_grpc.PolicyServiceStub(ch)
+            stream = stub.StreamInfer(observations(), timeout=20, metadata=[("x", "1")])
+            first = next(stream)
+            assert first.chunk.request_id == 1
+            proc.send_signal(signal.SIGTERM)
+            release.set()
+            rest = [r.chunk.request_id for r in stream]  # in-flight work finishes
+            assert rest == [2, 3]
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0, err
+        assert "csp-server ready: bundle" in err and "zenoh tcp/127.0.0.1" in err and "(scouting off" in err
+        stopped = json.loads(out.strip().splitlines()[-1])
+        assert stopped["event"] == "stopped" and stopped["requests"]["grpc_stream"] == 3
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def test_new_calls_are_refused_while_shutting_down(bundle):
+    """In-process: after stop() starts, health is NOT_SERVING and Infer is UNAVAILABLE."""
+    import asyncio
+
+    from csp_server.app import ServerApp
+
+    async def main():
+        cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True)
+        cfg.warmup_iters, cfg.global_threadpool = 1, False
+        app = ServerApp(cfg)
+        await app.start()
+        ch = grpc.aio.insecure_channel(app.endpoints["grpc"].removeprefix("grpc://"))
+        stub = pb_grpc.PolicyServiceStub(ch)
+        state, _ = sample_inputs(read_manifest(bundle))
+        msg = make_observation(state, instruction="press the C key")
+        assert (await stub.Infer(msg, timeout=5)).stage == pb.FINAL
+        app.engine.closing = True  # what stop() sets before draining
+        with pytest.raises(grpc.aio.AioRpcError) as info:
+            await stub.Infer(msg, timeout=5)
+        assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+        app.engine.closing = False
+        await ch.close()
+        await app.stop()
+
+    asyncio.run(main())

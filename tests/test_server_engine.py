@@ -1,0 +1,172 @@
+"""The inference core: stage/fused parity, coarse-first, batching, deadlines, instructions."""
+
+import asyncio
+import time
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from csp_core.bundle import read_manifest
+from csp_server.engine import EngineConfig, InferRequest, LanguageTable, PolicyEngine, resolve_providers
+from csp_server.errors import ServeError
+from csp_server.fixtures import FixtureConfig, build_bundle
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundle")
+    build_bundle(d, FixtureConfig(images={"cam": (32, 32)}, hidden=32))
+    return d
+
+
+def observation(rng, manifest):
+    return {
+        o.key: (
+            rng.integers(0, 255, size=o.shape, dtype=np.uint8)
+            if o.dtype == "uint8"
+            else rng.normal(size=o.shape).astype(np.float32)
+        )
+        for o in manifest.observation
+    }
+
+
+def run_engine(bundle, body, **cfg):
+    async def main():
+        eng = PolicyEngine(bundle, EngineConfig(warmup_iters=1, **cfg))
+        await eng.start()
+        await eng.load_async()
+        try:
+            return await body(eng)
+        finally:
+            await eng.close(5)
+
+    return asyncio.run(main())
+
+
+def test_staged_coarse_and_final_match_the_fused_graph_and_decode(bundle):
+    m = read_manifest(bundle)
+    rng = np.random.default_rng(1)
+    obs = observation(rng, m)
+    lang = LanguageTable(m.instructions, np.load(bundle / "language.npy")).embed("press the G key")
+
+    async def body(eng):
+        fused = await eng.infer(InferRequest(obs, lang))
+        req = eng.submit(InferRequest(obs, lang, want_coarse=True))
+        coarse = await req.coarse
+        final = await req.final
+        return fused, coarse, final
+
+    fused, coarse, final = run_engine(bundle, body)
+    assert fused.stage == final.stage == "FINAL" and coarse.stage == "COARSE"
+    np.testing.assert_allclose(final.actions, fused.actions, atol=1e-5)
+    # the coarse chunk is exactly Manifest.decode(coeff_low, None, gripper) of the low stage
+    feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
+    low = ort.InferenceSession(str(bundle / "low.onnx"))
+    coeff_low, gripper = low.run(None, feeds)
+    np.testing.assert_allclose(coarse.actions, m.decode(coeff_low, None, gripper)[0], atol=1e-5)
+    assert not np.allclose(coarse.actions, final.actions)
+    assert coarse.total_ms <= final.total_ms
+
+
+def test_concurrent_requests_share_batches_and_results_stay_per_request(bundle):
+    m = read_manifest(bundle)
+    rng = np.random.default_rng(2)
+    table = np.load(bundle / "language.npy")
+    observations = [observation(rng, m) for _ in range(12)]
+
+    async def body(eng):
+        for i in range(12):  # twelve sessions are active, so the batcher waits for company
+            eng.sessions.touch(f"s{i}", m.instructions[0], 0)
+        single = [await eng.infer(InferRequest(o, table[0])) for o in observations]
+        together = await asyncio.gather(*(eng.infer(InferRequest(o, table[0])) for o in observations))
+        return single, together
+
+    single, together = run_engine(bundle, body, max_batch=8, max_wait_ms=20)
+    assert max(r.batch_size for r in together) > 1
+    for a, b in zip(single, together, strict=True):
+        np.testing.assert_allclose(a.actions, b.actions, atol=1e-5)
+
+
+def test_expired_and_cancelled_requests_are_dropped_not_computed(bundle):
+    m = read_manifest(bundle)
+    rng = np.random.default_rng(3)
+    table = np.load(bundle / "language.npy")
+
+    async def body(eng):
+        expired = InferRequest(observation(rng, m), table[0], deadline=time.monotonic() - 1)
+        with pytest.raises(ServeError, match="deadline") as info:
+            await eng.infer(expired)
+        assert info.value.code == "DEADLINE_EXCEEDED"
+        # a cancelled wait (client gone) drops the request too; the engine keeps serving
+        task = asyncio.ensure_future(eng.infer(InferRequest(observation(rng, m), table[0])))
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        ok = await eng.infer(InferRequest(observation(rng, m), table[1]))
+        return ok, eng.metrics.render().decode()
+
+    ok, metrics = run_engine(bundle, body)
+    assert ok.actions.shape == (16, 7)
+    assert 'csp_dropped_total{reason="deadline"} 1.0' in metrics
+
+
+def test_fused_only_bundle_serves_final_chunks_even_when_coarse_is_asked(tmp_path):
+    build_bundle(tmp_path, FixtureConfig(graphs=("fused",), hidden=16))
+    m = read_manifest(tmp_path)
+    table = np.load(tmp_path / "language.npy")
+
+    async def body(eng):
+        assert not eng.has_stages
+        req = eng.submit(InferRequest(observation(np.random.default_rng(0), m), table[0], want_coarse=True))
+        assert req.coarse is None
+        return await req.final
+
+    assert run_engine(tmp_path, body).stage == "FINAL"
+
+
+def test_language_table_and_sessions(bundle):
+    m = read_manifest(bundle)
+    table = np.load(bundle / "language.npy")
+    lt = LanguageTable(m.instructions, table)
+    np.testing.assert_array_equal(lt.embed("  Press the G   key. "), table[1])
+    with pytest.raises(ServeError, match=r"instruction: unknown instruction 'fly'") as info:
+        lt.embed("fly")
+    assert info.value.code == "INVALID_ARGUMENT"
+
+    async def body(eng):
+        _, first = eng.sessions.touch("robot", "press the G key", 1)
+        _, again = eng.sessions.touch("robot", "", 2)  # empty: the session's last instruction
+        np.testing.assert_array_equal(first, again)
+        with pytest.raises(ServeError, match="instruction: required"):
+            eng.sessions.touch("newcomer", "", 0)  # two instructions known: cannot guess
+        return eng.sessions.active()
+
+    assert run_engine(bundle, body) == 1  # the refused newcomer does not count as active
+
+
+def test_not_ready_and_closing_are_unavailable(bundle):
+    async def main():
+        eng = PolicyEngine(bundle, EngineConfig(warmup_iters=1))
+        await eng.start()
+        obs = {k: np.zeros(1) for k in eng.obs_keys}
+        with pytest.raises(ServeError, match="not loaded") as info:
+            eng.submit(InferRequest(obs, eng.language.table[0]))
+        assert info.value.code == "UNAVAILABLE"
+        await eng.load_async()
+        await eng.close(1)
+        with pytest.raises(ServeError, match="shutting down"):
+            eng.submit(InferRequest(obs, eng.language.table[0]))
+
+    asyncio.run(main())
+
+
+def test_provider_resolution():
+    assert resolve_providers("auto", ["CPUExecutionProvider"]) == ["CPUExecutionProvider"]
+    gpu = ["TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"]
+    assert resolve_providers("auto", gpu) == gpu
+    assert resolve_providers("cuda", gpu) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(ValueError, match="not available"):
+        resolve_providers("cuda", ["CPUExecutionProvider"])
+    with pytest.raises(ValueError, match="unknown execution provider"):
+        resolve_providers("tpu", gpu)

@@ -1,0 +1,227 @@
+"""gRPC transport: spec, unary and streaming inference, health, refusals, deadlines, auth, TLS."""
+
+import shutil
+import subprocess
+import threading
+import time
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from csp_core.bundle import read_manifest
+from csp_protos.codec import decode_chunk, encode_image, make_observation, pb, to_tensor
+from csp_protos.v1 import policy_pb2_grpc as pb_grpc
+from csp_server.config import ServerConfig
+from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, sample_inputs
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundle")
+    build_bundle(d, FixtureConfig(images={"cam": (24, 24)}, hidden=32))
+    return d
+
+
+def config(bundle, **kw):
+    base = dict(
+        bundle=str(bundle),
+        grpc="127.0.0.1:0",
+        http="off",
+        openpi="off",
+        no_zenoh=True,
+        warmup_iters=1,
+        grace_s=5,
+    )
+    return ServerConfig(**{**base, "global_threadpool": False, **kw})
+
+
+@pytest.fixture(scope="module")
+def server(bundle):
+    with ServerThread(config(bundle)) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def stub(server):
+    channel = grpc.insecure_channel(server.endpoints["grpc"].removeprefix("grpc://"))
+    yield pb_grpc.PolicyServiceStub(channel)
+    channel.close()
+
+
+def obs_msg(bundle, **kw):
+    state, images = sample_inputs(read_manifest(bundle))
+    return make_observation(state, images, instruction="press the C key", image_encoding="png", **kw)
+
+
+def test_spec_describes_the_bundle(stub, bundle):
+    spec = stub.GetSpec(pb.GetSpecRequest(), timeout=5)
+    m = read_manifest(bundle)
+    assert (spec.chunk, spec.split, spec.action_dim, spec.model_version) == (16, 4, 7, m.model_version)
+    assert list(spec.instructions) == m.instructions and spec.coarse_available
+    assert {f.key: list(f.shape) for f in spec.observation} == {o.key: list(o.shape) for o in m.observation}
+    assert [f.is_image for f in spec.observation] == [o.is_image for o in m.observation]
+
+
+def test_infer_returns_the_final_chunk(stub, bundle):
+    msg = obs_msg(bundle, session_id="robot-a", tick=42, request_id=9, return_coefficients=True)
+    chunk = decode_chunk(stub.Infer(msg, timeout=5))
+    assert chunk["stage"] == "FINAL" and chunk["start_tick"] == 42 and chunk["request_id"] == 9
+    assert chunk["actions"].shape == (16, 7) and np.isfinite(chunk["actions"]).all()
+    assert chunk["coeff_low"].shape == (4, 6) and chunk["coeff_high"].shape == (12, 6)
+    assert chunk["session_id"] == "robot-a" and chunk["timings"]["batch_size"] >= 1
+    # same observation, same answer; the session remembers its instruction
+    msg.instruction = ""
+    again = decode_chunk(stub.Infer(msg, timeout=5))
+    np.testing.assert_allclose(again["actions"], chunk["actions"], atol=1e-6)
+
+
+def test_stream_sends_coarse_then_final_and_survives_a_bad_observation(stub, bundle):
+    good = obs_msg(bundle, session_id="robot-s", coarse_first=True, request_id=1)
+    bad = obs_msg(bundle, session_id="robot-s", request_id=2)
+    bad.state["robot0_eef_pos"].data = b"\0" * 5
+    plain = obs_msg(bundle, session_id="robot-s", request_id=3)
+    replies = list(stub.StreamInfer(iter([good, bad, plain]), timeout=10))
+    by_id = {}
+    for r in replies:
+        body = r.chunk if r.WhichOneof("body") == "chunk" else r.error
+        by_id.setdefault(body.request_id, []).append(r)
+    stages = [pb.Stage.Name(r.chunk.stage) for r in by_id[1]]
+    assert stages == ["COARSE", "FINAL"]
+    assert by_id[1][0].chunk.timings.total_ms <= by_id[1][1].chunk.timings.total_ms
+    (err,) = by_id[2]
+    assert err.error.code == "INVALID_ARGUMENT" and err.error.field == "state.robot0_eef_pos"
+    assert [pb.Stage.Name(r.chunk.stage) for r in by_id[3]] == ["FINAL"]
+
+
+def invalid_cases(bundle):
+    m = read_manifest(bundle)
+    cam = next(o.key for o in m.observation if o.is_image)
+    cases = {
+        "state.robot0_eef_pos": lambda o: to_tensor(np.ones(3), o.state["robot0_eef_pos"]),  # float64
+        "state.robot0_eef_quat": lambda o: to_tensor(np.ones(5, np.float32), o.state["robot0_eef_quat"]),
+        "state.robot0_gripper_qpos": lambda o: to_tensor(
+            np.array([np.inf, 0], np.float32), o.state["robot0_gripper_qpos"]
+        ),
+        "state.nope": lambda o: to_tensor(np.ones(1, np.float32), o.state["nope"]),
+        f"images.{cam}": lambda o: o.images[cam].CopyFrom(encode_image(np.zeros((8, 8, 3), np.uint8), "png")),
+        "instruction": lambda o: setattr(o, "instruction", "make coffee"),
+    }
+    cases["images.missing"] = lambda o: o.images.pop(cam)
+    return cases, cam
+
+
+def test_every_malformed_input_is_invalid_argument_naming_the_field(stub, bundle):
+    cases, cam = invalid_cases(bundle)
+    for field, mutate in cases.items():
+        msg = obs_msg(bundle)
+        mutate(msg)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Infer(msg, timeout=5)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, field
+        expected = f"images.{cam}" if field == "images.missing" else field
+        assert expected in info.value.details(), (field, info.value.details())
+    undecodable = obs_msg(bundle)
+    undecodable.images[cam].CopyFrom(pb.Image(encoding=pb.Image.JPEG, data=b"\xff\xd8\xff\xe0junk"))
+    with pytest.raises(grpc.RpcError, match="not a decodable JPEG"):
+        stub.Infer(undecodable, timeout=5)
+    assert stub.Infer(obs_msg(bundle), timeout=5).stage == pb.FINAL  # still serving everyone
+
+
+def test_health_service(server):
+    with grpc.insecure_channel(server.endpoints["grpc"].removeprefix("grpc://")) as ch:
+        health = health_pb2_grpc.HealthStub(ch)
+        for name in ("", "csp.v1.PolicyService"):
+            resp = health.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
+            assert resp.status == health_pb2.HealthCheckResponse.SERVING
+
+
+def test_work_past_its_deadline_is_dropped(server, stub, bundle):
+    engine = server.app.engine
+    original = engine._run_batch
+    gate = threading.Event()
+
+    def slow(batch):
+        gate.wait(5)
+        original(batch)
+
+    engine._run_batch = slow
+    try:
+        blocker = stub.Infer.future(obs_msg(bundle, session_id="blocker"), timeout=10)
+        time.sleep(0.05)  # the batcher is now busy with the blocker
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Infer(obs_msg(bundle, session_id="late"), timeout=0.2)
+        assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        budget = obs_msg(bundle, session_id="late", timeout_ms=50, request_id=5)
+        stream = stub.StreamInfer(iter([budget]), timeout=10)
+        time.sleep(0.3)
+        gate.set()
+        (reply,) = list(stream)
+        assert reply.error.code == "DEADLINE_EXCEEDED" and reply.error.request_id == 5
+        assert blocker.result().stage == pb.FINAL
+    finally:
+        engine._run_batch = original
+        gate.set()
+    text = server.app.metrics.render().decode()
+    dropped = sum(
+        float(line.split()[-1]) for line in text.splitlines() if line.startswith("csp_dropped_total{")
+    )
+    assert dropped >= 2  # neither late request reached the model
+
+
+def test_token_is_required_on_every_call(bundle, tmp_path):
+    token = tmp_path / "token"
+    token.write_text("s3cret\n")
+    with (
+        ServerThread(config(bundle, token_file=str(token))) as srv,
+        grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch,
+    ):
+        stub = pb_grpc.PolicyServiceStub(ch)
+        for metadata in (None, [("authorization", "Bearer wrong")], [("authorization", "s3cret")]):
+            with pytest.raises(grpc.RpcError) as info:
+                stub.GetSpec(pb.GetSpecRequest(), timeout=5, metadata=metadata)
+            assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        with pytest.raises(grpc.RpcError) as info:
+            list(stub.StreamInfer(iter([obs_msg(bundle)]), timeout=5))
+        assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        ok = [("authorization", "Bearer s3cret")]
+        assert stub.Infer(obs_msg(bundle), timeout=5, metadata=ok).stage == pb.FINAL
+
+
+def _openssl(*args, cwd):
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=30)
+
+
+@pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="needs the openssl command to make test certificates"
+)
+def test_mutual_tls(bundle, tmp_path):
+    d = tmp_path
+    _openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem",
+             "-days", "1", "-subj", "/CN=test-ca", cwd=d)  # fmt: skip
+    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for name in ("server", "client"):
+        _openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr",
+                 "-subj", f"/CN={name}", cwd=d)  # fmt: skip
+        _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+                 "-out", f"{name}.pem", "-days", "1", "-extfile", "ext.cnf", cwd=d)  # fmt: skip
+    cfg = config(
+        bundle, tls_cert=str(d / "server.pem"), tls_key=str(d / "server.key"), tls_client_ca=str(d / "ca.pem")
+    )
+    with ServerThread(cfg) as srv:
+        assert srv.endpoints["grpc_security"] == "mtls"
+        target = srv.endpoints["grpc"].removeprefix("grpc://")
+        ca = (d / "ca.pem").read_bytes()
+        creds = grpc.ssl_channel_credentials(
+            ca, (d / "client.key").read_bytes(), (d / "client.pem").read_bytes()
+        )
+        with grpc.secure_channel(target, creds) as ch:
+            spec = pb_grpc.PolicyServiceStub(ch).GetSpec(pb.GetSpecRequest(), timeout=5)
+            assert spec.chunk == 16
+        with grpc.secure_channel(target, grpc.ssl_channel_credentials(ca)) as ch:  # no client certificate
+            with pytest.raises(grpc.RpcError) as info:
+                pb_grpc.PolicyServiceStub(ch).GetSpec(pb.GetSpecRequest(), timeout=5)
+            assert info.value.code() == grpc.StatusCode.UNAVAILABLE
+        with grpc.insecure_channel(target) as ch, pytest.raises(grpc.RpcError):  # plaintext against TLS
+            pb_grpc.PolicyServiceStub(ch).GetSpec(pb.GetSpecRequest(), timeout=2)

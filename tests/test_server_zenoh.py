@@ -1,0 +1,146 @@
+"""Zenoh transport: query/reply (coarse then final), per-robot pub/sub, errors, token.
+
+Peers only, on loopback, multicast scouting off: the client connects to the server's
+tcp/127.0.0.1 endpoint explicitly.
+"""
+
+import contextlib
+import queue
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from csp_core.bundle import read_manifest
+from csp_protos.codec import decode_chunk, make_observation, pb, to_tensor
+from csp_server.config import ServerConfig
+from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, free_port, sample_inputs
+from csp_server.zenoh_transport import zenoh_config
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundle")
+    build_bundle(d, FixtureConfig(hidden=16))
+    return d
+
+
+def start(bundle, **kw):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    cfg = ServerConfig(
+        bundle=str(bundle), grpc="off", http="off", openpi="off", zenoh_listen=[endpoint], warmup_iters=1,
+        global_threadpool=False, **kw,
+    )  # fmt: skip
+    return ServerThread(cfg), endpoint
+
+
+def client(endpoint):
+    return zenoh.open(zenoh_config(listen=[], connect=[endpoint], scout=False))
+
+
+def obs(bundle, **kw):
+    state, _ = sample_inputs(read_manifest(bundle))
+    return make_observation(state, instruction="press the C key", **kw)
+
+
+def query(session, key, payload, attachment=None, want=1, timeout=5.0):
+    """Replies of one query as (ok, bytes); waits until ``want`` arrived (the server connects lazily).
+
+    Consolidation NONE: the coarse and the final chunk are two replies on the same key, and
+    zenoh's default consolidation would keep only the last.
+    """
+    deadline = time.monotonic() + timeout
+    while True:
+        replies = []
+        for reply in session.get(
+            key,
+            payload=payload,
+            attachment=attachment,
+            timeout=2.0,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        ):
+            if reply.ok is not None:
+                replies.append((True, reply.ok.payload.to_bytes()))
+            else:
+                replies.append((False, reply.err.payload.to_bytes()))
+        if len(replies) >= want or time.monotonic() > deadline:
+            return replies
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def served(bundle):
+    srv, endpoint = start(bundle)
+    with srv:
+        session = client(endpoint)
+        yield srv, session
+        session.close()
+
+
+def test_query_reply_coarse_then_final_and_spec(served, bundle):
+    _, session = served
+    (spec,) = query(session, "csp/spec", b"")
+    assert spec[0] and pb.PolicySpec.FromString(spec[1]).chunk == 16
+    replies = query(
+        session, "csp/infer", obs(bundle, coarse_first=True, request_id=3).SerializeToString(), want=2
+    )
+    chunks = [decode_chunk(pb.ActionChunk.FromString(b)) for ok, b in replies if ok]
+    assert [c["stage"] for c in chunks] == ["COARSE", "FINAL"]
+    assert all(c["request_id"] == 3 and c["actions"].shape == (16, 7) for c in chunks)
+
+
+def test_query_errors_are_reply_errors_naming_the_field(served, bundle):
+    _, session = served
+    bad = obs(bundle)
+    to_tensor(np.zeros(2, np.float32), bad.state["robot0_eef_pos"])
+    ((ok, payload),) = query(session, "csp/infer", bad.SerializeToString())
+    err = pb.Error.FromString(payload)
+    assert not ok and err.code == "INVALID_ARGUMENT" and err.field == "state.robot0_eef_pos"
+    ((ok, payload),) = query(session, "csp/infer", b"\xff\xfe not protobuf")
+    assert not ok and pb.Error.FromString(payload).field == "payload"
+    ((ok, _),) = query(session, "csp/infer", obs(bundle).SerializeToString())
+    assert ok  # still serving
+
+
+def test_pub_sub_per_robot(served, bundle):
+    _, session = served
+    got: queue.Queue = queue.Queue()
+    sub = session.declare_subscriber("csp/arm7/actions", lambda s: got.put(s.payload.to_bytes()))
+    pub = session.declare_publisher("csp/arm7/obs")
+    msg = obs(bundle, tick=11, coarse_first=True).SerializeToString()
+    replies = []
+    deadline = time.monotonic() + 5
+    while len(replies) < 2 and time.monotonic() < deadline:  # discovery may eat the first samples
+        if not replies:
+            pub.put(msg)
+        with contextlib.suppress(queue.Empty):
+            replies.append(pb.StreamReply.FromString(got.get(timeout=0.3)))
+    stages = [pb.Stage.Name(r.chunk.stage) for r in replies[:2]]
+    assert stages == ["COARSE", "FINAL"]
+    assert replies[0].chunk.session_id == "arm7" and replies[0].chunk.start_tick == 11
+    bad = obs(bundle)
+    bad.instruction = "unknown task"
+    pub.put(bad.SerializeToString())
+    for _ in range(5):
+        r = pb.StreamReply.FromString(got.get(timeout=5))
+        if r.WhichOneof("body") == "error":
+            break
+    assert r.error.code == "INVALID_ARGUMENT" and r.error.field == "instruction"
+    sub.undeclare()
+    pub.undeclare()
+
+
+def test_token_in_the_attachment(bundle, tmp_path):
+    (tmp_path / "t").write_text("zz")
+    srv, endpoint = start(bundle, token_file=str(tmp_path / "t"))
+    with srv:
+        session = client(endpoint)
+        try:
+            payload = obs(bundle).SerializeToString()
+            ((ok, err),) = query(session, "csp/infer", payload)
+            assert not ok and pb.Error.FromString(err).code == "UNAUTHENTICATED"
+            ((ok, _),) = query(session, "csp/infer", payload, attachment=b"Bearer zz")
+            assert ok
+        finally:
+            session.close()
