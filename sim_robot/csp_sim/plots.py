@@ -69,32 +69,44 @@ def plot_spectrum(result: SplitResult, path: str | os.PathLike[str], title: str 
 def plot_truncation(
     curves: Mapping[str, Sequence[Mapping[str, Any]]], path: str | os.PathLike[str], title: str = ""
 ) -> Path:
-    """Success rate (solid) and median precision error (dashed) against removed coefficients.
+    """Success rate (solid, left) and median precision error (dashed, right, log) vs removed coefficients.
 
-    ``curves`` maps a label (e.g. ``"press_key K=16"``) to rows with ``cut``,
-    ``success_rate`` and ``precision_error_median``; the x axis is the *fraction* of the
-    chunk removed so that different K share one plot.
+    ``curves`` maps a label ``"<task> K=<k>"`` to rows with ``cut``, ``chunk``,
+    ``success_rate`` and ``precision_error_median``. One panel per task; within a panel one
+    colour per K, on an x axis of the *fraction* of the chunk removed so K=16 and K=64 align.
     """
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
-    ax2 = ax.twinx()
-    for i, (label, rows) in enumerate(curves.items()):
-        color = f"C{i}"
-        k = int(rows[0].get("chunk", 0)) or None
-        cuts = np.array([r["cut"] for r in rows], dtype=float)
-        x = cuts / k if k else cuts
-        ax.plot(x, [r["success_rate"] for r in rows], "o-", color=color, label=label)
-        err = [r.get("precision_error_median") for r in rows]
-        if any(e is not None for e in err):
-            ax2.plot(x, [np.nan if e is None else 1000 * e for e in err], "s--", ms=3, color=color, alpha=0.6)
-    ax.set_xlabel(
-        "fraction of coefficients removed (H / K)"
-        if rows and rows[0].get("chunk")
-        else "coefficients removed H"
-    )
-    ax.set_ylabel("replay success rate")
-    ax.set_ylim(-0.03, 1.03)
-    ax2.set_ylabel("median precision error (mm, dashed)")
-    ax.legend(fontsize=7, loc="lower left")
-    ax.set_title(title or "Truncation: precision fails, coarse motion survives", fontsize=10)
+    panels: dict[str, list[tuple[str, Sequence[Mapping[str, Any]]]]] = {}
+    for label, rows in curves.items():
+        panels.setdefault(label.split(" K=")[0], []).append((label, rows))
+    n = len(panels)
+    cols = min(2, n)
+    nrows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(nrows, cols, figsize=(5.2 * cols, 3.4 * nrows), squeeze=False)
+    for ax, (task, series) in zip(axes.flat, panels.items(), strict=False):
+        ax2 = ax.twinx()
+        for i, (_label, rows) in enumerate(series):
+            color = f"C{i}"
+            k = float(rows[0]["chunk"])
+            x = np.array([r["cut"] for r in rows], dtype=float) / k
+            ax.plot(x, [r["success_rate"] for r in rows], "o-", color=color, label=f"K={int(k)} success")
+            err = np.array(
+                [
+                    np.nan if r.get("precision_error_median") is None else 1000 * r["precision_error_median"]
+                    for r in rows
+                ]
+            )
+            ax2.semilogy(x, err, "s--", ms=3, color=color, alpha=0.7, label=f"K={int(k)} error")
+        ax.set_title(task, fontsize=10)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_xlabel("fraction of coefficients removed (H / K)")
+        ax.set_ylabel("replay success rate")
+        ax2.set_ylabel("median precision error (mm)")
+        h1, l1 = ax.get_legend_handles_labels()
+        h2, l2 = ax2.get_legend_handles_labels()
+        ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="center left")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    fig.suptitle(title or "Truncation: precision fails, coarse motion survives", fontsize=11)
+    fig.tight_layout()
     return _save(fig, path)

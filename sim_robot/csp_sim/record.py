@@ -113,8 +113,20 @@ def env_args_for(env: Any) -> dict[str, Any]:
     }
 
 
-def record_episode(env: Any, seed: int, noise: str, noise_stream_seed: int) -> EpisodeRecord:
-    """Run the closed-loop expert for one episode with noise injected into its actions."""
+TAIL_STEPS = 5
+
+
+def record_episode(
+    env: Any, seed: int, noise: str, noise_stream_seed: int, tail_steps: int = TAIL_STEPS
+) -> EpisodeRecord:
+    """Run the closed-loop expert for one episode with noise injected into its actions.
+
+    After the first successful tick the expert keeps going for ``tail_steps`` more ticks
+    (0.25 s at 20 Hz), as a person finishing a motion does, and the demo is kept only if it
+    is still successful then. Stopping at the exact tick a threshold is crossed would make
+    every demo end on a knife edge: any change to the actions (truncation, a policy's
+    error) would then fail for lack of one more tick rather than for lack of precision.
+    """
     obs = env.reset(seed)
     scale = np.maximum(np.abs(env.action_low), np.abs(env.action_high))
     teleop = TeleopNoise(noise_regime(noise), scale, noise_stream_seed)
@@ -123,7 +135,10 @@ def record_episode(env: Any, seed: int, noise: str, noise_stream_seed: int) -> E
     pert_sq = 0.0
     info: dict[str, Any] = {"success": False, "failure": False, "precision_error": float("nan")}
     done = False
-    while not done:
+    tail = 0
+    while not done or (info["success"] and not info["failure"] and tail < tail_steps):
+        if done:
+            tail += 1
         for k, v in obs.items():
             obs_log[k].append(v)
         states.append(env.get_state())

@@ -80,15 +80,19 @@ def truncate_episode(actions: np.ndarray, k: int, cut: int, dims: Sequence[int])
 
 
 def replay(env: Any, seed: int, initial_state: np.ndarray, actions: np.ndarray) -> tuple[bool, float, int]:
-    """Replay ``actions`` open-loop from a recorded state; (success, precision error, steps)."""
+    """Replay ``actions`` open-loop from a recorded state; (success, precision error, steps).
+
+    All actions are executed (demos carry a short tail after their first success) and the
+    outcome is judged at the end, as the recorder judged it; only a failure stops early.
+    """
     env.reset(seed)
     env.set_state(initial_state)
     info: dict[str, Any] = {"success": False, "failure": False, "precision_error": float("nan")}
     steps = 0
     for a in actions:
-        _, _, done, info = env.step(a)
+        _, _, _, info = env.step(a)
         steps += 1
-        if done:
+        if info["failure"]:
             break
     return bool(info["success"]) and not bool(info["failure"]), float(info["precision_error"]), steps
 
