@@ -1,0 +1,164 @@
+"""The simulated Panda (``csp_sim.env.PandaEnv``) in-process, behind the robot interface.
+
+One ``apply`` = one ``env.step`` (one control period of physics). Camera frames go into
+the observation when the policy asks for them; an MP4 of each episode can be written with
+OpenCV from any camera (frames are rendered on the control thread right after the step,
+because MuJoCo's data must not be read while it is being stepped: leave video off when
+measuring loop timing). ``expose_state=True`` adds the full sim state as ``_sim_state`` to
+observations, which only the in-process oracle policy reads (it never goes on the wire).
+
+Importing this module needs mujoco (the ``sim`` extra); nothing else in the client does.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .base import Robot, RobotError, StepResult
+
+__all__ = ["SimRobot", "VideoWriter"]
+
+# Table top at z = 0, centred at x = 0.45 (csp_sim.tasks.base.add_workspace); the box lets the
+# fingers touch the table (press/insert tasks) but not leave it.
+SIM_WORKSPACE = ((-0.05, -0.6, -0.02), (1.0, 0.6, 0.8))
+
+
+class VideoWriter:
+    """MP4 (``mp4v``) of RGB frames via OpenCV; opened lazily on the first frame."""
+
+    def __init__(self, path: str | os.PathLike[str], fps: float) -> None:
+        self.path = Path(path)
+        self.fps = float(fps)
+        self._w = None
+        self.frames = 0
+
+    def add(self, rgb: np.ndarray) -> None:
+        import cv2
+
+        if self._w is None:
+            h, w = rgb.shape[:2]
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._w.isOpened():
+                raise RobotError(f"cannot open video file {self.path} for writing")
+        self._w.write(np.ascontiguousarray(rgb[:, :, ::-1]))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._w is not None:
+            self._w.release()
+            self._w = None
+
+
+class SimRobot(Robot):
+    """Simulated Panda on one task.
+
+    Args:
+        task, variant: the sim task (``csp_sim.env.list_tasks()``).
+        control_hz: must equal the policy's control rate.
+        cameras: cameras whose images go into observations (e.g. ``("agentview",)``).
+        image_size: camera image side in pixels.
+        video: MP4 path pattern for episode videos (``{episode}`` is replaced), or None.
+        video_camera: camera to film.
+        video_size: side of the video frames in pixels.
+        expose_state: add ``_sim_state`` to observations (in-process oracle only).
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        task: str,
+        variant: str | None = None,
+        *,
+        control_hz: float = 20.0,
+        cameras: Sequence[str] = (),
+        image_size: int = 96,
+        video: str | os.PathLike[str] | None = None,
+        video_camera: str = "agentview",
+        video_size: int = 256,
+        expose_state: bool = False,
+        max_steps: int | None = None,
+    ) -> None:
+        from csp_sim.env import PandaEnv
+
+        self.env = PandaEnv(
+            task, variant, control_hz=control_hz, cameras=tuple(cameras), image_size=image_size
+        )
+        self.instruction = self.env.instruction
+        self.max_steps = max_steps or self.env.max_steps
+        self.workspace = SIM_WORKSPACE
+        self.video_pattern = None if video is None else str(video)
+        self.video_camera = video_camera
+        self.video_size = int(video_size)
+        self.expose_state = expose_state
+        self.control_hz = float(control_hz)
+        self._obs: dict[str, np.ndarray] = {}
+        self._video: VideoWriter | None = None
+        self._renderer = None
+        self.episode = -1
+        self.video_paths: list[Path] = []
+
+    # ------------------------------------------------------------------ video
+    def _frame(self) -> np.ndarray:
+        if self._renderer is None:
+            from csp_sim.cameras import CameraRenderer
+
+            self._renderer = CameraRenderer(self.env.model, self.video_size)
+        return self._renderer.render(self.env.data, self.video_camera)
+
+    def _video_frame(self) -> None:
+        if self._video is not None:
+            self._video.add(self._frame())
+
+    # ------------------------------------------------------------- interface
+    def reset(self, seed: int) -> dict[str, np.ndarray]:
+        self.episode += 1
+        self._obs = self.env.reset(seed)
+        if self.video_pattern is not None:
+            path = self.video_pattern.replace("{episode}", str(self.episode))
+            self._video = VideoWriter(path, self.control_hz)
+            self.video_paths.append(Path(path))
+            self._video_frame()
+        return self.observe()
+
+    def observe(self) -> dict[str, np.ndarray]:
+        if self.expose_state:
+            obs = dict(self._obs)
+            obs["_sim_state"] = self.env.get_state()
+            return obs
+        return self._obs
+
+    def apply(self, action: np.ndarray) -> StepResult:
+        obs, reward, done, info = self.env.step(action)
+        self._obs = obs
+        self._video_frame()
+        return StepResult(
+            done=bool(done),
+            success=bool(info.get("success", False)),
+            failure=bool(info.get("failure", False)),
+            reward=float(reward),
+            info=info,
+        )
+
+    def stop(self) -> None:
+        """The sim does not move between steps: zero twist is simply the next command."""
+
+    def state(self) -> np.ndarray | None:
+        return self.env.get_state()
+
+    def end_episode(self, result: StepResult | None) -> None:
+        if self._video is not None:
+            self._video.close()
+            self._video = None
+
+    def close(self) -> None:
+        self.end_episode(None)
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.env.close()

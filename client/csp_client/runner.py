@@ -1,0 +1,269 @@
+"""Assemble a run from options: transport (+ fault injection), robot, loop, recorder.
+
+The CLI (:mod:`csp_client.cli`), the demo (:mod:`csp_client.demo`) and the benchmark all go
+through :func:`run_client`, so there is one place that decides how a ``--server`` URL, a
+``--robot`` and the safety/merge flags become a running control loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .faults import FaultInjector
+from .loop import ControlLoop, EpisodeResult, LoopConfig, RunSummary, summarize
+from .messages import PolicySpec
+from .recorder import EpisodeRecorder, RolloutWriter
+from .robots.base import Robot
+from .safety import SafetyConfig
+from .transport import PolicyTransport, TransportError
+from .transports.factory import open_transport
+from .transports.urls import parse_server_url
+
+__all__ = ["ClientOptions", "RunOutcome", "build_robot", "run_client"]
+
+ACTION_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"]
+
+
+@dataclass
+class ClientOptions:
+    robot: str = "mock"
+    server: str = "grpc://127.0.0.1:50051"
+    task: str | None = None
+    variant: str | None = None
+    instruction: str | None = None
+    episodes: int = 1
+    seed: int = 0
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    safety: SafetyConfig | None = None
+    #: Use the robot's default workspace box when ``safety`` has none.
+    robot_workspace: bool = True
+    session_id: str = "robot0"
+    token: str | None = None
+    image_encoding: str = "jpeg"
+    zenoh_mode: str = "pubsub"
+    connect_timeout_s: float = 15.0
+    record: str | None = None
+    video: str | None = None
+    video_size: int = 256
+    cameras: tuple[str, ...] | None = None  # None: what the spec's image keys need
+    image_size: int | None = None
+    inject_latency_s: float = 0.0
+    inject_jitter_s: float = 0.0
+    inject_loss: float = 0.0
+    panda_host: str = "172.16.0.2"
+    panda_backend: str = "franky"
+    dynamics_factor: float = 0.1
+    home_q: tuple[float, ...] | None = None
+    fake_compute_s: float = 0.0
+
+
+@dataclass
+class RunOutcome:
+    summary: RunSummary
+    results: list[EpisodeResult]
+    spec: PolicySpec
+    record: Path | None = None
+    videos: list[Path] = field(default_factory=list)
+
+
+_SIM_CAMERA_FOR_KEY = {"agentview_image": "agentview", "robot0_eye_in_hand_image": "eye_in_hand"}
+
+
+def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = False) -> Robot:
+    """The robot the options name, configured for the policy's rate and observations."""
+    if opts.robot == "mock":
+        from .robots.mock import MockRobot
+
+        return MockRobot(spec.control_hz, max_steps=opts.loop.max_steps or 400)
+    if opts.robot == "sim":
+        if not opts.task:
+            raise ValueError("--robot sim needs --task (see csp-sim tasks)")
+        from .robots.sim import SimRobot
+
+        if opts.cameras is not None:
+            cameras = opts.cameras
+        else:
+            cameras = tuple(_SIM_CAMERA_FOR_KEY[k] for k in spec.image_keys if k in _SIM_CAMERA_FOR_KEY)
+        size = opts.image_size
+        if size is None:
+            shapes = [f.shape for f in spec.observation if f.is_image]
+            size = int(shapes[0][0]) if shapes else 96
+        return SimRobot(
+            opts.task,
+            opts.variant,
+            control_hz=spec.control_hz,
+            cameras=cameras,
+            image_size=size,
+            video=opts.video,
+            video_size=opts.video_size,
+            expose_state=expose_state,
+            max_steps=opts.loop.max_steps,
+        )
+    if opts.robot == "panda":
+        from .robots.panda import PandaRobot, make_backend
+
+        backend = make_backend(opts.panda_backend, opts.panda_host, dynamics_factor=opts.dynamics_factor)
+        return PandaRobot(
+            backend,
+            spec.control_hz,
+            max_steps=opts.loop.max_steps or 600,
+            home_q=opts.home_q,
+            instruction=opts.instruction,
+        )
+    raise ValueError(f"unknown robot {opts.robot!r} (sim, panda, mock)")
+
+
+def _fake_policy(opts: ClientOptions) -> Callable[[], tuple[Callable, PolicySpec]]:
+    """What ``fake://`` serves: the sim expert for the sim, a reach controller otherwise."""
+
+    def make() -> tuple[Callable, PolicySpec]:
+        from .policies import GoalPolicy, SimExpertPolicy, fake_spec
+
+        hz = 20.0
+        if opts.robot == "sim":
+            from csp_sim.env import PandaEnv
+
+            probe = PandaEnv(opts.task or "reach", opts.variant, control_hz=hz)
+            obj = int(probe.reset(0)["object"].shape[0])
+            spec = fake_spec(16, hz, object_dim=obj, instructions=(probe.instruction,))
+            probe.close()
+            return SimExpertPolicy(opts.task or "reach", opts.variant, spec), spec
+        spec = fake_spec(16, hz)
+        return GoalPolicy(spec), spec
+
+    return make
+
+
+def _transport(opts: ClientOptions) -> PolicyTransport:
+    tr = open_transport(
+        opts.server,
+        session_id=opts.session_id,
+        token=opts.token,
+        image_encoding=opts.image_encoding,
+        zenoh_mode=opts.zenoh_mode,
+        fake_policy=_fake_policy(opts),
+    )
+    if hasattr(tr, "compute_s"):
+        tr.compute_s = opts.fake_compute_s  # type: ignore[attr-defined]
+    if opts.inject_latency_s > 0 or opts.inject_jitter_s > 0 or opts.inject_loss > 0:
+        tr = FaultInjector(
+            tr,
+            latency_s=opts.inject_latency_s,
+            jitter_s=opts.inject_jitter_s,
+            loss=opts.inject_loss,
+            seed=opts.seed,
+        )
+    return tr
+
+
+def run_client(
+    opts: ClientOptions,
+    *,
+    stop: threading.Event | None = None,
+    on_episode: Callable[[int, EpisodeResult], None] | None = None,
+    transport: PolicyTransport | None = None,
+) -> RunOutcome:
+    """Connect, run ``opts.episodes`` episodes, write the recording; returns the outcome."""
+    stop = stop or threading.Event()
+    tr = transport or _transport(opts)
+    try:
+        try:
+            spec = tr.connect(opts.connect_timeout_s)
+        except TransportError:
+            raise
+        except Exception as exc:
+            raise TransportError(f"cannot connect to {opts.server}: {exc}") from exc
+        fake = parse_server_url(opts.server).scheme == "fake" if transport is None else False
+        robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim")
+        recorder = EpisodeRecorder(spec.action_dim, spec.chunk) if opts.record else None
+        writer = None
+        results: list[EpisodeResult] = []
+        with robot:
+            loop_cfg = opts.loop
+            if opts.instruction:
+                loop_cfg.instruction = opts.instruction
+            safety = opts.safety
+            if (
+                safety is not None
+                and opts.robot_workspace
+                and safety.workspace_low is None
+                and robot.workspace
+            ):
+                safety = dataclasses.replace(
+                    safety, workspace_low=robot.workspace[0], workspace_high=robot.workspace[1]
+                )
+            loop = ControlLoop(robot, tr, spec, loop_cfg, safety=safety, recorder=recorder, stop=stop)
+            instruction = (
+                loop_cfg.instruction
+                or robot.instruction
+                or (spec.instructions[0] if spec.instructions else "")
+            )
+            if opts.record:
+                writer = RolloutWriter(
+                    opts.record,
+                    env_args={
+                        "env_name": opts.task or opts.robot,
+                        "type": "csp-client-rollout",
+                        "robot": opts.robot,
+                        "variant": opts.variant,
+                        "control_hz": spec.control_hz,
+                        "action_layout": ACTION_NAMES[: spec.action_dim],
+                        "policy": {
+                            "method": spec.method,
+                            "model_version": spec.model_version,
+                            "chunk": spec.chunk,
+                            "split": spec.split,
+                        },
+                        "merge": loop.merge.describe(),
+                        "server": opts.server,
+                    },
+                    instruction=instruction,
+                )
+            record_path = None
+            try:
+                for i in range(opts.episodes):
+                    if stop.is_set():
+                        break
+                    res = loop.run_episode(opts.seed + i)
+                    results.append(res)
+                    if writer is not None and res.record is not None:
+                        writer.add_rollout(res.record)
+                        res.record = None
+                    if on_episode is not None:
+                        on_episode(i, res)
+                    if res.interrupted:
+                        break
+                if writer is not None and writer.count:
+                    record_path = writer.commit()
+            finally:
+                if writer is not None and record_path is None:
+                    writer.abort()  # nothing recorded, or an error: publish no file
+            videos = list(getattr(robot, "video_paths", []))
+        summary = summarize(
+            results,
+            spec,
+            merge=loop.merge.describe(),
+            threshold=loop.scheduler.fixed_threshold
+            if loop.scheduler.fixed_threshold is not None
+            else "auto",
+            robot=opts.robot,
+            server=opts.server,
+            model_version=spec.model_version,
+            record=str(record_path) if record_path else None,
+            videos=[str(v) for v in videos if v.exists()],
+            per_episode=[r.as_dict() for r in results],
+        )
+        return RunOutcome(summary, results, spec, record_path, [v for v in videos if v.exists()])
+    finally:
+        tr.close()
+
+
+def default_session_id() -> str:
+    host = os.uname().nodename.split(".")[0] if hasattr(os, "uname") else "robot"
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in host) or "robot"
+    return f"{safe}-{os.getpid()}"

@@ -1,0 +1,330 @@
+"""The chunk scheduler: when to ask for the next chunk, and what to execute at each tick.
+
+Time is counted in control ticks (the loop's step index). A chunk requested with the
+observation of tick ``t`` starts at tick ``t``; by the time it arrives, ticks ``t .. a-1``
+have been executed from the previous plan, so its first ``a - t`` actions are dropped and
+the rest is merged into the plan (:mod:`csp_client.merges`). Chunks older than the newest
+one merged so far (reordered by the network) are dropped; so are chunks with NaN/inf.
+
+The request threshold is in ticks of plan left: ask when ``remaining <= threshold``. By
+default it follows the measured latency, ``ceil(p90 latency * hz) + 1 + margin`` (one tick
+for the reply to be picked up at the next tick boundary), so the next chunk lands just
+before the current one runs out; a fixed value can be forced. A request that is not
+answered within ``retry_after`` (about twice the p99 latency) is presumed lost and asked
+again, so a lost round trip costs little more than one latency.
+
+Per tick the scheduler only indexes preallocated arrays; all copying happens when a chunk
+arrives (a few times per second).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .merges import EnsembleMerge, Merge
+from .messages import Chunk, PolicySpec, ReplyError, Stage
+from .transport import Reply
+
+__all__ = ["ChunkScheduler", "LatencyTracker", "SchedulerStats"]
+
+
+class LatencyTracker:
+    """Recent round-trip latencies (seconds, client clock) and their percentiles."""
+
+    def __init__(self, window: int = 32, initial_s: float = 0.05) -> None:
+        self._buf = np.full(window, np.nan)
+        self._n = 0
+        self.initial_s = float(initial_s)
+        self._p90 = self.initial_s
+        self._p99 = self.initial_s
+
+    def add(self, latency_s: float) -> None:
+        if not math.isfinite(latency_s) or latency_s < 0:
+            return
+        self._buf[self._n % self._buf.size] = latency_s
+        self._n += 1
+        vals = self._buf[: min(self._n, self._buf.size)]
+        self._p90, self._p99 = (float(v) for v in np.percentile(vals, [90, 99]))
+
+    @property
+    def count(self) -> int:
+        return self._n
+
+    @property
+    def p90(self) -> float:
+        return self._p90
+
+    @property
+    def p99(self) -> float:
+        return self._p99
+
+
+class SchedulerStats:
+    def __init__(self) -> None:
+        self.accepted = 0
+        self.accepted_coarse = 0
+        self.stale = 0
+        self.out_of_order = 0
+        self.invalid = 0
+        self.errors = 0
+        self.dropped_ticks = 0  # chunk actions for ticks already executed
+        self.retries = 0
+        self.last_error = ""  # the last error reply, "CODE: message (field)"
+        self.latencies_ms: list[float] = []  # FINAL chunks, for the run's percentiles
+        self.coarse_latencies_ms: list[float] = []
+
+
+class ChunkScheduler:
+    """Plan buffer + request policy for one episode (call :meth:`reset` between episodes).
+
+    Requests are pipelined: several may be in flight (at most ``MAX_IN_FLIGHT``), since a
+    chunk on its way counts as coverage (:meth:`covered_until`). With a latency well below
+    the chunk's duration this is one request per chunk; near it, requests overlap so the
+    plan does not run dry while waiting.
+
+    Args:
+        spec: the policy spec (chunk length, action dim, control rate).
+        merge: how overlapping chunks are combined.
+        threshold: fixed request threshold in ticks, or None to follow the latency.
+        margin_ticks: extra ticks of safety in the automatic threshold.
+        initial_latency_s: latency assumed before any has been measured.
+        retry_after_s: fixed timeout for an unanswered request, or None for automatic.
+        use_coarse: merge COARSE chunks when they arrive (else only FINAL ones).
+    """
+
+    MAX_IN_FLIGHT = 8
+
+    def __init__(
+        self,
+        spec: PolicySpec,
+        merge: Merge,
+        *,
+        threshold: int | None = None,
+        margin_ticks: int = 1,
+        initial_latency_s: float = 0.05,
+        retry_after_s: float | None = None,
+        use_coarse: bool = False,
+    ) -> None:
+        if threshold is not None and threshold < 0:
+            raise ValueError("threshold must be >= 0")
+        self.spec = spec
+        self.merge = merge
+        self.fixed_threshold = threshold
+        self.margin_ticks = int(margin_ticks)
+        self.retry_after_s = retry_after_s
+        self.use_coarse = use_coarse
+        self.latency = LatencyTracker(initial_s=initial_latency_s)
+        k, a = spec.chunk, spec.action_dim
+        self._cap = 2 * k + 2
+        self._plan = np.zeros((self._cap, a))
+        self._weights = np.zeros(self._cap)
+        self._snap_plan = np.zeros((self._cap, a))
+        self._snap_weights = np.zeros(self._cap)
+        self._out = np.zeros((k, a))
+        self._w_out = np.zeros(k)
+        self._prefix = np.zeros((k, a))
+        self._hist = np.zeros((self._cap, a))
+        self._hist_tick = np.full(self._cap, -1, dtype=np.int64)
+        self._accumulates = isinstance(merge, EnsembleMerge)
+        self.stats = SchedulerStats()
+        self.reset()
+
+    # ------------------------------------------------------------------ episode
+    def reset(self) -> None:
+        self._start = 0
+        self._len = 0
+        self._last_key: tuple[int, int] = (-(2**62), 0)
+        self._coarse_rid = -1
+        self._snap_start = 0
+        self._snap_len = 0
+        self._inflight: dict[int, tuple[int, float]] = {}  # request id -> (tick, sent at)
+        self._first_rid: int | None = None  # replies to requests of earlier episodes are stale
+        self._hist_tick[:] = -1
+        self.last_chunk_at = -math.inf
+
+    def clear(self) -> None:
+        """Forget the plan (the link went down: an open-loop plan is no longer trusted)."""
+        self._len = 0
+        self._coarse_rid = -1
+        self._inflight.clear()
+
+    # ----------------------------------------------------------------- requests
+    @property
+    def threshold(self) -> int:
+        if self.fixed_threshold is not None:
+            return self.fixed_threshold
+        lat = self.latency.p90 if self.latency.count else self.latency.initial_s
+        return math.ceil(lat * self.spec.control_hz - 1e-9) + 1 + self.margin_ticks
+
+    @property
+    def retry_after(self) -> float:
+        if self.retry_after_s is not None:
+            return self.retry_after_s
+        lat = self.latency.p99 if self.latency.count else max(self.latency.initial_s, 0.25)
+        return max(2.0 * lat, lat + 2.0 * self.spec.dt, 3.0 * self.spec.dt)
+
+    def remaining(self, tick: int) -> int:
+        return max(0, self._start + self._len - tick)
+
+    def covered_until(self, now: float) -> int:
+        """First tick not covered by the plan or by a chunk still on its way.
+
+        A request sent at tick ``t`` will bring ticks up to ``t + K``; counting them lets
+        requests overlap (pipelining) when the latency is a large part of the chunk: the
+        next request goes out when even the chunks in flight will not last.
+        """
+        end = self._start + self._len
+        if self._inflight:
+            retry = self.retry_after
+            for rid, (t, at) in list(self._inflight.items()):
+                if now - at >= retry:
+                    del self._inflight[rid]  # presumed lost
+                    self.stats.retries += 1
+                else:
+                    end = max(end, t + self.spec.chunk)
+        return end
+
+    def should_request(self, tick: int, now: float) -> bool:
+        if len(self._inflight) >= self.MAX_IN_FLIGHT:
+            self.covered_until(now)  # prunes lost ones
+            if len(self._inflight) >= self.MAX_IN_FLIGHT:
+                return False
+        return self.covered_until(now) - tick <= self.threshold
+
+    def on_request(self, request_id: int, tick: int, now: float) -> None:
+        if self._first_rid is None:
+            self._first_rid = request_id
+        self._inflight[request_id] = (tick, now)
+
+    @property
+    def in_flight(self) -> bool:
+        return bool(self._inflight)
+
+    # ------------------------------------------------------------------ replies
+    def on_reply(self, reply: Reply, tick: int, now: float) -> bool:
+        """Take one reply; ``tick`` is the next tick to execute. True if merged."""
+        if isinstance(reply, ReplyError):
+            self.stats.errors += 1
+            where = f" ({reply.field})" if reply.field else ""
+            self.stats.last_error = f"{reply.code}: {reply.message}{where}"
+            self._inflight.pop(reply.request_id, None)
+            return False
+        chunk = reply
+        if self._first_rid is not None and chunk.request_id < self._first_rid:
+            self.stats.stale += 1  # an answer to a previous episode (or to nothing we asked)
+            return False
+        lat = chunk.latency_s
+        if chunk.stage == Stage.COARSE:
+            if math.isfinite(lat):
+                self.stats.coarse_latencies_ms.append(1000.0 * lat)
+                if self.use_coarse:
+                    self.latency.add(lat)
+            if not self.use_coarse:
+                return False
+        else:
+            if math.isfinite(lat):
+                self.stats.latencies_ms.append(1000.0 * lat)
+                if not self.use_coarse:
+                    self.latency.add(lat)
+            self._inflight.pop(chunk.request_id, None)
+        acts = chunk.actions
+        if (
+            acts.ndim != 2
+            or acts.shape[0] < 1
+            or acts.shape[1] != self.spec.action_dim
+            or acts.shape[0] > self.spec.chunk
+        ):
+            self.stats.invalid += 1
+            return False
+        if not np.isfinite(acts).all():
+            self.stats.invalid += 1
+            return False
+        key = (int(chunk.start_tick), int(chunk.stage))
+        if key <= self._last_key:
+            self.stats.out_of_order += 1
+            return False
+        s, length = key[0], acts.shape[0]
+        if s > tick + self.spec.chunk:  # starts far in the future: not an answer to us
+            self.stats.invalid += 1
+            return False
+        if s + length <= tick:
+            self.stats.stale += 1
+            self.stats.dropped_ticks += length
+            return False
+        self._merge(chunk, tick)
+        self._last_key = key
+        self.last_chunk_at = now
+        self.stats.accepted += 1
+        if chunk.stage == Stage.COARSE:
+            self.stats.accepted_coarse += 1
+        return True
+
+    def _merge(self, chunk: Chunk, a: int) -> None:
+        acts = chunk.actions
+        s = int(chunk.start_tick)
+        refine = chunk.stage == Stage.FINAL and chunk.request_id == self._coarse_rid
+        if refine and self._accumulates:
+            # The FINAL chunk replaces its own COARSE prediction in the ensemble.
+            self._plan[: self._snap_len] = self._snap_plan[: self._snap_len]
+            self._weights[: self._snap_len] = self._snap_weights[: self._snap_len]
+            self._start, self._len = self._snap_start, self._snap_len
+        self._compact(a)
+        b = max(a, s)
+        first = b - s
+        m = acts.shape[0] - first
+        o = b - self._start  # == b - a after compaction (>= 0)
+        if self._len < o:  # gap between the plan's end and the chunk: nothing to keep there
+            self._plan[self._len : o] = 0.0
+            self._weights[self._len : o] = 0.0
+            self._len = o
+        n = max(0, min(self._len - o, m))
+        p = b - s if s < a else 0
+        prefix = self._prefix[:p]
+        for i in range(p):
+            t = s + i
+            j = t % self._cap
+            prefix[i] = self._hist[j] if self._hist_tick[j] == t else acts[i]
+        if chunk.stage == Stage.COARSE:
+            self._snap_plan[: self._len] = self._plan[: self._len]
+            self._snap_weights[: self._len] = self._weights[: self._len]
+            self._snap_start, self._snap_len = self._start, self._len
+            self._coarse_rid = chunk.request_id
+        elif not refine:
+            self._coarse_rid = -1
+        out, w_out = self._out[:m], self._w_out[:m]
+        self.merge.merge(
+            prefix, self._plan[o : o + n], acts[first:], out, self._weights[o : o + n], w_out, head=acts[:p]
+        )
+        self._plan[o : o + m] = out
+        self._weights[o : o + m] = w_out
+        self._len = o + m
+        self.stats.dropped_ticks += first
+
+    def _compact(self, a: int) -> None:
+        """Drop plan rows for ticks before ``a`` so row 0 is tick ``a``."""
+        drop = a - self._start
+        if drop <= 0:
+            if self._len == 0:
+                self._start = a
+            return
+        keep = max(0, self._len - drop)
+        if keep:
+            self._plan[:keep] = self._plan[drop : drop + keep]
+            self._weights[:keep] = self._weights[drop : drop + keep]
+        self._start, self._len = a, keep
+
+    # -------------------------------------------------------------------- ticks
+    def action(self, tick: int) -> np.ndarray | None:
+        """The planned action for ``tick`` (a view; do not modify), or None (starvation)."""
+        i = tick - self._start
+        if 0 <= i < self._len:
+            return self._plan[i]
+        return None
+
+    def record_executed(self, tick: int, action: np.ndarray) -> None:
+        """Remember what was actually commanded at ``tick`` (the spectral merge's prefix)."""
+        j = tick % self._cap
+        self._hist[j] = action
+        self._hist_tick[j] = tick

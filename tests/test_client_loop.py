@@ -1,0 +1,250 @@
+"""Control loop with the mock robot and the in-process policy: asynchrony, starvation, faults, stop.
+
+Loopback only and short: 50 Hz episodes of at most a few seconds.
+"""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from csp_client.faults import FaultInjector
+from csp_client.loop import ControlLoop, LoopConfig, LoopError, summarize
+from csp_client.policies import GoalPolicy, fake_spec
+from csp_client.recorder import EpisodeRecorder, RolloutWriter
+from csp_client.robots.mock import MockRobot
+from csp_client.safety import SafetyConfig
+from csp_client.transport import BackgroundTransport
+from csp_client.transports.inprocess import InProcessTransport
+from csp_core.dataset import DatasetFile
+
+HZ = 50.0
+
+
+def setup(latency=0.0, loss=0.0, jitter=0.0, chunk=16, compute=0.0, steps=60, **loop_kw):
+    spec = fake_spec(chunk, HZ)
+    inner = InProcessTransport(GoalPolicy(spec), spec, compute_s=compute)
+    tr = (
+        FaultInjector(inner, latency_s=latency, loss=loss, jitter_s=jitter, seed=1)
+        if latency or loss or jitter
+        else inner
+    )
+    spec = tr.connect(5.0)
+    robot = MockRobot(HZ, max_steps=steps, tolerance=0.0, goal=(0.6, 0.1, 0.25))
+    cfg = LoopConfig(max_steps=steps, **loop_kw)
+    return tr, inner, robot, ControlLoop(robot, tr, spec, cfg), spec
+
+
+def test_episode_runs_at_the_control_rate_without_starvation():
+    tr, _, robot, loop, spec = setup(steps=50)
+    with tr:
+        t0 = time.monotonic()
+        res = loop.run_episode(0)
+        wall = time.monotonic() - t0
+    assert res.steps == 50 and res.starvation_ticks == 0 and not res.interrupted
+    assert 0.9 < wall < 2.5  # 50 ticks at 50 Hz
+    assert res.period_error_ms.size == 49
+    assert np.median(np.abs(res.period_error_ms)) < 5.0
+    assert res.requests >= 3 and res.chunks_accepted >= 3  # the next chunk is asked for while one runs
+    assert robot.n_commands == 50
+    assert np.linalg.norm(robot.pos - robot.goal) < 0.05  # the policy is actually followed
+    s = summarize([res], spec).as_dict()
+    for key in ("episodes", "success_rate", "control_hz", "starvation_ticks", "loop_jitter_p99_ms"):
+        assert key in s
+    assert s["chunk_latency_ms_p50"] is not None and s["control_hz"] == HZ
+
+
+def test_latency_is_hidden_by_requesting_early():
+    tr, _, _robot, loop, _ = setup(latency=0.1, steps=60)
+    with tr:
+        res = loop.run_episode(0)
+    assert res.starvation_ticks == 0
+    assert np.median(res.latencies_ms) == pytest.approx(100.0, abs=15.0)
+    assert loop.scheduler.threshold >= 6  # ceil(0.1 s * 50 Hz) + 1 + margin
+
+
+def test_a_chunk_longer_than_the_latency_budget_starves_and_decelerates():
+    # 16 ticks at 50 Hz = 320 ms of plan; 400 ms round trips cannot keep up
+    tr, _, robot, loop, _ = setup(latency=0.4, steps=60)
+    with tr:
+        res = loop.run_episode(0)
+    assert res.starvation_ticks > 5
+    cmds = robot.sent
+    speeds = np.linalg.norm(cmds[:, :3], axis=1)
+    accel = np.abs(np.diff(speeds)) * HZ
+    assert accel.max() <= 2.5 * np.sqrt(3) + 1e-6  # never a jump: acceleration limited throughout
+
+
+def test_lost_round_trips_are_retried():
+    tr, _, _robot, loop, _ = setup(latency=0.02, loss=0.3, steps=80)
+    with tr:
+        res = loop.run_episode(0)
+        dropped = tr.fault_stats.dropped_requests
+    assert dropped > 0
+    assert res.retries > 0
+    assert res.starvation_ticks <= 10
+
+
+def test_network_io_never_blocks_the_control_thread():
+    """A transport whose send blocks for 300 ms must not stretch any control period."""
+
+    class SlowSend(InProcessTransport):
+        def _send(self, req):
+            time.sleep(0.3)
+            super()._send(req)
+
+    spec = fake_spec(16, HZ)
+    tr = SlowSend(GoalPolicy(spec), spec)
+    spec = tr.connect(5.0)
+    robot = MockRobot(HZ, max_steps=40, tolerance=0.0)
+    loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=40, first_chunk_timeout_s=5.0))
+    with tr:
+        res = loop.run_episode(0)
+    assert res.steps == 40
+    assert np.percentile(res.work_ms, 99) < 15.0  # the tick's own work stays tiny
+    assert np.percentile(np.abs(res.period_error_ms), 50) < 5.0
+
+
+def test_server_death_drops_the_plan_and_stops_the_robot_quickly():
+    tr, inner, _robot, loop, _ = setup(steps=100)
+    killed_at = []
+    zero_at = []
+
+    def hook(tick, now, cmd):
+        if tick == 20:
+            inner.kill()
+            killed_at.append(time.monotonic())
+        if killed_at and not zero_at and np.all(cmd[:6] == 0.0):
+            zero_at.append(now)
+
+    loop.tick_hook = hook
+    with tr:
+        res = loop.run_episode(0)
+    assert res.link_downs >= 1
+    assert zero_at, "the robot never reached zero twist after the server died"
+    assert zero_at[0] - killed_at[0] < 0.5
+    assert res.starvation_ticks > 0
+
+
+def test_stop_event_ends_the_episode_with_zero_twist():
+    tr, _, robot, loop, _ = setup(steps=500)
+    threading.Timer(0.4, loop.stop.set).start()
+    with tr:
+        res = loop.run_episode(0)
+    assert res.interrupted and 10 < res.steps < 100
+    assert robot.stops >= 1
+    assert np.all(loop.safety.cmd[:6] == 0.0)
+
+
+def test_no_first_chunk_is_a_clear_error():
+    class Mute(InProcessTransport):
+        def _send(self, req):
+            pass
+
+    spec = fake_spec(16, HZ)
+    tr = Mute(GoalPolicy(spec), spec)
+    spec = tr.connect(5.0)
+    loop = ControlLoop(MockRobot(HZ, max_steps=10), tr, spec, LoopConfig(first_chunk_timeout_s=0.3))
+    with tr, pytest.raises(LoopError, match="no action chunk"):
+        loop.run_episode(0)
+
+
+def test_missing_observation_is_reported_before_anything_moves():
+    spec = fake_spec(16, HZ)
+    spec = type(spec)(
+        **{
+            **spec.__dict__,
+            "observation": (*spec.observation, type(spec.observation[0])("cam", (8, 8, 3), "uint8", True)),
+        }
+    )
+    tr = InProcessTransport(GoalPolicy(spec), spec)
+    spec = tr.connect(5.0)
+    robot = MockRobot(HZ, max_steps=10)
+    loop = ControlLoop(robot, tr, spec, LoopConfig())
+    with tr, pytest.raises(LoopError, match="'cam'"):
+        loop.run_episode(0)
+    assert robot.n_commands == 0
+
+
+@pytest.mark.parametrize("merge", ["replace", "crossfade", "ensemble", "spectral"])
+def test_every_merge_reaches_the_goal(merge):
+    tr, _, robot, loop, _ = setup(latency=0.03, steps=60, merge=merge)
+    with tr:
+        res = loop.run_episode(0)
+    assert res.starvation_ticks == 0
+    assert np.linalg.norm(robot.pos - robot.goal) < 0.05
+
+
+def test_coarse_first_executes_coarse_chunks_then_final_ones():
+    tr, _, _robot, loop, _ = setup(compute=0.04, steps=50, coarse_first=True)
+    with tr:
+        res = loop.run_episode(0)
+    assert loop.scheduler.stats.accepted_coarse > 0
+    assert res.coarse_latencies_ms and np.median(res.coarse_latencies_ms) < np.median(res.latencies_ms)
+
+
+def test_recording_writes_the_dataset_layout(tmp_path):
+    spec = fake_spec(16, HZ)
+    tr = InProcessTransport(GoalPolicy(spec), spec)
+    spec = tr.connect(5.0)
+    robot = MockRobot(HZ, max_steps=30, tolerance=0.0)
+    rec = EpisodeRecorder(spec.action_dim, spec.chunk)
+    loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=30), recorder=rec)
+    out = tmp_path / "rollouts.hdf5"
+    with tr:
+        results = [loop.run_episode(s) for s in (0, 1)]
+    with RolloutWriter(out, env_args={"env_name": "mock", "control_hz": HZ}, instruction="reach") as w:
+        for r in results:
+            w.add_rollout(r.record)
+        w.commit()
+    with DatasetFile(out) as ds:
+        assert len(ds) == 2 and ds.instruction == "reach"
+        demo = ds.load("demo_0")
+        assert demo.actions.shape == (30, 7)
+        np.testing.assert_array_equal(ds.load("demo_1").actions, robot.sent)  # exactly what was sent
+        assert set(demo.obs) >= {"robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object"}
+        assert demo.dones[-1] == 1 and demo.attrs["seed"] == 0
+        import h5py
+
+        with h5py.File(out) as h:
+            g = h["data/demo_0/client"]
+            assert g["chunk_actions"].shape[1:] == (16, 7)
+            assert g["chunk_actions"].shape[0] == g["chunk_start_tick"].shape[0] >= 2
+            assert g["planned"].shape == (30, 7) and g["tick_time_s"].shape == (30,)
+    # replaying the recorded commands on a fresh mock reproduces the rollout
+    replay = MockRobot(HZ, max_steps=30, tolerance=0.0)
+    replay.reset(1)
+    with DatasetFile(out) as ds:
+        d1 = ds.load("demo_1")
+    for a in d1.actions:
+        replay.apply(a)
+    np.testing.assert_allclose(replay.pos, d1.obs["robot0_eef_pos"][-1] + d1.actions[-1, :3] / HZ)
+
+
+def test_safety_limits_from_the_config_are_applied():
+    spec = fake_spec(16, HZ)
+    tr = InProcessTransport(GoalPolicy(spec, max_speed=0.2), spec)
+    spec = tr.connect(5.0)
+    robot = MockRobot(HZ, max_steps=40, tolerance=0.0)
+    loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=40), safety=SafetyConfig(max_twist=(0.05,) * 6))
+    with tr:
+        loop.run_episode(0)
+    assert np.abs(robot.sent[:, :6]).max() <= 0.05 + 1e-12
+
+
+def test_background_transport_keeps_only_the_newest_unsent_observation():
+    class Never(BackgroundTransport):
+        def _open(self, timeout_s):
+            return fake_spec()
+
+        def _send(self, req):
+            pass
+
+    t = Never()
+    rid1 = t.request({"x": np.zeros(1)}, 0)
+    rid2 = t.request({"x": np.ones(1)}, 1)
+    assert rid2 == rid1 + 1 and t.stats.replaced_unsent == 1
+    req = t._take(0.0)
+    assert req.tick == 1 and t._take(0.0) is None
+    t.close()

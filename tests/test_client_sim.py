@@ -1,0 +1,69 @@
+"""The sim robot: closed loop through the client, exact replay of a recording, video.
+
+Skipped cleanly when the simulator (mujoco, csp_sim) is not importable.
+"""
+
+import numpy as np
+import pytest
+
+sim_env = pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
+
+from csp_client.loop import ControlLoop, LoopConfig  # noqa: E402
+from csp_client.policies import SimExpertPolicy, fake_spec  # noqa: E402
+from csp_client.recorder import EpisodeRecorder, RolloutWriter  # noqa: E402
+from csp_client.robots.sim import SimRobot  # noqa: E402
+from csp_client.transports.inprocess import InProcessTransport  # noqa: E402
+from csp_core.dataset import DatasetFile  # noqa: E402
+
+
+def _oracle(task, hz=20.0):
+    probe = sim_env.PandaEnv(task, control_hz=hz)
+    obj = int(probe.reset(0)["object"].shape[0])
+    probe.close()
+    spec = fake_spec(16, hz, object_dim=obj)
+    return InProcessTransport(SimExpertPolicy(task, None, spec), spec), spec
+
+
+def test_sim_reach_succeeds_records_and_replays_exactly(tmp_path):
+    tr, spec = _oracle("reach")
+    spec = tr.connect(5.0)
+    rec = EpisodeRecorder(spec.action_dim, spec.chunk)
+    with SimRobot("reach", control_hz=spec.control_hz, expose_state=True) as robot, tr:
+        loop = ControlLoop(robot, tr, spec, LoopConfig(), recorder=rec)
+        res = loop.run_episode(3)
+    assert res.success and res.starvation_ticks == 0 and res.steps < 100
+    out = tmp_path / "reach_rollouts.hdf5"
+    with RolloutWriter(out, env_args={"env_name": "reach", "control_hz": 20.0}, instruction="reach") as w:
+        w.add_rollout(res.record)
+        w.commit()
+    with DatasetFile(out) as ds:
+        demo = ds.load("demo_0", require_states=True)
+    assert "_sim_state" not in demo.obs
+    env = sim_env.PandaEnv("reach", control_hz=20.0)
+    env.reset(3)
+    env.set_state(demo.states[0])
+    for t, a in enumerate(demo.actions):
+        if t:
+            np.testing.assert_array_equal(env.get_state(), demo.states[t])
+        _, _, done, info = env.step(a)
+    assert info["success"] and done
+    env.close()
+
+
+def test_sim_video_is_written(tmp_path):
+    cv2 = pytest.importorskip("cv2")
+    tr, spec = _oracle("reach")
+    spec = tr.connect(5.0)
+    video = tmp_path / "ep_{episode}.mp4"
+    try:
+        robot = SimRobot("reach", control_hz=20.0, expose_state=True, video=video, video_size=64)
+        with robot, tr:
+            ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
+    except Exception as exc:  # no offscreen GL here
+        if "gl" in str(exc).lower() or "egl" in str(exc).lower():
+            pytest.skip(f"offscreen rendering unavailable: {exc}")
+        raise
+    path = tmp_path / "ep_0.mp4"
+    assert path.exists() and path.stat().st_size > 0
+    cap = cv2.VideoCapture(str(path))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) >= 20
