@@ -86,3 +86,15 @@ def test_nan_actions_and_missing_obs_are_named(tmp_path):
             f.load("demo_1")
         with pytest.raises(DatasetError, match="no observation 'object'"):
             f.load("demo_0", ["object"])
+
+
+def test_extra_groups_are_written_beside_obs(tmp_path):
+    p = tmp_path / "d.hdf5"
+    with DatasetWriter(p, env_args={}, problem_info={}) as w:
+        w.add(actions=np.zeros((3, 7)), states=None, obs={}, groups={"client": {"latency_ms": np.ones(3)}})
+        with pytest.raises(DatasetError, match="collides"):
+            w.add(actions=np.zeros((3, 7)), states=None, obs={}, groups={"obs": {"x": np.ones(3)}})
+        w.commit()
+    with h5py.File(p) as f:
+        assert f["data/demo_0/client/latency_ms"].shape == (3,)
+        assert list(f["data"]) == ["demo_0"]  # the rejected demo left nothing behind

@@ -224,10 +224,6 @@ class RolloutWriter(DatasetWriter):
             rewards=record.rewards,
             dones=record.dones,
             attrs={k: _attr(v) for k, v in record.attrs.items()},
+            groups={"client": record.client},
         )
-        # DatasetWriter has no hook for extra per-demo groups; its open file is the one
-        # place to put them before commit() publishes the file atomically.
-        group = self._data[name].create_group("client")
-        for key, arr in record.client.items():
-            group.create_dataset(key, data=arr)
         return name

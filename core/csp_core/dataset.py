@@ -231,10 +231,23 @@ class DatasetWriter:
         rewards: np.ndarray | None = None,
         dones: np.ndarray | None = None,
         attrs: Mapping[str, Any] | None = None,
+        groups: Mapping[str, Mapping[str, np.ndarray]] | None = None,
     ) -> str:
-        """Append one demo as ``demo_<count>``; returns its name."""
+        """Append one demo as ``demo_<count>``; returns its name.
+
+        ``groups`` adds extra per-demo groups beside ``obs`` (e.g. a robot client's received
+        chunks and timing); readers that do not know them ignore them.
+        """
         a = np.asarray(actions)
         t = a.shape[0]
+        # validate everything before writing anything: a rejected demo leaves no trace
+        for key, value in obs.items():
+            if np.shape(value)[0] != t:
+                raise DatasetError(f"obs {key!r} has {np.shape(value)[0]} rows, actions {t}")
+        reserved = {"obs", "actions", "states", "rewards", "dones"}
+        for group_name in groups or {}:
+            if group_name in reserved:
+                raise DatasetError(f"extra group {group_name!r} collides with the demo layout")
         name = f"demo_{self.count}"
         g = self._data.create_group(name)
         g.attrs["num_samples"] = t
@@ -249,8 +262,6 @@ class DatasetWriter:
         og = g.create_group("obs")
         for key, value in obs.items():
             arr = np.asarray(value)
-            if arr.shape[0] != t:
-                raise DatasetError(f"obs {key!r} has {arr.shape[0]} rows, actions {t}")
             if arr.dtype == np.uint8 and arr.ndim == 4:
                 og.create_dataset(
                     key,
@@ -261,6 +272,10 @@ class DatasetWriter:
                 )
             else:
                 og.create_dataset(key, data=arr)
+        for group_name, arrays in (groups or {}).items():
+            eg = g.create_group(group_name)
+            for key, value in arrays.items():
+                eg.create_dataset(key, data=np.asarray(value))
         self.count += 1
         self._total += t
         return name
