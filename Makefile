@@ -10,7 +10,7 @@ EXTRAS := sim,train,server,client,dev
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup test test-fast lint demo bench clean
+.PHONY: setup test test-fast lint demo bench paper-table clean
 
 $(STAMP): pyproject.toml setup.py constraints/dev.txt protos/csp/v1/policy.proto
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)" >&2; exit 1; }
@@ -40,6 +40,12 @@ bench: $(STAMP)
 	$(PY) bench/bench_spectral.py
 	$(PY) bench/bench_sim.py
 	$(PY) bench/bench_server.py
+	$(PY) bench/bench_train.py
+	$(PY) bench/bench_client.py
+
+# The paper's table in miniature (CPU: ~20 min); PAPER_TABLE_ARGS="--scale paper" on a GPU host.
+paper-table: $(STAMP)
+	$(PY) -m csp_training.paper_table --out paper_table $(PAPER_TABLE_ARGS)
 
 clean:
 	rm -rf $(VENV) demo_out .pytest_cache .ruff_cache

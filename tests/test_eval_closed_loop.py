@@ -1,0 +1,112 @@
+"""csp-eval: closed-loop rollouts through onnxruntime, Wilson intervals, horizon, video."""
+
+import json
+import math
+
+import cv2
+import pytest
+
+from csp_training.eval import evaluate, wilson_interval
+from csp_training.eval_cli import main
+from csp_training.export import export_bundle
+from csp_training.paper_table import markdown_table
+from csp_training.synthetic import record_synthetic
+from csp_training.trainer import TrainRequest, train
+
+SIM_KEYS = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    data = record_synthetic(d / "reach.hdf5", episodes=20, seed=0)
+    out = {}
+    for name, steps, keys in (("trained", 250, None), ("sim_keys", 3, SIM_KEYS)):
+        req = TrainRequest(
+            [str(data)],
+            "no_hierarchy",
+            16,
+            d / f"ck_{name}",
+            split=4,
+            config="tiny",
+            steps=steps,
+            obs_keys=keys,
+            language="learned",
+            show_progress=False,
+            seed=1,
+        )
+        out[name] = d / f"b_{name}"
+        export_bundle(train(req).checkpoint, out[name], int8=name == "trained")
+    return out
+
+
+def test_wilson_interval_matches_known_values():
+    for (k, n), (lo, hi) in {
+        (0, 10): (0.0, 0.2775),
+        (5, 10): (0.2366, 0.7634),
+        (10, 10): (0.7225, 1.0),
+        (45, 50): (0.7864, 0.9565),
+    }.items():
+        got = wilson_interval(k, n)
+        assert got[0] == pytest.approx(lo, abs=1e-4) and got[1] == pytest.approx(hi, abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_success_rate_measures_the_policy_and_horizon_sets_the_replanning(bundles):
+    good = evaluate(bundles["trained"], "point_reach", episodes=12, seed=500, horizon=4)
+    # barely trained and blind to the target: the harness must not report success for it
+    bad = evaluate(bundles["sim_keys"], "point_reach", episodes=12, seed=500, horizon=4)
+    assert good.success_rate >= 0.75 > bad.success_rate
+    assert good.ci95[0] <= good.success_rate <= good.ci95[1]
+    for ep in good.per_episode:
+        assert ep.queries == math.ceil(ep.steps / 4)
+    # the int8 graph's closed-loop success is measured, not assumed
+    q = evaluate(bundles["trained"], "point_reach", episodes=12, seed=500, horizon=4, graph="fused_int8")
+    assert q.graph == "fused_int8" and 0.0 <= q.success_rate <= 1.0
+
+
+def test_cli_json_and_video(bundles, tmp_path, capsys):
+    png, mp4 = tmp_path / "strip.png", tmp_path / "ep.mp4"
+    argv = [
+        "--bundle",
+        str(bundles["trained"]),
+        "--task",
+        "point_reach",
+        "--episodes",
+        "3",
+        "--quiet",
+        "--json",
+    ]
+    assert main([*argv, "--video", str(png)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {"task", "episodes", "success_rate", "ci95"} <= set(summary) and summary["episodes"] == 3
+    assert cv2.imread(str(png)).shape[0] == 96  # the default sim image size
+    assert main([*argv, "--video", str(mp4)]) == 0
+    cap = cv2.VideoCapture(str(mp4))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) > 5
+    assert main([*argv, "--horizon", "99"]) == 1
+    assert "--horizon must be in [1, chunk=16]" in capsys.readouterr().err
+
+
+def test_cli_runs_in_the_mujoco_sim(bundles, capsys):
+    pytest.importorskip("csp_sim.env", reason="the MuJoCo sim is not installed")
+    argv = ["--bundle", str(bundles["sim_keys"]), "--task", "reach", "--episodes", "2", "--horizon", "8"]
+    assert main([*argv, "--quiet", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["task"] == "reach" and summary["episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    assert summary["mean_steps"] > 0
+
+
+def test_paper_table_pools_seeds_into_one_wilson_interval_per_cell():
+    rec = {"task": "peg_insert", "noise": "low", "chunk": 16, "episodes": 50}
+    rows = [
+        {**rec, "method": "csp", "seed": 0, "successes": 45},
+        {**rec, "method": "csp", "seed": 1, "successes": 40},
+        {**rec, "method": "time_chunk", "seed": 0, "successes": 10},
+        {**rec, "noise": "none", "method": "csp", "seed": 0, "successes": 50},
+    ]
+    md = markdown_table(rows)
+    lo, hi = wilson_interval(85, 100)
+    assert "| method | peg_insert / none | peg_insert / low |" in md
+    assert f"| csp | 100 [93–100] | 85 [{100 * lo:.0f}–{100 * hi:.0f}] |" in md
+    assert "| time_chunk | – | 20 [" in md

@@ -1,0 +1,268 @@
+"""Demonstrations -> training samples: one K-step action chunk per timestep.
+
+Reads one or more dataset files (one per task, so several files = multi-task) through the
+shared reader :class:`csp_core.dataset.DatasetFile`, so a robomimic/LIBERO file written by
+another tool loads the same way as ours. Everything that can be wrong with the data is
+checked here, once, with the file, demo and key in the message: mismatched action dims
+across files, missing or inconsistent observation keys, NaN values, and a chunk length
+longer than every episode.
+
+Chunks past the end of an episode repeat the last action in *raw* action space
+(:func:`csp_core.spectral.chunk_actions`); normalisation happens afterwards, so the padding
+is never a zero in normalised space (which would be an invented motion).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from csp_core.dataset import IMAGE_SUFFIX, DatasetError, DatasetFile
+from csp_core.spectral import chunk_actions
+
+DEFAULT_OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+
+__all__ = [
+    "DEFAULT_OBS_KEYS",
+    "DemoSet",
+    "Episode",
+    "ObsKey",
+    "SampleArrays",
+    "build_samples",
+    "load_demos",
+    "split_by_episode",
+]
+
+
+@dataclass(frozen=True)
+class ObsKey:
+    """One observation input: low-dim keys are flattened into the state vector."""
+
+    key: str
+    shape: tuple[int, ...]
+    dtype: str  # "float32" (low-dim) or "uint8" (image, (H, W, 3))
+
+    @property
+    def is_image(self) -> bool:
+        return self.dtype == "uint8"
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape)) if self.shape else 1
+
+    def to_json(self) -> dict[str, Any]:
+        return {"key": self.key, "shape": list(self.shape), "dtype": self.dtype}
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> ObsKey:
+        return ObsKey(str(d["key"]), tuple(int(x) for x in d["shape"]), str(d["dtype"]))
+
+
+@dataclass
+class Episode:
+    file: str
+    name: str
+    actions: np.ndarray  # (T, A) float64
+    obs: dict[str, np.ndarray]
+    instruction: str
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+
+@dataclass
+class DemoSet:
+    """All episodes of all files, with the layout they share."""
+
+    episodes: list[Episode]
+    obs_keys: list[ObsKey]
+    action_dim: int
+    instructions: list[str]  # distinct, in first-seen order; the language table's rows
+    control_hz: float
+    env_args: dict[str, Any]
+    files: list[str]
+
+    @property
+    def state_keys(self) -> list[ObsKey]:
+        return [o for o in self.obs_keys if not o.is_image]
+
+    @property
+    def image_keys(self) -> list[ObsKey]:
+        return [o for o in self.obs_keys if o.is_image]
+
+    def instruction_id(self, text: str) -> int:
+        return self.instructions.index(text)
+
+
+def _is_image(key: str, arr: np.ndarray) -> bool:
+    return arr.dtype == np.uint8 and arr.ndim == 4 and (arr.shape[-1] == 3 or key.endswith(IMAGE_SUFFIX))
+
+
+def _instruction(f: DatasetFile, attrs: dict[str, Any]) -> str:
+    """Per-demo instruction if the demo carries one, else the file's, else the task name.
+
+    Two files without an instruction must still be told apart in a multi-task run, so an
+    empty instruction falls back to the env/task name and then the file name.
+    """
+    for key in ("language_instruction", "instruction"):
+        if attrs.get(key):
+            return str(attrs[key])
+    if f.instruction:
+        return f.instruction
+    for key in ("task", "env_name"):
+        if f.env_args.get(key):
+            return str(f.env_args[key])
+    return f.path.stem
+
+
+def load_demos(
+    paths: Sequence[str | os.PathLike[str]],
+    obs_keys: Sequence[str] | None = None,
+    *,
+    chunk: int | None = None,
+) -> DemoSet:
+    """Load every demo of every file; raise :class:`DatasetError` on the first problem."""
+    if not paths:
+        raise DatasetError("no dataset files given")
+    keys = list(obs_keys) if obs_keys is not None else list(DEFAULT_OBS_KEYS)
+    if not keys:
+        raise DatasetError("no observation keys given")
+    if len(set(keys)) != len(keys):
+        raise DatasetError(f"observation keys repeat: {keys}")
+    episodes: list[Episode] = []
+    specs: dict[str, tuple[ObsKey, str]] = {}
+    action_dim: tuple[int, str] | None = None
+    control_hz: tuple[float, str] | None = None
+    instructions: list[str] = []
+    env_args: dict[str, Any] = {}
+    for p in paths:
+        with DatasetFile(p) as f:
+            where = str(f.path)
+            a_dim = f.action_dim()
+            if action_dim is None:
+                action_dim = (a_dim, where)
+                env_args = dict(f.env_args)
+            elif a_dim != action_dim[0]:
+                raise DatasetError(
+                    f"{where}: actions have {a_dim} dims but {action_dim[1]} has {action_dim[0]}"
+                    " (all files of one run need the same action layout)"
+                )
+            hz = float(f.env_args.get("control_hz", 20.0))
+            if control_hz is None:
+                control_hz = (hz, where)
+            elif abs(hz - control_hz[0]) > 1e-9:
+                raise DatasetError(f"{where}: control_hz {hz} differs from {control_hz[1]} ({control_hz[0]})")
+            for name in f.demo_names:
+                demo = f.load(name, keys)
+                if demo.actions.shape[1] != a_dim:
+                    raise DatasetError(
+                        f"{where}: {name}/actions has {demo.actions.shape[1]} dims, expected {a_dim}"
+                    )
+                obs: dict[str, np.ndarray] = {}
+                for key in keys:
+                    arr = demo.obs[key]
+                    image = _is_image(key, arr)
+                    if not image:
+                        arr = np.asarray(arr, dtype=np.float32)
+                        if arr.ndim == 1:
+                            arr = arr[:, None]
+                        if not np.all(np.isfinite(arr)):
+                            step = int(np.argwhere(~np.isfinite(arr))[0, 0])
+                            raise DatasetError(
+                                f"{where}: {name}/obs/{key} has NaN or inf (first at step {step})"
+                            )
+                    spec = ObsKey(key, tuple(int(x) for x in arr.shape[1:]), "uint8" if image else "float32")
+                    if key not in specs:
+                        specs[key] = (spec, f"{where}:{name}")
+                    elif specs[key][0] != spec:
+                        first, at = specs[key]
+                        raise DatasetError(
+                            f"{where}: {name}/obs/{key} has shape {spec.shape} ({spec.dtype}) but {at} has"
+                            f" {first.shape} ({first.dtype})"
+                        )
+                    obs[key] = arr
+                text = _instruction(f, demo.attrs)
+                if text not in instructions:
+                    instructions.append(text)
+                episodes.append(Episode(where, name, demo.actions, obs, text))
+    assert action_dim is not None and control_hz is not None
+    if chunk is not None:
+        longest = max(episodes, key=len)
+        if chunk > len(longest):
+            raise DatasetError(
+                f"chunk length K={chunk} is longer than every episode"
+                f" (longest: {longest.file} {longest.name}, {len(longest)} steps)"
+            )
+    return DemoSet(
+        episodes=episodes,
+        obs_keys=[specs[k][0] for k in keys],
+        action_dim=action_dim[0],
+        instructions=instructions,
+        control_hz=control_hz[0],
+        env_args=env_args,
+        files=[str(Path(p)) for p in paths],
+    )
+
+
+def split_by_episode(demos: DemoSet, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Train / validation episode indices, drawn per file so every task is validated.
+
+    Splitting by episode (not by sample) keeps the overlapping chunks of one demo on one
+    side; a per-sample split would leak near-identical chunks into validation.
+    """
+    rng = np.random.default_rng(seed)
+    by_file: dict[str, list[int]] = {}
+    for i, ep in enumerate(demos.episodes):
+        by_file.setdefault(ep.file, []).append(i)
+    train: list[int] = []
+    val: list[int] = []
+    for idx in by_file.values():
+        n_val = round(val_fraction * len(idx)) if len(idx) > 1 else 0
+        if val_fraction > 0 and len(idx) > 1:
+            n_val = max(1, min(n_val, len(idx) - 1))
+        order = rng.permutation(len(idx))
+        val += sorted(idx[j] for j in order[:n_val])
+        train += sorted(idx[j] for j in order[n_val:])
+    return sorted(train), sorted(val)
+
+
+@dataclass
+class SampleArrays:
+    """One row per (episode, timestep): raw inputs and the raw K-step action chunk."""
+
+    state: np.ndarray  # (N, F) float32, low-dim keys concatenated in key order
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # key -> (N, H, W, 3) uint8
+    lang_id: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (N,)
+    chunks: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 1), np.float32))  # (N, K, A)
+
+    def __len__(self) -> int:
+        return int(self.chunks.shape[0])
+
+
+def build_samples(demos: DemoSet, episode_ids: Sequence[int], chunk: int) -> SampleArrays:
+    """Every timestep of the given episodes as a training sample with its padded chunk."""
+    states, chunks, langs = [], [], []
+    images: dict[str, list[np.ndarray]] = {o.key: [] for o in demos.image_keys}
+    state_keys = demos.state_keys
+    for i in episode_ids:
+        ep = demos.episodes[i]
+        t = len(ep)
+        if state_keys:
+            states.append(np.concatenate([ep.obs[o.key].reshape(t, -1) for o in state_keys], axis=1))
+        for o in demos.image_keys:
+            images[o.key].append(ep.obs[o.key])
+        chunks.append(np.stack([chunk_actions(ep.actions, chunk, s) for s in range(t)]).astype(np.float32))
+        langs.append(np.full(t, demos.instruction_id(ep.instruction), dtype=np.int64))
+    n = sum(len(demos.episodes[i]) for i in episode_ids)
+    state = np.concatenate(states).astype(np.float32) if states else np.zeros((n, 0), np.float32)
+    return SampleArrays(
+        state=state,
+        images={k: np.concatenate(v) for k, v in images.items()},
+        lang_id=np.concatenate(langs) if langs else np.zeros(0, np.int64),
+        chunks=np.concatenate(chunks) if chunks else np.zeros((0, chunk, demos.action_dim), np.float32),
+    )

@@ -1,0 +1,75 @@
+"""``csp-eval``: closed-loop success rate of a bundle in the sim, via onnxruntime (CONTRACTS §2)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, progress, run
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = parser("csp-eval", "Closed-loop rollouts of a policy bundle in the sim (onnxruntime only).")
+    p.add_argument("--bundle", required=True, metavar="DIR")
+    p.add_argument(
+        "--task", required=True, help="sim task (csp-sim tasks), or point_reach (built-in stand-in)"
+    )
+    p.add_argument("--variant", default=None)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=100_000, help="episode i is reset with seed + i")
+    p.add_argument("--horizon", type=int, default=None, help="actions executed per chunk (default min(K, 8))")
+    p.add_argument("--graph", choices=("fused", "stages", "fused_int8"), default="fused")
+    p.add_argument("--video", default=None, metavar="PATH", help="MP4 (or .png strip) of the first episode")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_common_flags(p)
+    return p
+
+
+def _handler(args: argparse.Namespace) -> int:
+    from csp_core.bundle import BundleError
+    from csp_training.eval import evaluate
+
+    if args.episodes < 1:
+        raise UsageError("--episodes must be >= 1")
+    bar = progress(total=args.episodes, desc=f"eval {args.task}", enable=not args.quiet)
+
+    def tick(done: int, total: int, ok: int) -> None:
+        if hasattr(bar, "update"):
+            bar.update(1)
+            bar.set_postfix(success=f"{ok}/{done}")
+
+    try:
+        res = evaluate(
+            args.bundle,
+            args.task,
+            variant=args.variant,
+            episodes=args.episodes,
+            seed=args.seed,
+            horizon=args.horizon,
+            graph=args.graph,
+            video=args.video,
+            progress=tick,
+        )
+    except (BundleError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        if hasattr(bar, "close"):
+            bar.close()
+    lo, hi = res.ci95
+    human = (
+        f"{res.task}: success {res.successes}/{res.episodes} = {res.success_rate:.1%}"
+        f" (95% CI {lo:.1%}-{hi:.1%})"
+    )
+    emit(res.to_json(), args.json, human)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(_handler, build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

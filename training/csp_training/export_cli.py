@@ -1,0 +1,47 @@
+"""``csp-export``: checkpoint -> ONNX policy bundle, with a parity check (CONTRACTS §2, §4)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, run
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = parser("csp-export", "Export a csp-train checkpoint to an ONNX bundle the server can load.")
+    p.add_argument(
+        "--checkpoint", required=True, metavar="CKPT", help="checkpoint directory (or its checkpoint.json)"
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="bundle directory")
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset (default 20)")
+    p.add_argument("--int8", action="store_true", help="also write a dynamically int8-quantised fused graph")
+    add_common_flags(p)
+    return p
+
+
+def _handler(args: argparse.Namespace) -> int:
+    from csp_core.bundle import BundleError
+    from csp_training.checkpoint import CheckpointError
+    from csp_training.export import ExportError, export_bundle
+
+    if not 17 <= args.opset <= 23:
+        raise UsageError(f"--opset must be between 17 and 23, got {args.opset}")
+    try:
+        res = export_bundle(args.checkpoint, args.out, opset=args.opset, int8=args.int8)
+    except (CheckpointError, ExportError, BundleError) as exc:
+        raise CliError(str(exc)) from None
+    human = f"bundle {res.bundle}: {', '.join(res.files)} (parity max abs err {res.parity_max_abs_err:.2e})"
+    emit(res.to_json(), args.json, human)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(_handler, build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,241 @@
+"""The paper's comparison in miniature, as one resumable command.
+
+For every task x noise regime it records expert demos with ``csp-sim record``; for every
+method x chunk length x seed it trains (:func:`csp_training.trainer.train`), exports a
+bundle and evaluates it closed-loop through onnxruntime (:func:`csp_training.eval.evaluate`).
+Each finished cell is a JSON file under ``OUT/results/``, so an interrupted sweep continues
+where it stopped; ``OUT/table.md`` (success % with 95% Wilson intervals) and
+``OUT/results.jsonl`` are rewritten after every cell.
+
+    python -m csp_training.paper_table --out paper_table            # CPU: minutes per cell
+    python -m csp_training.paper_table --out paper_table --scale paper   # GPU host, paper config
+
+``--scale cpu`` uses ``configs/table_cpu.json`` (a model that trains in a few minutes on 2
+CPU cores); ``--scale paper`` the paper's hyperparameters, more demos and steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, run
+from csp_training.config import CONFIG_DIR
+from csp_training.eval import evaluate, wilson_interval
+
+SCALES: dict[str, dict[str, Any]] = {
+    "cpu": {"config": str(CONFIG_DIR / "table_cpu.json"), "demos": 100, "steps": None},
+    "paper": {"config": "paper", "demos": 200, "steps": 50_000},
+}
+
+__all__ = ["main", "markdown_table"]
+
+
+def _record(task: str, noise: str, demos: int, seed: int, out: Path, quiet: bool) -> None:
+    if out.exists():
+        return
+    cmd = [
+        sys.executable,
+        "-m",
+        "csp_sim.cli",
+        "record",
+        "--task",
+        task,
+        "--episodes",
+        str(demos),
+        "--seed",
+        str(seed),
+        "--noise",
+        noise,
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    if res.returncode != 0:
+        msg = (res.stderr.strip().splitlines() or ["csp-sim record failed"])[-1]
+        raise CliError(f"recording {task}/{noise}: {msg}")
+    if not quiet:
+        print(f"recorded {out.name}", file=sys.stderr)
+
+
+def _trained(req: Any) -> dict[str, Any]:
+    """Train the cell's checkpoint, finish an interrupted one, or reuse a finished one."""
+    from csp_training.trainer import train
+
+    meta = Path(req.out) / "checkpoint.json"
+    if meta.exists():
+        doc = json.loads(meta.read_text())
+        if doc.get("step", 0) >= (req.steps or doc["config"]["steps"]):
+            return {**doc["info"], "split": doc["meta"]["split"]}
+        req.resume = True
+    return train(req).to_json()
+
+
+def _cell(r: dict[str, Any]) -> str:
+    lo, hi = r["ci95"]
+    return f"{100 * r['success_rate']:.0f} [{100 * lo:.0f}–{100 * hi:.0f}]"
+
+
+def markdown_table(results: Sequence[dict[str, Any]]) -> str:
+    """One table per chunk length: rows = methods, columns = task x noise."""
+    lines = ["# CSP vs baselines (success %, 95% Wilson interval)", ""]
+    for k in sorted({r["chunk"] for r in results}):
+        rows = [r for r in results if r["chunk"] == k]
+        cols = sorted(
+            {(r["task"], r["noise"]) for r in rows}, key=lambda c: (c[0], ["none", "low", "high"].index(c[1]))
+        )
+        methods = list(dict.fromkeys(r["method"] for r in rows))
+        lines += [f"## Chunk K = {k}", "", "| method | " + " | ".join(f"{t} / {n}" for t, n in cols) + " |"]
+        lines.append("|---|" + "---|" * len(cols))
+        for m in methods:
+            cells = []
+            for t, n in cols:
+                rs = [r for r in rows if (r["method"], r["task"], r["noise"]) == (m, t, n)]
+                if not rs:
+                    cells.append("–")
+                    continue
+                ok, eps = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
+                lo, hi = wilson_interval(ok, eps)
+                cells.append(_cell({"success_rate": ok / eps, "ci95": (lo, hi)}))
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append("")
+    eps = sorted({r["episodes"] for r in results})
+    seeds = sorted({r["seed"] for r in results})
+    lines.append(f"Evaluation episodes per cell and seed: {eps}; training seeds pooled: {seeds}.")
+    return "\n".join(lines) + "\n"
+
+
+def _handler(args: argparse.Namespace) -> int:
+    from csp_training.export import export_bundle
+    from csp_training.trainer import TrainRequest
+
+    scale = SCALES[args.scale]
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
+        os.environ.setdefault("CSP_ORT_THREADS", str(args.threads))
+    out = Path(args.out)
+    (out / "data").mkdir(parents=True, exist_ok=True)
+    (out / "results").mkdir(exist_ok=True)
+    tasks, noises = args.tasks.split(","), args.noise.split(",")
+    methods, chunks = args.methods.split(","), [int(k) for k in args.chunks.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if any(n not in ("none", "low", "high") for n in noises):
+        raise UsageError(f"--noise takes none,low,high, got {args.noise}")
+    demos = args.demos or scale["demos"]
+    config = args.config or scale["config"]
+    steps = args.steps or scale["steps"]
+    results: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    total = len(tasks) * len(noises) * len(methods) * len(chunks) * len(seeds)
+    done = 0
+    for task in tasks:
+        for noise in noises:
+            data = out / "data" / f"{task}_{noise}.hdf5"
+            _record(task, noise, demos, args.data_seed, data, args.quiet)
+            for k in chunks:
+                for method in methods:
+                    for seed in seeds:
+                        name = f"{task}_{noise}_{method}_k{k}_s{seed}"
+                        path = out / "results" / f"{name}.json"
+                        done += 1
+                        if path.exists():
+                            results.append(json.loads(path.read_text()))
+                            continue
+                        ck, bundle = out / "runs" / name, out / "bundles" / name
+                        req = TrainRequest(
+                            [str(data)],
+                            method,
+                            k,
+                            ck,
+                            config=config,
+                            steps=steps,
+                            seed=seed,
+                            language=args.language,
+                            show_progress=not args.quiet,
+                        )
+                        tr = _trained(req)
+                        ex = export_bundle(ck, bundle)
+                        ev = evaluate(
+                            bundle, task, episodes=args.episodes, seed=args.eval_seed, horizon=args.horizon
+                        )
+                        rec = {
+                            "task": task,
+                            "noise": noise,
+                            "method": method,
+                            "chunk": k,
+                            "seed": seed,
+                            "split": tr.get("split"),
+                            "final_loss": tr.get("final_loss"),
+                            "val_loss": tr.get("val_loss"),
+                            "parity_max_abs_err": ex.parity_max_abs_err,
+                            "episodes": ev.episodes,
+                            "successes": ev.successes,
+                            "success_rate": ev.success_rate,
+                            "ci95": list(ev.ci95),
+                            "horizon": ev.horizon,
+                            "mean_precision_error": ev.mean_precision_error,
+                        }
+                        path.write_text(json.dumps(rec))
+                        results.append(rec)
+                        (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
+                        (out / "table.md").write_text(markdown_table(results))
+                        if not args.quiet:
+                            print(
+                                f"[{done}/{total}] {name}: {_cell(rec)} ({time.perf_counter() - t0:.0f} s)",
+                                file=sys.stderr,
+                            )
+    table = markdown_table(results)
+    (out / "table.md").write_text(table)
+    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
+    emit(
+        {"table": str(out / "table.md"), "cells": len(results), "seconds": time.perf_counter() - t0},
+        args.json,
+        table,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = parser("csp-paper-table", "Record, train, export and evaluate the CSP vs baselines sweep.")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--scale", choices=list(SCALES), default="cpu")
+    p.add_argument("--tasks", default="peg_insert,stack_thin", help="comma-separated sim tasks")
+    p.add_argument("--methods", default="csp,no_hierarchy,time_chunk")
+    p.add_argument("--noise", default="none,low,high")
+    p.add_argument("--chunks", default="16", help="comma-separated chunk lengths, e.g. 16,64")
+    p.add_argument("--seeds", default="0", help="training seeds (pooled in the table)")
+    p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell and seed")
+    p.add_argument("--horizon", type=int, default=8, help="actions executed per chunk")
+    p.add_argument("--demos", type=int, default=None, help="demos per task and noise (default: by scale)")
+    p.add_argument("--config", default=None, help="override the scale's config")
+    p.add_argument("--steps", type=int, default=None, help="override the config's steps")
+    p.add_argument("--language", default="auto")
+    p.add_argument("--data-seed", type=int, default=0)
+    p.add_argument("--eval-seed", type=int, default=100_000)
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch and onnxruntime threads (1 is fastest for these small models on a busy CPU)",
+    )
+    p.add_argument("--quiet", action="store_true")
+    add_common_flags(p)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(_handler, build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

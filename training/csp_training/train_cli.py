@@ -1,0 +1,127 @@
+"""``csp-train``: dataset files -> checkpoint directory (CONTRACTS §2).
+
+Data-parallel: ``torchrun --nproc_per_node N -m csp_training.train_cli ...`` (rank 0 writes
+the checkpoint, the log and the ``--json`` line).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+from csp_core.cli import CliError, UsageError, add_common_flags, emit, parse_int_list, parser, run
+from csp_core.dataset import DatasetError
+from csp_training.config import PRESETS, ConfigError
+from csp_training.language import CHOICES
+from csp_training.methods import METHODS
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = parser("csp-train", "Train a CSP policy (or a baseline/ablation) from demonstration files.")
+    p.add_argument("--dataset", nargs="+", required=True, metavar="FILE", help="HDF5 files, one per task")
+    p.add_argument("--method", choices=list(METHODS), default="csp")
+    p.add_argument("--chunk", type=int, required=True, metavar="K", help="action chunk length")
+    p.add_argument("--split", default="auto", help="low/high split: 'auto' (the paper's heuristic) or N")
+    p.add_argument("--config", default="small", help=f"{'|'.join(PRESETS)} or a JSON file")
+    p.add_argument("--steps", type=int, default=None, help="total optimisation steps (default: the config's)")
+    p.add_argument("--out", required=True, metavar="DIR", help="checkpoint directory")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
+    p.add_argument(
+        "--obs-keys",
+        default=None,
+        help="comma-separated observation keys (default: eef pos/quat, gripper, object)",
+    )
+    p.add_argument(
+        "--spectral-dims", default=None, help="action dims through the DCT (default: all but the last)"
+    )
+    p.add_argument(
+        "--language", choices=CHOICES, default="auto", help="sentence encoder (auto: MiniLM if installed)"
+    )
+    p.add_argument(
+        "--high-lang",
+        dest="high_lang",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="language in the second trunk (default: the method's)",
+    )
+    p.add_argument("--batch-size", type=int, default=None, help="global batch size (default: the config's)")
+    p.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run at most N steps now and checkpoint (continue later with --resume)",
+    )
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:1, ...")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_common_flags(p)
+    return p
+
+
+def _handler(args: argparse.Namespace) -> int:
+    from csp_training.checkpoint import CheckpointError
+    from csp_training.trainer import TrainError, TrainRequest, train
+
+    if args.split != "auto":
+        try:
+            split: str | int = int(args.split)
+        except ValueError:
+            raise UsageError(f"--split must be 'auto' or an integer, got {args.split!r}") from None
+    else:
+        split = "auto"
+    if args.steps is not None and args.steps < 1:
+        raise UsageError("--steps must be >= 1")
+    if args.stop_after is not None and args.stop_after < 1:
+        raise UsageError("--stop-after must be >= 1")
+    if args.chunk < 2:
+        raise UsageError(f"--chunk must be >= 2, got {args.chunk}")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(max(1, args.threads))
+    overrides = {"second_stage_lang": args.high_lang, "batch_size": args.batch_size}
+    req = TrainRequest(
+        datasets=list(args.dataset),
+        method=args.method,
+        chunk=args.chunk,
+        out=args.out,
+        split=split,
+        config=args.config,
+        steps=args.steps,
+        seed=args.seed,
+        resume=args.resume,
+        obs_keys=[k.strip() for k in args.obs_keys.split(",") if k.strip()] if args.obs_keys else None,
+        spectral_dims=parse_int_list(args.spectral_dims, "--spectral-dims") if args.spectral_dims else None,
+        language=args.language,
+        device=args.device,
+        overrides={k: v for k, v in overrides.items() if v is not None},
+        show_progress=not args.quiet,
+        stop_after=args.stop_after,
+    )
+    try:
+        res = train(req)
+    except (TrainError, DatasetError, CheckpointError, ConfigError) as exc:
+        raise CliError(str(exc)) from None
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
+    summary = res.to_json()
+    human = (
+        f"{res.method}: K={res.chunk} split={res.split} steps={res.steps} final_loss={res.final_loss:.4f}"
+        f" val_loss={res.val_loss if res.val_loss is None else round(res.val_loss, 4)} -> {res.checkpoint}"
+    )
+    emit(summary, args.json, human)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(_handler, build_parser().parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
