@@ -33,8 +33,28 @@ test: $(STAMP) lint
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow"
 
-demo: $(STAMP)
-	$(PY) -m csp_sim.demo
+# The main job, from demonstrations to a robot: record noisy expert demos of a precision task,
+# pick the frequency split, train a CSP policy (about a minute on 2 CPU cores), export it to
+# an ONNX bundle, serve it with csp-server, and drive the sim Panda over gRPC from csp-client.
+# Each step is a file target: a second run reuses data, checkpoint and bundle.
+DEMO      := demo_out
+DEMO_TASK := peg_insert
+BIN       := $(VENV)/bin
+
+$(DEMO)/$(DEMO_TASK).hdf5: | $(STAMP)
+	@mkdir -p $(DEMO)
+	$(BIN)/csp-sim record --task $(DEMO_TASK) --episodes 100 --noise low --seed 0 --out $@ --workers 2
+	$(BIN)/csp-sim spectrum --dataset $@ --chunk 16 --plot $(DEMO)/spectrum.png
+
+$(DEMO)/checkpoint/checkpoint.json: $(DEMO)/$(DEMO_TASK).hdf5
+	$(BIN)/csp-train --dataset $< --method csp --chunk 16 --split auto --config table_cpu \
+		--out $(DEMO)/checkpoint --seed 0 --threads 1
+
+$(DEMO)/bundle/manifest.json: $(DEMO)/checkpoint/checkpoint.json
+	$(BIN)/csp-export --checkpoint $(DEMO)/checkpoint --out $(DEMO)/bundle
+
+demo: $(DEMO)/bundle/manifest.json
+	$(PY) -m csp_client.demo --bundle $(DEMO)/bundle --task $(DEMO_TASK) --episodes 5 --out $(DEMO)
 
 bench: $(STAMP)
 	$(PY) bench/bench_spectral.py

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-PRESETS = ("tiny", "small", "paper")
+PRESETS = ("tiny", "small", "paper", "table_cpu")
 
 __all__ = ["CONFIG_DIR", "PRESETS", "ConfigError", "TrainConfig", "load_config"]
 

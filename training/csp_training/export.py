@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import io
+import logging
 import os
 import sys
 import warnings
@@ -127,7 +128,9 @@ def _export_graph(policy: Policy, role: str, path: Path, opset: int) -> None:
     example = tuple(_example_inputs(policy, 2, np.random.default_rng(0), coeff_low=role == "high"))
     batch = torch.export.Dim("batch", min=1, max=65536)
     log = io.StringIO()
-    # the exporter prints progress on stdout; a --json caller needs stdout clean
+    # the exporter prints progress on stdout (a --json caller needs stdout clean) and warns
+    # on stderr about every torchvision op it cannot register, which we never use
+    logging.getLogger("torch.onnx._internal.exporter._registration").setLevel(logging.ERROR)
     with contextlib.redirect_stdout(log), warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(
