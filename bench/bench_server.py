@@ -38,6 +38,7 @@ import onnxruntime as ort
 import zenoh
 
 from csp_core.bundle import load_language_table, read_manifest
+from csp_core.onnx_sessions import open_session
 from csp_protos.codec import make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.fixtures import FixtureConfig, build_bundle, free_port, sample_inputs
@@ -103,10 +104,7 @@ class Server:
 
 def bare_call(bundle: Path, n: int, intra: int) -> list[float]:
     m = read_manifest(bundle)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = intra
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    sess = ort.InferenceSession(str(bundle / m.graphs["fused"]), so, providers=["CPUExecutionProvider"])
+    sess = open_session(bundle / m.graphs["fused"], intra_op_threads=intra, shared_pool=False)
     state, images = sample_inputs(m)
     feeds = {f"obs.{k}": v[None] for k, v in {**state, **images}.items()}
     feeds["lang"] = load_language_table(bundle, m)[:1]

@@ -6,7 +6,7 @@
 #   docker compose --profile gpu up server-gpu           # the onnxruntime-gpu image instead
 #
 # The bundle directory (what csp-export wrote) is mounted read-only at /bundle; set
-# CSP_BUNDLE_DIR to choose it (default: artifacts/bundle in the repository). Ports are
+# CSP_BUNDLE_DIR to choose it (default: demo_out/bundle, what `make demo` writes). Ports are
 # published on the host's loopback only; put a token in CSP_TOKEN_FILE's file and uncomment the
 # secret lines to expose them further. Paths here are relative to this file (docker/).
 name: csp
@@ -19,7 +19,7 @@ x-server: &server
     # CSP_SERVER_TOKEN_FILE: /run/secrets/csp_token
   volumes:
     - type: bind
-      source: ${CSP_BUNDLE_DIR:-../artifacts/bundle}
+      source: ${CSP_BUNDLE_DIR:-../demo_out/bundle}
       target: /bundle
       read_only: true
   # secrets: [csp_token]

@@ -129,9 +129,9 @@ def test_time_chunk_bundle_has_only_the_fused_graph(runs, tmp_path, capsys):
 
 def test_onnx_policy_needs_no_torch_and_shares_one_thread_pool(bundle):
     code = (
-        "import sys; from csp_training import onnx_policy as op;"
+        "import sys; from csp_training import onnx_policy as op; from csp_core import onnx_sessions as s;"
         f"a = op.OnnxPolicy({str(bundle)!r}, 'stages'); b = op.OnnxPolicy({str(bundle)!r}, 'fused');"
-        "assert op._GLOBAL_POOL is True and op.session_options().use_per_session_threads is False;"
+        "assert s.shared_pool_sizes() is not None;"
         "assert 'torch' not in sys.modules, 'torch was imported'; print('ok')"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

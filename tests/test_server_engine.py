@@ -4,10 +4,10 @@ import asyncio
 import time
 
 import numpy as np
-import onnxruntime as ort
 import pytest
 
 from csp_core.bundle import read_manifest
+from csp_core.onnx_sessions import open_session
 from csp_server.engine import EngineConfig, InferRequest, LanguageTable, PolicyEngine, resolve_providers
 from csp_server.errors import ServeError
 from csp_server.fixtures import FixtureConfig, build_bundle
@@ -62,7 +62,7 @@ def test_staged_coarse_and_final_match_the_fused_graph_and_decode(bundle):
     np.testing.assert_allclose(final.actions, fused.actions, atol=1e-5)
     # the coarse chunk is exactly Manifest.decode(coeff_low, None, gripper) of the low stage
     feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
-    low = ort.InferenceSession(str(bundle / "low.onnx"))
+    low = open_session(bundle / "low.onnx", shared_pool=False)
     coeff_low, gripper = low.run(None, feeds)
     np.testing.assert_allclose(coarse.actions, m.decode(coeff_low, None, gripper)[0], atol=1e-5)
     assert not np.allclose(coarse.actions, final.actions)

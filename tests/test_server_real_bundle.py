@@ -5,10 +5,10 @@ Skipped without torch: the server itself never needs it, only this test's bundle
 
 import grpc
 import numpy as np
-import onnxruntime as ort
 import pytest
 
 from csp_core.bundle import load_language_table, read_manifest
+from csp_core.onnx_sessions import open_session
 from csp_protos.codec import decode_chunk, make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.config import ServerConfig
@@ -56,9 +56,7 @@ def test_exported_bundle_served_coarse_first_and_matches_the_fused_graph(bundle)
         unary = decode_chunk(stub.Infer(msg, timeout=10))["actions"]
     feeds = {f"obs.{k}": v[None] for k, v in {**state, **images}.items()}
     feeds["lang"] = load_language_table(bundle, m)[:1]
-    from csp_training.onnx_policy import session_options  # shares training's process-wide pools
-
-    fused = ort.InferenceSession(str(bundle / m.graphs["fused"]), session_options())
+    fused = open_session(bundle / m.graphs["fused"])
     fused = fused.run(["actions"], feeds)[0][0]
     np.testing.assert_allclose(final, fused, atol=1e-4)  # staged path + Manifest.decode
     np.testing.assert_allclose(unary, fused, atol=1e-5)  # fused path

@@ -54,9 +54,6 @@ __all__ = [
 
 log = logging.getLogger("csp_server.engine")
 
-_POOL_LOCK = threading.Lock()
-_pool_sizes: tuple[int, int] | None = None
-
 
 @dataclass
 class EngineConfig:
@@ -101,46 +98,6 @@ def resolve_providers(spec: str, available: Sequence[str]) -> list[str]:
     if "CPUExecutionProvider" not in out:
         out.append("CPUExecutionProvider")  # the fallback for ops an accelerator lacks
     return out
-
-
-def _global_pool(intra: int, inter: int) -> None:
-    """Create onnxruntime's process-wide thread pools once (later calls reuse them).
-
-    Someone else in the process (e.g. ``csp_training.onnx_policy``) may have created them
-    first; onnxruntime then refuses to resize them, and we simply share them.
-    """
-    global _pool_sizes
-    import onnxruntime as ort
-
-    with _POOL_LOCK:
-        if _pool_sizes is None:
-            try:
-                ort.set_global_thread_pool_sizes(intra, inter)
-            except Exception as exc:  # already created by other code in this process
-                log.info("using the existing onnxruntime global thread pools (%s)", exc)
-            _pool_sizes = (intra, inter)
-        elif _pool_sizes != (intra, inter):
-            log.warning(
-                "onnxruntime global thread pools already exist with sizes %s; keeping them", _pool_sizes
-            )
-
-
-def _open_session(path: Path, so: Any, providers: list[str]) -> Any:
-    """An InferenceSession; falls back to the global pools when other code in the process made them.
-
-    Once any code calls ``set_global_thread_pool_sizes``, onnxruntime refuses every session that
-    asks for its own threads, so a library user who asked for per-session threads gets the
-    shared pools instead of an error.
-    """
-    import onnxruntime as ort
-
-    try:
-        return ort.InferenceSession(str(path), sess_options=so, providers=providers)
-    except Exception as exc:
-        if "global thread pool" not in str(exc) or not so.use_per_session_threads:
-            raise
-        so.use_per_session_threads = False
-        return ort.InferenceSession(str(path), sess_options=so, providers=providers)
 
 
 class LanguageTable:
@@ -366,25 +323,24 @@ class PolicyEngine:
         """Create the sessions and warm them up (blocking; call from a worker thread)."""
         import onnxruntime as ort
 
+        from csp_core.onnx_sessions import open_session
+
         self.providers = resolve_providers(self.config.providers, ort.get_available_providers())
         if self.providers[0] != "CPUExecutionProvider" and hasattr(ort, "preload_dlls"):
             # onnxruntime-gpu[cuda,cudnn] ships the CUDA/cuDNN libraries as pip packages; this
             # makes them loadable without a CUDA base image (a no-op when the system has them).
             with contextlib.suppress(Exception):
                 ort.preload_dlls()
-        so = ort.SessionOptions()
-        if self.config.global_thread_pool:
-            _global_pool(self.config.intra_op_threads, self.config.inter_op_threads)
-            so.use_per_session_threads = False
-        else:
-            so.intra_op_num_threads = self.config.intra_op_threads
-            so.inter_op_num_threads = self.config.inter_op_threads
-        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        so.log_severity_level = 3
         for role, name in self.manifest.graphs.items():
             if role not in ("fused", "low", "high"):
                 continue
-            sess = _open_session(self.bundle_dir / name, so, self.providers)
+            sess = open_session(
+                self.bundle_dir / name,
+                providers=self.providers,
+                intra_op_threads=self.config.intra_op_threads,
+                inter_op_threads=self.config.inter_op_threads,
+                shared_pool=self.config.global_thread_pool,
+            )
             self._check_io(role, sess)
             self._sess[role] = sess
         self._warmup()

@@ -10,9 +10,10 @@ dict + instruction into graph inputs, and return physical action chunks.
   from the low stage alone (what a server can stream before the final chunk);
 * ``graph="fused_int8"`` runs the dynamically quantised fused graph when exported.
 
-All sessions of the process share one global intra-op thread pool: a server holding
-several bundles (or stage graphs) must not start a pool per session and oversubscribe the
-cores. The pool size is fixed by the first :class:`OnnxPolicy` created in the process.
+All sessions of the process share one global intra-op thread pool
+(:mod:`csp_core.onnx_sessions`): a process holding several bundles (or stage graphs) must
+not start a pool per session and oversubscribe the cores. The pool size is fixed by the
+first session opened in the process (``threads`` or ``CSP_ORT_THREADS``).
 """
 
 from __future__ import annotations
@@ -26,34 +27,9 @@ import numpy as np
 import onnxruntime as ort
 
 from csp_core.bundle import BundleError, Manifest, load_language_table, read_manifest
+from csp_core.onnx_sessions import open_session
 
-__all__ = ["OnnxPolicy", "session_options"]
-
-_GLOBAL_POOL: bool | None = None
-
-
-def session_options(threads: int | None = None) -> ort.SessionOptions:
-    """Session options on the process-wide thread pool (created on first use).
-
-    ``threads`` sizes the pool the first time (default: ``CSP_ORT_THREADS`` or all cores);
-    later calls reuse it. If the pool cannot be created (onnxruntime's environment already
-    exists), sessions fall back to their own pools.
-    """
-    global _GLOBAL_POOL
-    if _GLOBAL_POOL is None:
-        n = threads if threads is not None else int(os.environ.get("CSP_ORT_THREADS", "0"))
-        try:
-            ort.set_global_thread_pool_sizes(n, 1)
-            _GLOBAL_POOL = True
-        except Exception:  # pragma: no cover - depends on what ran before in the process
-            _GLOBAL_POOL = False
-    so = ort.SessionOptions()
-    if _GLOBAL_POOL:
-        so.use_per_session_threads = False
-    else:
-        so.intra_op_num_threads = threads or 0
-    so.log_severity_level = 3
-    return so
+__all__ = ["OnnxPolicy"]
 
 
 class OnnxPolicy:
@@ -71,12 +47,9 @@ class OnnxPolicy:
         if missing:
             have = ", ".join(sorted(self.manifest.graphs))
             raise BundleError(f"{self.root}: bundle has no {'/'.join(missing)} graph (has: {have})")
-        so = session_options(threads)
+        n = threads if threads is not None else int(os.environ.get("CSP_ORT_THREADS", "0"))
         self.sessions: dict[str, ort.InferenceSession] = {
-            r: ort.InferenceSession(
-                str(self.root / self.manifest.graphs[r]), so, providers=["CPUExecutionProvider"]
-            )
-            for r in roles
+            r: open_session(self.root / self.manifest.graphs[r], intra_op_threads=n) for r in roles
         }
         self._inputs = {r: [i.name for i in s.get_inputs()] for r, s in self.sessions.items()}
         self._index = {text: i for i, text in enumerate(self.manifest.instructions)}
