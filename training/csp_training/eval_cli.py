@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, progress, run
 
@@ -34,9 +35,12 @@ def _handler(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise UsageError("--episodes must be >= 1")
-    bar = progress(total=args.episodes, desc=f"eval {args.task}", enable=not args.quiet)
+    bar: Any = None  # created at the first finished episode, so load errors print alone
 
     def tick(done: int, total: int, ok: int) -> None:
+        nonlocal bar
+        if bar is None:
+            bar = progress(total=total, desc=f"eval {args.task}", enable=not args.quiet)
         if hasattr(bar, "update"):
             bar.update(1)
             bar.set_postfix(success=f"{ok}/{done}")
