@@ -14,8 +14,7 @@ from csp_core import cli
 from csp_core.dataset import DatasetError, DatasetFile
 from csp_core.noise import NOISE_CHOICES
 from csp_core.split_selection import DEFAULT_SNAP_VALUES, episode_chunks, mean_power_spectrum, select_split
-
-CAMERAS = ("agentview", "eye_in_hand")
+from csp_sim.cameras import CAMERA_NAMES
 
 
 def _positive(text: str) -> int:
@@ -74,8 +73,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     out = _writable_out(args.out, "--out")
     cameras = [c for c in (args.cameras.split(",") if args.cameras else []) if c]
     for c in cameras:
-        if c not in CAMERAS:
-            raise cli.UsageError(f"unknown camera {c!r}; choose from {', '.join(CAMERAS)}")
+        if c not in CAMERA_NAMES:
+            raise cli.UsageError(f"unknown camera {c!r}; choose from {', '.join(CAMERA_NAMES)}")
     bar = cli.progress(total=args.episodes, desc=f"record {args.task} ({args.noise})", enable=not args.quiet)
     kept = [0]
 
@@ -222,7 +221,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--noise", choices=NOISE_CHOICES, default="none")
     r.add_argument("--out", required=True, help="output .hdf5 (written atomically)")
-    r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {', '.join(CAMERAS)}")
+    cams = ", ".join(CAMERA_NAMES)
+    r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {cams}")
     r.add_argument("--image-size", type=_positive, default=96)
     r.add_argument("--workers", type=_positive, default=1, help="parallel processes")
     r.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -188,10 +188,6 @@ def _worker_run(job: tuple[int, str, int]) -> EpisodeRecord:
     return record_episode(_WORKER_ENV, seed, noise, nseed)
 
 
-def default_workers() -> int:
-    return max(1, min(2, os.cpu_count() or 1))
-
-
 def record_dataset(
     *,
     task: str,
