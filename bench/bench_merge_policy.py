@@ -19,7 +19,9 @@ import time
 import urllib.request
 from pathlib import Path
 
-from csp_server.fixtures import free_port
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: synthetic bundles
+
+from support import free_port
 
 MERGES = ("replace", "crossfade", "ensemble", "spectral")
 

@@ -10,7 +10,7 @@ One run, medians, same bundle for every figure:
 3. aggregate throughput with 1, 4, 8, 16 concurrent closed-loop clients (each its own session,
    gRPC Infer), batching on (``--max-batch 16``) vs off (``--max-batch 1``).
 
-Without ``--bundle`` it builds :mod:`csp_server.fixtures` bundles: ``small`` (MLP 128 x 2
+Without ``--bundle`` it builds :mod:`support` bundles: ``small`` (MLP 128 x 2
 per stage, no image: the size of training's ``small`` preset) and ``paper`` (256 x 8 per
 stage plus a 64x64 camera: where compute, not transport, dominates). The server and the
 clients share the machine's cores, as they would on a robot's computer.
@@ -41,7 +41,11 @@ from csp_core.bundle import load_language_table, read_manifest
 from csp_core.onnx_sessions import open_session
 from csp_protos.codec import make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
-from csp_server.fixtures import FixtureConfig, build_bundle, free_port, sample_inputs
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: synthetic bundles
+
+from support import FixtureConfig, build_bundle, free_port, sample_inputs
+
 from csp_server.zenoh_transport import zenoh_config
 
 PRESETS = {

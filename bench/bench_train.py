@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from csp_core.runtime import BundleRuntime
 from csp_training.checkpoint import save_checkpoint
 from csp_training.config import load_config
 from csp_training.export import _example_inputs, _Graph, export_bundle
-from csp_training.onnx_policy import OnnxPolicy
 from csp_training.synthetic import record_synthetic
 from csp_training.trainer import TrainRequest, _Batches, _take, _tensors, prepare
 
@@ -78,7 +78,7 @@ def percentiles(times: list[float]) -> dict[str, float]:
 def latency(policy, bundle: Path, iters: int) -> dict:
     policy.eval()
     graph = _Graph(policy, "fused").eval()
-    onnx = OnnxPolicy(bundle, "fused")
+    onnx = BundleRuntime(bundle, "fused")
     out = {}
     rng = np.random.default_rng(0)
     for b in (1, 8):

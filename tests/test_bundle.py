@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from csp_core.bundle import BundleError, Manifest, ObservationSpec, read_manifest, write_manifest
+from csp_core.bundle import BundleError, Manifest, read_manifest, write_manifest
+from csp_core.contract import ObservationField
 from csp_core.spectral import dct
 
 
@@ -17,7 +18,7 @@ def manifest(k=16, split=4):
         action_dim=7,
         spectral_dims=list(range(6)),
         control_hz=20.0,
-        observation=[ObservationSpec("robot0_eef_pos", (3,), "float32")],
+        observation=[ObservationField("robot0_eef_pos", (3,), "float32")],
         normalization={
             "coeff_mean": np.zeros((k, 6)).tolist(),
             "coeff_std": np.ones((k, 6)).tolist(),

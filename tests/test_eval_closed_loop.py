@@ -110,3 +110,35 @@ def test_paper_table_pools_seeds_into_one_wilson_interval_per_cell():
     assert "| method | peg_insert / none | peg_insert / low |" in md
     assert f"| csp | 100 [93–100] | 85 [{100 * lo:.0f}–{100 * hi:.0f}] |" in md
     assert "| time_chunk | – | 20 [" in md
+
+
+SPELLINGS = [
+    "reach the red target and close the gripper",
+    "  Reach the RED target and close the gripper. ",
+    "reach the red target",
+    "fly",
+]
+
+
+def test_eval_and_the_server_accept_and_refuse_the_same_instruction_spellings(bundles, capsys):
+    """csp-eval --instruction runs a spelling exactly as csp-server would take it."""
+    from csp_server.engine import EngineConfig, PolicyEngine
+    from csp_server.errors import ServeError
+
+    engine = PolicyEngine(bundles["trained"], EngineConfig(warmup_iters=1))
+    argv = ["--bundle", str(bundles["trained"]), "--task", "point_reach", "--episodes", "1", "--quiet"]
+    for text in SPELLINGS:
+        try:
+            engine.sessions.touch("robot", text, 0)
+            server_ok = True
+        except ServeError as exc:
+            assert exc.code == "INVALID_ARGUMENT" and exc.field == "instruction"
+            server_ok = False
+        code = main([*argv, "--json", "--instruction", text])
+        out, err = capsys.readouterr()
+        assert code == (0 if server_ok else 1), (text, err)
+        if server_ok:
+            assert json.loads(out.strip().splitlines()[-1])["instruction"] == text
+        else:
+            assert err.strip().splitlines()[-1].startswith("error: unknown instruction")
+    assert [t for t in SPELLINGS if engine.sessions.language.normalize(t) == SPELLINGS[0]] == SPELLINGS[:2]

@@ -10,10 +10,10 @@ import onnx
 import pytest
 
 from csp_core.bundle import read_manifest
+from csp_core.runtime import BundleRuntime
 from csp_core.spectral import dct
 from csp_training.export import export_bundle
 from csp_training.export_cli import main
-from csp_training.onnx_policy import OnnxPolicy
 from csp_training.synthetic import PointReachEnv, record_synthetic
 from csp_training.trainer import TrainRequest, train
 
@@ -89,7 +89,7 @@ def test_bundle_holds_self_contained_graphs_with_the_contract_io(bundle, capsys)
 def test_parity_is_reported_and_stage_graphs_chain_to_the_fused_graph(exported, bundle):
     res = exported[1]
     assert 0 <= res.parity_max_abs_err <= 1e-4 and set(res.parity) == {"fused", "stages"}
-    fused, stages = OnnxPolicy(bundle, "fused"), OnnxPolicy(bundle, "stages")
+    fused, stages = BundleRuntime(bundle, "fused"), BundleRuntime(bundle, "stages")
     env = PointReachEnv(cameras=("agentview",), image_size=16)
     obs = [env.reset(s) for s in range(3)]
     batch = {k: np.stack([o[k] for o in obs]) for k in KEYS}
@@ -113,7 +113,7 @@ def test_parity_is_reported_and_stage_graphs_chain_to_the_fused_graph(exported, 
 def test_int8_graph_runs_close_to_fp32(bundle):
     env = PointReachEnv(cameras=("agentview",), image_size=16)
     obs = {k: v for k, v in env.reset(0).items() if k in KEYS}
-    q, f = OnnxPolicy(bundle, "fused_int8"), OnnxPolicy(bundle, "fused")
+    q, f = BundleRuntime(bundle, "fused_int8"), BundleRuntime(bundle, "fused")
     assert (bundle / "policy.int8.onnx").stat().st_size < (bundle / "policy.onnx").stat().st_size
     assert np.max(np.abs(q(obs, "other") - f(obs, "other"))) < 0.5  # quantised, not identical
 
@@ -127,10 +127,10 @@ def test_time_chunk_bundle_has_only_the_fused_graph(runs, tmp_path, capsys):
     assert "coeff_mean" not in m.normalization and len(m.normalization["action_mean"]) == 7
 
 
-def test_onnx_policy_needs_no_torch_and_shares_one_thread_pool(bundle):
+def test_bundle_runtime_needs_no_torch_and_shares_one_thread_pool(bundle):
     code = (
-        "import sys; from csp_training import onnx_policy as op; from csp_core import onnx_sessions as s;"
-        f"a = op.OnnxPolicy({str(bundle)!r}, 'stages'); b = op.OnnxPolicy({str(bundle)!r}, 'fused');"
+        "import sys; from csp_core import runtime as rt; from csp_core import onnx_sessions as s;"
+        f"a = rt.BundleRuntime({str(bundle)!r}, 'stages'); b = rt.BundleRuntime({str(bundle)!r}, 'fused');"
         "assert s.shared_pool_sizes() is not None;"
         "assert 'torch' not in sys.modules, 'torch was imported'; print('ok')"
     )

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from csp_core.contract import ObservationField, PolicySpec, Stage
 from csp_protos import _generate
 from csp_protos.codec import (
     CodecError,
-    FieldSpec,
     Limits,
     ObservationSchema,
     decode_chunk,
@@ -19,6 +19,8 @@ from csp_protos.codec import (
     image_header_size,
     make_observation,
     pb,
+    spec_from_proto,
+    spec_to_proto,
     to_tensor,
 )
 
@@ -93,8 +95,8 @@ def test_image_refusals():
 
 SCHEMA = ObservationSchema(
     [
-        FieldSpec("pos", (3,), np.dtype("float32"), False),
-        FieldSpec("cam", (8, 8, 3), np.dtype("uint8"), True),
+        ObservationField("pos", (3,), "float32"),
+        ObservationField("cam", (8, 8, 3), "uint8"),
     ]
 )
 
@@ -144,8 +146,45 @@ def test_decode_chunk():
     to_tensor(np.ones((4, 2), np.float32), msg.actions)
     to_tensor(np.ones((1, 1), np.float32), msg.coeff_low)
     d = decode_chunk(pb.ActionChunk.FromString(msg.SerializeToString()))
-    assert d["start_tick"] == 7 and d["stage"] == "COARSE" and d["actions"].shape == (4, 2)
-    assert "coeff_low" in d and "coeff_high" not in d
+    assert d.start_tick == 7 and d.stage is Stage.COARSE and d.actions.shape == (4, 2)
+    assert d.coeff_low is not None and d.coeff_high is None
+    for bad, pattern in [
+        (np.ones(4, np.float32), r"actions: expected a \(K, A\) float tensor"),
+        (np.array([[0.0, np.inf]], np.float32), "actions: contains NaN or inf"),
+    ]:
+        to_tensor(bad, msg.actions)
+        with pytest.raises(CodecError, match=pattern):
+            decode_chunk(msg)
+
+
+def test_policy_spec_round_trip_and_contradictions():
+    spec = PolicySpec(
+        chunk=16,
+        control_hz=20.0,
+        action_dim=7,
+        split=4,
+        spectral_dims=tuple(range(6)),
+        gripper_dims=(6,),
+        observation=(ObservationField("pos", (3,)), ObservationField("cam", (8, 8, 3), "uint8")),
+        instructions=("press the C key",),
+        method="csp",
+        coarse_available=True,
+        max_batch=8,
+        action_names=("vx",),
+    )
+    assert spec_from_proto(pb.PolicySpec.FromString(spec_to_proto(spec).SerializeToString())) == spec
+    msg = spec_to_proto(spec)
+    msg.observation[1].is_image = False  # a uint8 (H, W, 3) field is an image: one rule
+    with pytest.raises(CodecError, match=r"spec\.observation\[1\]: is_image=False contradicts"):
+        spec_from_proto(msg)
+    msg = spec_to_proto(spec)
+    msg.observation[0].dtype = pb.UINT8  # uint8 must be (H, W, 3)
+    with pytest.raises(CodecError, match=r"uint8 fields are \(H, W, 3\) RGB images"):
+        spec_from_proto(msg)
+    msg = spec_to_proto(spec)
+    msg.split = 16
+    with pytest.raises(CodecError, match="split 16 not in"):
+        spec_from_proto(msg)
 
 
 def test_wire_names_stay_csp_v1_and_generated_code_is_current(tmp_path):

@@ -10,13 +10,13 @@ import threading
 import grpc
 import httpx
 import pytest
+from support import FixtureConfig, build_bundle, free_port, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_core.cli import UsageError
 from csp_protos.codec import make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.config import ServerConfig, load_config, parse_hostport
-from csp_server.fixtures import FixtureConfig, build_bundle, free_port, sample_inputs
 
 
 @pytest.fixture(scope="module")

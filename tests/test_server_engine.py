@@ -5,12 +5,14 @@ import time
 
 import numpy as np
 import pytest
+from support import FixtureConfig, build_bundle
 
 from csp_core.bundle import read_manifest
+from csp_core.contract import InstructionError, InstructionTable
+from csp_core.onnx_backend import resolve_providers
 from csp_core.onnx_sessions import open_session
-from csp_server.engine import EngineConfig, InferRequest, LanguageTable, PolicyEngine, resolve_providers
+from csp_server.engine import EngineConfig, InferRequest, PolicyEngine
 from csp_server.errors import ServeError
-from csp_server.fixtures import FixtureConfig, build_bundle
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +50,7 @@ def test_staged_coarse_and_final_match_the_fused_graph_and_decode(bundle):
     m = read_manifest(bundle)
     rng = np.random.default_rng(1)
     obs = observation(rng, m)
-    lang = LanguageTable(m.instructions, np.load(bundle / "language.npy")).embed("press the G key")
+    lang = InstructionTable(m.instructions, np.load(bundle / "language.npy")).embed("press the G key")
 
     async def body(eng):
         fused = await eng.infer(InferRequest(obs, lang))
@@ -128,11 +130,11 @@ def test_fused_only_bundle_serves_final_chunks_even_when_coarse_is_asked(tmp_pat
 def test_language_table_and_sessions(bundle):
     m = read_manifest(bundle)
     table = np.load(bundle / "language.npy")
-    lt = LanguageTable(m.instructions, table)
+    lt = InstructionTable(m.instructions, table)
     np.testing.assert_array_equal(lt.embed("  Press the G   key. "), table[1])
-    with pytest.raises(ServeError, match=r"instruction: unknown instruction 'fly'") as info:
+    with pytest.raises(InstructionError, match=r"unknown instruction 'fly'") as info:
         lt.embed("fly")
-    assert info.value.code == "INVALID_ARGUMENT"
+    assert info.value.field == "instruction"
 
     async def body(eng):
         _, first = eng.sessions.touch("robot", "press the G key", 1)
@@ -170,3 +172,41 @@ def test_provider_resolution():
         resolve_providers("cuda", ["CPUExecutionProvider"])
     with pytest.raises(ValueError, match="unknown execution provider"):
         resolve_providers("tpu", gpu)
+
+
+def test_sessions_validate_before_they_store_and_stay_bounded(bundle):
+    """A flood of distinct or oversized session ids costs bounded memory (issue: 130 -> 266 MB)."""
+    import tracemalloc
+
+    from csp_server.sessions import MAX_INSTRUCTION_BYTES, MAX_SESSION_ID_BYTES, Sessions
+
+    m = read_manifest(bundle)
+    sessions = Sessions(InstructionTable(m.instructions, np.load(bundle / "language.npy")), max_sessions=1000)
+    for bad_id, bad_text, field in [
+        ("x" * (MAX_SESSION_ID_BYTES + 1), m.instructions[0], "session_id"),
+        ("é" * (MAX_SESSION_ID_BYTES // 2 + 1), m.instructions[0], "session_id"),  # bytes, not characters
+        ("ok", "a" * (MAX_INSTRUCTION_BYTES + 1), "instruction"),
+        ("ok", "fly", "instruction"),
+    ]:
+        with pytest.raises(ServeError) as info:
+            sessions.touch(bad_id, bad_text, 0)
+        assert info.value.code == "INVALID_ARGUMENT" and info.value.field == field
+        assert len(info.value.detail) < 300  # the bad value is not echoed in full
+    assert len(sessions) == 0  # refused requests created nothing
+
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for i in range(10_000):
+        sessions.touch(f"robot-{i}", m.instructions[i % 2], i)
+    for _ in range(100):
+        with pytest.raises(ServeError):
+            sessions.touch("z" * (1 << 20), m.instructions[0], 0)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert len(sessions) == 1000 and sessions.evicted == 9000
+    assert grown < 2 << 20, f"{grown / 1e6:.1f} MB kept by 1000 sessions"
+    # least recently used goes first: an active robot survives a flood of newcomers
+    sessions.touch("robot-9000", "", 1)
+    for i in range(999):
+        sessions.touch(f"new-{i}", m.instructions[0], 0)
+    assert sessions.get("robot-9000") is not None and sessions.get("robot-9001") is None

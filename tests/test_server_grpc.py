@@ -9,12 +9,12 @@ import grpc
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from support import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import decode_chunk, encode_image, make_observation, pb, to_tensor
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.config import ServerConfig
-from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 
 @pytest.fixture(scope="module")
@@ -67,14 +67,14 @@ def test_spec_describes_the_bundle(stub, bundle):
 def test_infer_returns_the_final_chunk(stub, bundle):
     msg = obs_msg(bundle, session_id="robot-a", tick=42, request_id=9, return_coefficients=True)
     chunk = decode_chunk(stub.Infer(msg, timeout=5))
-    assert chunk["stage"] == "FINAL" and chunk["start_tick"] == 42 and chunk["request_id"] == 9
-    assert chunk["actions"].shape == (16, 7) and np.isfinite(chunk["actions"]).all()
-    assert chunk["coeff_low"].shape == (4, 6) and chunk["coeff_high"].shape == (12, 6)
-    assert chunk["session_id"] == "robot-a" and chunk["timings"]["batch_size"] >= 1
+    assert chunk.stage.name == "FINAL" and chunk.start_tick == 42 and chunk.request_id == 9
+    assert chunk.actions.shape == (16, 7) and np.isfinite(chunk.actions).all()
+    assert chunk.coeff_low.shape == (4, 6) and chunk.coeff_high.shape == (12, 6)
+    assert chunk.session_id == "robot-a" and chunk.timings.batch_size >= 1
     # same observation, same answer; the session remembers its instruction
     msg.instruction = ""
     again = decode_chunk(stub.Infer(msg, timeout=5))
-    np.testing.assert_allclose(again["actions"], chunk["actions"], atol=1e-6)
+    np.testing.assert_allclose(again.actions, chunk.actions, atol=1e-6)
 
 
 def test_stream_sends_coarse_then_final_and_survives_a_bad_observation(stub, bundle):

@@ -5,13 +5,13 @@ import asyncio
 import grpc
 import httpx
 import pytest
+from support import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import make_observation
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.app import ServerApp
 from csp_server.config import ServerConfig
-from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 
 @pytest.fixture(scope="module")

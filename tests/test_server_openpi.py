@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+from support import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_server.config import ServerConfig
 from csp_server.errors import ServeError
-from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, sample_inputs
 from csp_server.openpi_transport import pack, unpack
 
 websocket_client_policy = pytest.importorskip(

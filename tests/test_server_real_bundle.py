@@ -6,13 +6,13 @@ Skipped without torch: the server itself never needs it, only this test's bundle
 import grpc
 import numpy as np
 import pytest
+from support import ServerThread, sample_inputs
 
 from csp_core.bundle import load_language_table, read_manifest
 from csp_core.onnx_sessions import open_session
 from csp_protos.codec import decode_chunk, make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.config import ServerConfig
-from csp_server.fixtures import ServerThread, sample_inputs
 
 pytest.importorskip("torch", reason="exporting a real bundle needs the train extra")
 pytestmark = pytest.mark.slow
@@ -52,8 +52,8 @@ def test_exported_bundle_served_coarse_first_and_matches_the_fused_graph(bundle)
         )
         replies = list(stub.StreamInfer(iter([msg]), timeout=10))
         assert [pb.Stage.Name(r.chunk.stage) for r in replies] == ["COARSE", "FINAL"]
-        final = decode_chunk(replies[-1].chunk)["actions"]
-        unary = decode_chunk(stub.Infer(msg, timeout=10))["actions"]
+        final = decode_chunk(replies[-1].chunk).actions
+        unary = decode_chunk(stub.Infer(msg, timeout=10)).actions
     feeds = {f"obs.{k}": v[None] for k, v in {**state, **images}.items()}
     feeds["lang"] = load_language_table(bundle, m)[:1]
     fused = open_session(bundle / m.graphs["fused"])

@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 import zenoh
+from support import FixtureConfig, ServerThread, build_bundle, free_port, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import decode_chunk, make_observation, pb, to_tensor
 from csp_server.config import ServerConfig
-from csp_server.fixtures import FixtureConfig, ServerThread, build_bundle, free_port, sample_inputs
 from csp_server.zenoh_transport import zenoh_config
 
 
@@ -86,8 +86,8 @@ def test_query_reply_coarse_then_final_and_spec(served, bundle):
         session, "csp/infer", obs(bundle, coarse_first=True, request_id=3).SerializeToString(), want=2
     )
     chunks = [decode_chunk(pb.ActionChunk.FromString(b)) for ok, b in replies if ok]
-    assert [c["stage"] for c in chunks] == ["COARSE", "FINAL"]
-    assert all(c["request_id"] == 3 and c["actions"].shape == (16, 7) for c in chunks)
+    assert [c.stage.name for c in chunks] == ["COARSE", "FINAL"]
+    assert all(c.request_id == 3 and c.actions.shape == (16, 7) for c in chunks)
 
 
 def test_query_errors_are_reply_errors_naming_the_field(served, bundle):

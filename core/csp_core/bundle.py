@@ -1,4 +1,4 @@
-"""Policy bundles (CONTRACTS §4): what ``csp-export`` writes and ``csp-server`` loads.
+"""Policy bundles (docs/interfaces.md §4): what ``csp-export`` writes and ``csp-server`` loads.
 
 A bundle is a directory::
 
@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from csp_core.contract import ObservationField, PolicySpec
 from csp_core.spectral import idct, merge_coefficients
 
 SCHEMA_VERSION = 1
@@ -43,7 +44,6 @@ __all__ = [
     "SCHEMA_VERSION",
     "BundleError",
     "Manifest",
-    "ObservationSpec",
     "load_language_table",
     "read_manifest",
     "write_manifest",
@@ -52,17 +52,6 @@ __all__ = [
 
 class BundleError(ValueError):
     """A bundle directory is missing, incomplete or from an incompatible version."""
-
-
-@dataclass(frozen=True)
-class ObservationSpec:
-    key: str
-    shape: tuple[int, ...]
-    dtype: str  # "float32" or "uint8"
-
-    @property
-    def is_image(self) -> bool:
-        return self.dtype == "uint8" and len(self.shape) == 3
 
 
 @dataclass
@@ -75,7 +64,7 @@ class Manifest:
     action_dim: int
     spectral_dims: list[int]
     control_hz: float
-    observation: list[ObservationSpec]
+    observation: list[ObservationField]
     normalization: dict[str, Any]  # coeff_mean/coeff_std (K, S); gripper_mean/gripper_std (G,); obs stats
     language: dict[str, Any]  # encoder, dim, instructions (list[str]), file
     graphs: dict[str, str]  # role ("fused", "low", "high") -> file name
@@ -91,6 +80,30 @@ class Manifest:
     @property
     def instructions(self) -> list[str]:
         return list(self.language.get("instructions", []))
+
+    @property
+    def has_stages(self) -> bool:
+        """Stage graphs present: a coarse chunk can be computed before the final one."""
+        return "low" in self.graphs and "high" in self.graphs and self.split is not None
+
+    def spec(self, max_batch: int = 0) -> PolicySpec:
+        """The policy as a server announces it (``GetSpec``)."""
+        names = self.extra.get("action_names") or self.extra.get("action_layout") or []
+        return PolicySpec(
+            chunk=self.chunk,
+            control_hz=self.control_hz,
+            action_dim=self.action_dim,
+            split=self.split or 0,
+            spectral_dims=tuple(self.spectral_dims),
+            gripper_dims=tuple(self.gripper_dims),
+            observation=tuple(self.observation),
+            instructions=tuple(self.instructions),
+            method=self.method,
+            model_version=self.model_version,
+            coarse_available=self.has_stages,
+            max_batch=max_batch,
+            action_names=tuple(str(n) for n in names) if isinstance(names, list) else (),
+        )
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -111,7 +124,7 @@ class Manifest:
                 )
             obs = d["observation"]
             specs = [
-                ObservationSpec(k, tuple(int(x) for x in obs["shapes"][k]), str(obs["dtypes"][k]))
+                ObservationField(k, tuple(int(x) for x in obs["shapes"][k]), str(obs["dtypes"][k]))
                 for k in obs["keys"]
             ]
             m = Manifest(
@@ -149,9 +162,6 @@ class Manifest:
             )
         if not self.graphs:
             raise BundleError(f"{where}: no graphs listed")
-        for o in self.observation:
-            if o.dtype not in ("float32", "uint8"):
-                raise BundleError(f"{where}: observation {o.key!r} has unsupported dtype {o.dtype!r}")
 
     # -- decoding -------------------------------------------------------------------------
     def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""What every console script shares (CONTRACTS §2).
+"""What every console script shares (docs/interfaces.md §2).
 
 * exit 0 on success, 2 on usage errors, 1 on runtime errors;
 * errors are one line ``error: ...`` on stderr, a traceback only with ``--debug``;

@@ -1,4 +1,4 @@
-"""Demonstration files in the robomimic / LIBERO HDF5 layout (CONTRACTS §3).
+"""Demonstration files in the robomimic / LIBERO HDF5 layout (docs/interfaces.md §3).
 
 One file per task::
 

@@ -4,7 +4,7 @@ onnxruntime's global thread pool is process-wide for real: once created, every l
 session in the process must opt out of per-session threads or onnxruntime refuses it. And
 on a small CPU the pool matters: two sessions with private spinning pools were measured
 about 2x slower on 2 cores than the same sessions sharing one. So the server's engine, the
-training side's :class:`csp_training.onnx_policy.OnnxPolicy` and the tests all open
+bundle runtime (:class:`csp_core.runtime.BundleRuntime`) and the tests all open
 sessions here, and the policy is simple:
 
 * ``shared_pool=True`` (the default): create the process-wide pools once (sized by the

@@ -25,16 +25,19 @@ from typing import Any
 
 import numpy as np
 
+from csp_core.contract import ObservationField, PolicySpec, Stage
+
 try:
     from csp_protos.v1 import policy_pb2 as pb
 except ImportError as exc:  # pragma: no cover - only on a checkout that was never built
     raise ImportError(str(exc)) from None
 
 __all__ = [
+    "ChunkMessage",
     "CodecError",
-    "FieldSpec",
     "Limits",
     "ObservationSchema",
+    "Timings",
     "decode_chunk",
     "decode_image",
     "dtype_from_proto",
@@ -44,6 +47,8 @@ __all__ = [
     "image_header_size",
     "make_observation",
     "pb",
+    "spec_from_proto",
+    "spec_to_proto",
     "to_tensor",
 ]
 
@@ -241,37 +246,74 @@ def decode_image(
     return img
 
 
+# -- policy spec ----------------------------------------------------------------------------
+def spec_to_proto(spec: PolicySpec) -> pb.PolicySpec:
+    """:class:`csp_core.contract.PolicySpec` -> ``csp.v1.PolicySpec`` (what ``GetSpec`` sends)."""
+    return pb.PolicySpec(
+        method=spec.method,
+        chunk=spec.chunk,
+        split=spec.split,
+        control_hz=spec.control_hz,
+        action_dim=spec.action_dim,
+        spectral_dims=spec.spectral_dims,
+        gripper_dims=spec.gripper_dims,
+        observation=[
+            pb.ObservationField(
+                key=f.key, dtype=dtype_to_proto(f.dtype), shape=list(f.shape), is_image=f.is_image
+            )
+            for f in spec.observation
+        ],
+        instructions=spec.instructions,
+        model_version=spec.model_version,
+        coarse_available=spec.coarse_available,
+        max_batch=spec.max_batch,
+        action_names=spec.action_names,
+    )
+
+
+def spec_from_proto(msg: pb.PolicySpec) -> PolicySpec:
+    """``csp.v1.PolicySpec`` -> :class:`PolicySpec`; a spec that breaks the contract (an
+    image flag that disagrees with its dtype, a bad dimension) is a :class:`CodecError`."""
+    fields = []
+    for i, f in enumerate(msg.observation):
+        where = f"spec.observation[{i}]"
+        dtype = dtype_from_proto(f.dtype, where).name
+        try:
+            field = ObservationField(f.key, tuple(int(s) for s in f.shape), dtype)
+        except ValueError as exc:
+            raise CodecError(where, str(exc)) from None
+        if field.is_image != bool(f.is_image):
+            raise CodecError(where, f"is_image={f.is_image} contradicts dtype {dtype} of {f.key!r}")
+        fields.append(field)
+    try:
+        return PolicySpec(
+            chunk=int(msg.chunk),
+            control_hz=float(msg.control_hz),
+            action_dim=int(msg.action_dim),
+            split=int(msg.split),
+            spectral_dims=tuple(int(d) for d in msg.spectral_dims),
+            gripper_dims=tuple(int(d) for d in msg.gripper_dims),
+            observation=tuple(fields),
+            instructions=tuple(msg.instructions),
+            method=msg.method,
+            model_version=msg.model_version,
+            coarse_available=bool(msg.coarse_available),
+            max_batch=int(msg.max_batch),
+            action_names=tuple(msg.action_names),
+        )
+    except ValueError as exc:
+        raise CodecError("spec", str(exc)) from None
+
+
 # -- observations ---------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FieldSpec:
-    key: str
-    shape: tuple[int, ...]
-    dtype: np.dtype
-    is_image: bool
-
-
 class ObservationSchema:
-    """What a policy expects: per key its shape and dtype. Built from a manifest or a spec."""
+    """What a policy expects: per key its shape and dtype, from the policy's fields."""
 
-    def __init__(self, fields: Iterable[FieldSpec]) -> None:
-        self.fields: dict[str, FieldSpec] = {f.key: f for f in fields}
+    def __init__(self, fields: Iterable[ObservationField]) -> None:
+        self.fields: dict[str, ObservationField] = {f.key: f for f in fields}
+        self._dtypes = {k: f.np_dtype for k, f in self.fields.items()}
         self.state_keys = [k for k, f in self.fields.items() if not f.is_image]
         self.image_keys = [k for k, f in self.fields.items() if f.is_image]
-
-    @classmethod
-    def from_manifest(cls, manifest: Any) -> ObservationSchema:
-        """From a :class:`csp_core.bundle.Manifest` (duck-typed: ``.observation`` specs)."""
-        return cls(
-            FieldSpec(o.key, tuple(o.shape), np.dtype(o.dtype), bool(o.is_image))
-            for o in manifest.observation
-        )
-
-    @classmethod
-    def from_spec(cls, spec: pb.PolicySpec) -> ObservationSchema:
-        return cls(
-            FieldSpec(f.key, tuple(int(s) for s in f.shape), dtype_from_proto(f.dtype, f.key), f.is_image)
-            for f in spec.observation
-        )
 
     def _check_keys(self, given: Iterable[str], expected: list[str], prefix: str) -> None:
         given_set = set(given)
@@ -286,11 +328,12 @@ class ObservationSchema:
         """Check one array against its spec. ``cast=True`` accepts any real dtype (openpi
         clients send float64) and converts; otherwise the dtype must match exactly."""
         spec = self.fields[key]
+        want = self._dtypes[key]
         a = np.asarray(array)
-        if a.dtype != spec.dtype:
-            if not cast or a.dtype.kind not in "biuf" or (spec.dtype.kind == "u" and a.dtype.kind == "f"):
-                raise CodecError(field, f"dtype {a.dtype.name}, expected {spec.dtype.name}")
-            a = a.astype(spec.dtype)
+        if a.dtype != want:
+            if not cast or a.dtype.kind not in "biuf" or (want.kind == "u" and a.dtype.kind == "f"):
+                raise CodecError(field, f"dtype {a.dtype.name}, expected {want.name}")
+            a = a.astype(want)
         if a.shape != spec.shape:
             raise CodecError(field, f"shape {list(a.shape)}, expected {list(spec.shape)}")
         if a.dtype.kind == "f" and not np.isfinite(a).all():
@@ -348,24 +391,49 @@ def make_observation(
     return msg
 
 
-def decode_chunk(msg: pb.ActionChunk) -> dict[str, Any]:
-    """``ActionChunk`` -> plain dict with numpy arrays (``coeff_*`` only when present)."""
-    out: dict[str, Any] = {
-        "start_tick": int(msg.start_tick),
-        "actions": from_tensor(msg.actions, "actions"),
-        "stage": pb.Stage.Name(msg.stage),
-        "model_version": msg.model_version,
-        "session_id": msg.session_id,
-        "request_id": int(msg.request_id),
-        "timings": {
-            "queue_ms": msg.timings.queue_ms,
-            "infer_ms": msg.timings.infer_ms,
-            "total_ms": msg.timings.total_ms,
-            "batch_size": int(msg.timings.batch_size),
-        },
-    }
-    if msg.HasField("coeff_low"):
-        out["coeff_low"] = from_tensor(msg.coeff_low, "coeff_low")
-    if msg.HasField("coeff_high"):
-        out["coeff_high"] = from_tensor(msg.coeff_high, "coeff_high")
-    return out
+@dataclass(frozen=True)
+class Timings:
+    """Server-side timings of one chunk, in milliseconds (``csp.v1.Timings``)."""
+
+    queue_ms: float = 0.0
+    infer_ms: float = 0.0
+    total_ms: float = 0.0
+    batch_size: int = 0
+
+
+@dataclass(frozen=True)
+class ChunkMessage:
+    """A decoded ``ActionChunk``: read-only arrays that view the message's bytes."""
+
+    start_tick: int
+    actions: np.ndarray
+    stage: Stage
+    model_version: str
+    session_id: str
+    request_id: int
+    timings: Timings
+    coeff_low: np.ndarray | None = None
+    coeff_high: np.ndarray | None = None
+
+
+def decode_chunk(msg: pb.ActionChunk, limits: Limits = DEFAULT_LIMITS) -> ChunkMessage:
+    """``ActionChunk`` -> :class:`ChunkMessage`; actions must be a finite 2-D float tensor."""
+    actions = from_tensor(msg.actions, "actions", limits)
+    if actions.ndim != 2 or actions.dtype.kind != "f":
+        raise CodecError(
+            "actions", f"expected a (K, A) float tensor, got {list(actions.shape)} {actions.dtype}"
+        )
+    if not np.isfinite(actions).all():
+        raise CodecError("actions", "contains NaN or inf")
+    t = msg.timings
+    return ChunkMessage(
+        start_tick=int(msg.start_tick),
+        actions=actions,
+        stage=Stage(msg.stage) if msg.stage in Stage._value2member_map_ else Stage.UNSPECIFIED,
+        model_version=msg.model_version,
+        session_id=msg.session_id,
+        request_id=int(msg.request_id),
+        timings=Timings(t.queue_ms, t.infer_ms, t.total_ms, int(t.batch_size)),
+        coeff_low=from_tensor(msg.coeff_low, "coeff_low", limits) if msg.HasField("coeff_low") else None,
+        coeff_high=from_tensor(msg.coeff_high, "coeff_high", limits) if msg.HasField("coeff_high") else None,
+    )

@@ -1,6 +1,8 @@
-"""The inference core every transport shares: onnxruntime sessions, micro-batching, stages.
+"""Batching and scheduling over the one bundle runtime (:class:`csp_core.runtime.BundleRuntime`).
 
-Why it looks like this:
+The runtime owns the bundle: its graphs behind a compute backend (local onnxruntime here),
+instruction lookup, feeds and decoding. This module adds only what a server needs on top:
+
 
 * **One batching thread.** onnxruntime releases the GIL and already parallelises inside
   an op; running several batches at once on a few cores only makes each slower. So one
@@ -14,7 +16,7 @@ Why it looks like this:
   a client that went quiet). Thread waits have microsecond resolution; the event
   loop's timers round up to milliseconds.
 * **Coarse first.** With stage graphs, the low stage runs, its chunk is decoded with the
-  high band at its mean (``Manifest.decode(coeff_low, None, gripper)``) and delivered
+  high band at its mean (``BundleRuntime.decode(coeff_low, None, gripper)``) and delivered
   before the high stage starts. Without a coarse request the fused graph runs (one call).
 * **Dropped, not computed.** A request whose future was cancelled (client gone, gRPC
   deadline) or whose deadline passed is removed before its batch runs.
@@ -30,7 +32,6 @@ import logging
 import queue
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,19 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from csp_core.bundle import Manifest, load_language_table, read_manifest
+from csp_core.bundle import Manifest
+from csp_core.runtime import BundleRuntime, ComputeBackend
 from csp_server.errors import ServeError
 from csp_server.metrics import Metrics
+from csp_server.sessions import Sessions
 
-__all__ = [
-    "ChunkResult",
-    "EngineConfig",
-    "InferRequest",
-    "LanguageTable",
-    "PolicyEngine",
-    "Sessions",
-    "resolve_providers",
-]
+__all__ = ["ChunkResult", "EngineConfig", "InferRequest", "PolicyEngine"]
 
 log = logging.getLogger("csp_server.engine")
 
@@ -63,9 +58,9 @@ class EngineConfig:
     intra_op_threads: int = 0  # 0: onnxruntime's default (one per core)
     inter_op_threads: int = 1
     # Share onnxruntime's process-wide pools between the sessions. Process-wide for real:
-    # afterwards *every* InferenceSession in the process must opt out of per-session threads,
-    # so the server process turns it on and library users (tests, notebooks) leave it off.
-    global_thread_pool: bool = False
+    # afterwards *every* InferenceSession in the process must opt out of per-session threads
+    # (csp_core.onnx_sessions handles that), so the server turns it on and so does this default.
+    global_thread_pool: bool = True
     max_batch: int = 16  # 1 turns batching off
     max_wait_ms: float = 1.0
     warmup_iters: int = 3
@@ -73,162 +68,23 @@ class EngineConfig:
     max_sessions: int = 10000
 
 
-def resolve_providers(spec: str, available: Sequence[str]) -> list[str]:
-    """``"auto"`` -> TensorRT, CUDA, CPU in that order of what this onnxruntime build has."""
-    names = {
-        "cpu": "CPUExecutionProvider",
-        "cuda": "CUDAExecutionProvider",
-        "tensorrt": "TensorrtExecutionProvider",
-    }
-    if spec.strip().lower() == "auto":
-        wanted = ["tensorrt", "cuda", "cpu"]
-        return [names[w] for w in wanted if names[w] in available] or ["CPUExecutionProvider"]
-    out = []
-    for part in spec.split(","):
-        p = part.strip().lower()
-        if not p:
-            continue
-        if p not in names:
-            raise ValueError(f"unknown execution provider {part!r} (cpu, cuda, tensorrt or auto)")
-        if names[p] not in available:
-            raise ValueError(
-                f"execution provider {p!r} is not available in this onnxruntime build ({list(available)})"
-            )
-        out.append(names[p])
-    if "CPUExecutionProvider" not in out:
-        out.append("CPUExecutionProvider")  # the fallback for ops an accelerator lacks
-    return out
+def onnxruntime_backend(config: EngineConfig) -> Callable[[Path, Manifest, Sequence[str]], ComputeBackend]:
+    """The local backend factory with the engine's providers and thread settings."""
 
+    def make(root: Path, manifest: Manifest, roles: Sequence[str]) -> ComputeBackend:
+        from csp_core.onnx_backend import OnnxRuntimeBackend
 
-class LanguageTable:
-    """Instruction text -> embedding row of the bundle's table (no text encoder, no torch).
+        return OnnxRuntimeBackend(
+            root,
+            manifest,
+            roles,
+            providers=config.providers,
+            intra_op_threads=config.intra_op_threads,
+            inter_op_threads=config.inter_op_threads,
+            shared_pool=config.global_thread_pool,
+        )
 
-    Lookup is on a normalized form (case, surrounding and repeated whitespace, a trailing
-    full stop) so ``"Press the C key."`` finds ``"press the C key"``; results are cached per
-    raw string because robots send the same instruction every tick.
-    """
-
-    def __init__(self, instructions: Sequence[str], table: np.ndarray) -> None:
-        self.instructions = list(instructions)
-        self.table = np.ascontiguousarray(table, dtype=np.float32)
-        self.table.setflags(write=False)
-        self._index = {self.normalize(t): i for i, t in enumerate(self.instructions)}
-        self._cache: dict[str, int] = {}
-
-    @staticmethod
-    def normalize(text: str) -> str:
-        return " ".join(text.strip().rstrip(".").lower().split())
-
-    def index(self, text: str) -> int:
-        i = self._cache.get(text)
-        if i is None:
-            i = self._index.get(self.normalize(text))
-            if i is None:
-                raise ServeError(
-                    "INVALID_ARGUMENT",
-                    f"unknown instruction {text!r}; this bundle knows {self.instructions}",
-                    "instruction",
-                )
-            if len(self._cache) < 4096:
-                self._cache[text] = i
-        return i
-
-    def embed(self, text: str) -> np.ndarray:
-        return self.table[self.index(text)]
-
-
-@dataclass
-class SessionState:
-    session_id: str
-    instruction: str = ""
-    lang: np.ndarray | None = None
-    last_tick: int = -1
-    last_seen: float = 0.0
-    requests: int = 0
-
-
-class Sessions:
-    """Per-session state (last instruction, last tick) and the active-session estimate."""
-
-    def __init__(self, language: LanguageTable, window_s: float = 2.0, max_sessions: int = 10000) -> None:
-        self.language = language
-        self.window_s = window_s
-        self.max_sessions = max_sessions
-        self._states: dict[str, SessionState] = {}
-        self._recent: OrderedDict[str, float] = OrderedDict()  # session -> last request, oldest first
-        self._active = 0
-        self._active_at = 0.0
-
-    def touch(self, session_id: str, instruction: str, tick: int) -> tuple[SessionState, np.ndarray]:
-        """Record one request; returns the state and the embedding it should use.
-
-        An empty instruction means "the session's last one" (or the bundle's only one), so a
-        client can send the text once instead of every tick.
-        """
-        now = time.monotonic()
-        st = self._states.get(session_id)
-        if st is None:
-            if len(self._states) >= self.max_sessions:
-                self._evict(now)
-            st = SessionState(session_id)
-            self._states[session_id] = st
-        if instruction:
-            if instruction != st.instruction or st.lang is None:
-                st.lang = self.language.embed(instruction)
-                st.instruction = instruction
-        elif st.lang is None:
-            if len(self.language.instructions) != 1:
-                raise ServeError(
-                    "INVALID_ARGUMENT",
-                    f"required for this session (one of {self.language.instructions})",
-                    "instruction",
-                )
-            st.instruction = self.language.instructions[0]
-            st.lang = self.language.table[0]
-        st.last_tick = tick
-        st.last_seen = now
-        st.requests += 1
-        recent = self._recent
-        recent[session_id] = now
-        recent.move_to_end(session_id)
-        while len(recent) > 64 and next(iter(recent.values())) < now - 1.0:
-            recent.popitem(last=False)
-        return st, st.lang
-
-    def recent(self, window_s: float) -> int:
-        """Distinct sessions with a request in the last ``window_s``: how many requests a batch can
-        expect soon. O(result), newest first, so it is cheap on the hot path."""
-        cutoff = time.monotonic() - window_s
-        n = 0
-        for seen in reversed(self._recent.values()):
-            if seen < cutoff:
-                break
-            n += 1
-        return max(1, n)
-
-    def _evict(self, now: float) -> None:
-        stale = [k for k, s in self._states.items() if now - s.last_seen > self.window_s]
-        for k in (
-            stale or sorted(self._states, key=lambda k: self._states[k].last_seen)[: len(self._states) // 2]
-        ):
-            del self._states[k]
-            self._recent.pop(k, None)
-
-    def forget(self, session_id: str) -> None:
-        self._states.pop(session_id, None)
-        self._recent.pop(session_id, None)
-
-    def active(self) -> int:
-        """Sessions seen within the window (recomputed at most every 50 ms: it is on the hot path)."""
-        now = time.monotonic()
-        if now - self._active_at > 0.05:
-            cutoff = now - self.window_s
-            self._active = sum(1 for s in self._states.values() if s.last_seen >= cutoff)
-            self._active_at = now
-        return self._active
-
-    def get(self, session_id: str) -> SessionState | None:
-        return self._states.get(session_id)
+    return make
 
 
 @dataclass
@@ -278,30 +134,29 @@ def _set_exception(fut: asyncio.Future[Any] | None, exc: BaseException) -> None:
 
 
 class PolicyEngine:
-    """Loads a bundle, warms it up and serves batched inference to coroutines on one loop."""
+    """Serves batched inference of one bundle to coroutines on one event loop."""
 
     def __init__(
-        self, bundle_dir: str | Path, config: EngineConfig | None = None, metrics: Metrics | None = None
+        self,
+        bundle_dir: str | Path,
+        config: EngineConfig | None = None,
+        metrics: Metrics | None = None,
+        backend: Callable[[Path, Manifest, Sequence[str]], ComputeBackend] | None = None,
     ):
         self.bundle_dir = Path(bundle_dir)
         self.config = config or EngineConfig()
         self.metrics = metrics or Metrics()
-        self.manifest: Manifest = read_manifest(self.bundle_dir)
-        self.language = LanguageTable(
-            self.manifest.instructions, load_language_table(self.bundle_dir, self.manifest)
+        # Read and check the bundle now (a bad one fails before any port is bound); the
+        # backend opens in load(), while health endpoints already answer.
+        self.runtime = BundleRuntime(
+            self.bundle_dir, backend=backend or onnxruntime_backend(self.config), lazy=True
         )
+        self.manifest: Manifest = self.runtime.manifest
+        self.language = self.runtime.instructions
         self.sessions = Sessions(self.language, self.config.session_window_s, self.config.max_sessions)
         self.metrics.track_sessions(self.sessions.active)
-        g = self.manifest.graphs
-        self.has_stages = "low" in g and "high" in g and self.manifest.split is not None
-        if not self.has_stages and "fused" not in g:
-            raise ServeError(
-                "INTERNAL", f"{self.bundle_dir}: bundle has neither a fused graph nor low+high stages"
-            )
-        self.obs_keys = [o.key for o in self.manifest.observation]
-        self._feed_names = [f"obs.{k}" for k in self.obs_keys]
-        self.providers: list[str] = []
-        self._sess: dict[str, Any] = {}
+        self.has_stages = self.runtime.has_stages
+        self.obs_keys = [f.key for f in self.runtime.fields]
         self._queue: queue.SimpleQueue[InferRequest | None] = queue.SimpleQueue()
         self._want = 0  # requests the batching thread is waiting for (0: not waiting)
         self._enough = threading.Event()
@@ -312,75 +167,38 @@ class PolicyEngine:
         self._latency_ema = 0.005  # seconds, arrival -> final chunk, smoothed
         self.ready = False
         self.closing = False
-        # Manifest.decode converts normalization lists on every call; make them arrays once.
-        norm = self.manifest.normalization
-        for key in ("coeff_mean", "coeff_std", "gripper_mean", "gripper_std"):
-            if key in norm:
-                norm[key] = np.asarray(norm[key], dtype=np.float32)
+
+    @property
+    def providers(self) -> list[str]:
+        return list(getattr(self.runtime.backend, "providers", []))
+
+    @property
+    def spec(self) -> Any:
+        """The :class:`csp_core.contract.PolicySpec` this engine serves."""
+        return self.runtime.spec(self.config.max_batch)
 
     # -- loading ------------------------------------------------------------------------------
     def load(self) -> None:
-        """Create the sessions and warm them up (blocking; call from a worker thread)."""
-        import onnxruntime as ort
-
-        from csp_core.onnx_sessions import open_session
-
-        self.providers = resolve_providers(self.config.providers, ort.get_available_providers())
-        if self.providers[0] != "CPUExecutionProvider" and hasattr(ort, "preload_dlls"):
-            # onnxruntime-gpu[cuda,cudnn] ships the CUDA/cuDNN libraries as pip packages; this
-            # makes them loadable without a CUDA base image (a no-op when the system has them).
-            with contextlib.suppress(Exception):
-                ort.preload_dlls()
-        for role, name in self.manifest.graphs.items():
-            if role not in ("fused", "low", "high"):
-                continue
-            sess = open_session(
-                self.bundle_dir / name,
-                providers=self.providers,
-                intra_op_threads=self.config.intra_op_threads,
-                inter_op_threads=self.config.inter_op_threads,
-                shared_pool=self.config.global_thread_pool,
-            )
-            self._check_io(role, sess)
-            self._sess[role] = sess
+        """Open the backend and warm it up (blocking; call from a worker thread)."""
+        try:
+            self.runtime.open()
+        except Exception as exc:
+            raise ServeError("INTERNAL", str(exc)) from None
         self._warmup()
         self.ready = True
         self.metrics.ready.set(1)
-        log.info("loaded %s with %s (graphs %s)", self.bundle_dir, self.providers, sorted(self._sess))
-
-    def _check_io(self, role: str, sess: Any) -> None:
-        ins = {i.name for i in sess.get_inputs()}
-        outs = {o.name for o in sess.get_outputs()}
-        need_in = {*self._feed_names, "lang"} | ({"coeff_low"} if role == "high" else set())
-        need_out = {"fused": {"actions"}, "low": {"coeff_low", "gripper"}, "high": {"coeff_high"}}[role]
-        if not need_in <= ins or not need_out <= outs:
-            raise ServeError(
-                "INTERNAL",
-                f"graph {role!r} has inputs {sorted(ins)} / outputs {sorted(outs)}; "
-                f"expected {sorted(need_in)} / {sorted(need_out)}",
-            )
-        if role == "fused":
-            self._fused_outputs = [
-                o.name for o in sess.get_outputs() if o.name in ("actions", "coeff_low", "coeff_high")
-            ]
-
-    def _example(self, batch: int) -> dict[str, np.ndarray]:
-        feeds: dict[str, np.ndarray] = {}
-        for o in self.manifest.observation:
-            feeds[f"obs.{o.key}"] = np.zeros((batch, *o.shape), dtype=np.dtype(o.dtype))
-        feeds["lang"] = np.repeat(self.language.table[:1], batch, axis=0)
-        return feeds
+        log.info("loaded %s with %s (graphs %s)", self.bundle_dir, self.providers, sorted(self.runtime.roles))
 
     def _warmup(self) -> None:
         """Run every graph at the batch sizes it will see, so the first real request is not slow."""
         sizes = sorted({1, min(2, self.config.max_batch), self.config.max_batch})
-        paths = [(False, True)] if "fused" in self._sess else []
+        paths = [(False, True)] if self.runtime.has_fused else []
         if self.has_stages:
             paths.append((True, False))
         for _ in range(max(1, self.config.warmup_iters)):
             for b in sizes:
                 for coarse, fused in paths:
-                    self._compute_arrays(self._example(b), coarse=coarse, fused=fused)
+                    self._compute_arrays(self.runtime.example_feeds(b), coarse=coarse, fused=fused)
 
     # -- running ------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -512,27 +330,26 @@ class PolicyEngine:
         still_wanted: Callable[[], bool] | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, float] | None:
         """Run the graphs on batched feeds -> (actions, coeff_low, coeff_high, infer_ms)."""
+        rt = self.runtime
         if fused and not coarse:
             t0 = time.perf_counter()
-            outs = self._sess["fused"].run(self._fused_outputs, feeds)
+            out = rt.run_fused(feeds)
             dt = time.perf_counter() - t0
             self.metrics.inference.labels("fused").observe(dt)
-            named = dict(zip(self._fused_outputs, outs, strict=True))
-            return named["actions"], named.get("coeff_low"), named.get("coeff_high"), dt * 1000.0
+            return out.actions, out.coeff_low, out.coeff_high, dt * 1000.0
         t0 = time.perf_counter()
-        coeff_low, gripper = self._sess["low"].run(["coeff_low", "gripper"], feeds)
+        coeff_low, gripper = rt.run_low(feeds)
         t1 = time.perf_counter()
         self.metrics.inference.labels("low").observe(t1 - t0)
         if on_coarse is not None:
-            on_coarse(self.manifest.decode(coeff_low, None, gripper), coeff_low, (t1 - t0) * 1000.0)
+            on_coarse(rt.decode(coeff_low, None, gripper), coeff_low, (t1 - t0) * 1000.0)
         if still_wanted is not None and not still_wanted():
             return None
-        feeds["coeff_low"] = coeff_low
         t2 = time.perf_counter()
-        (coeff_high,) = self._sess["high"].run(["coeff_high"], feeds)
+        coeff_high = rt.run_high(feeds, coeff_low)
         t3 = time.perf_counter()
         self.metrics.inference.labels("high").observe(t3 - t2)
-        actions = self.manifest.decode(coeff_low, coeff_high, gripper)
+        actions = rt.decode(coeff_low, coeff_high, gripper)
         return actions, coeff_low, coeff_high, ((t1 - t0) + (t3 - t2)) * 1000.0
 
     def _run_batch(self, batch: list[InferRequest]) -> None:
@@ -541,18 +358,9 @@ class PolicyEngine:
         t_start = time.perf_counter()
         n = len(batch)
         self.metrics.batch_size.observe(n)
-        if n == 1:
-            r0 = batch[0]
-            feeds = {name: r0.obs[k][None] for name, k in zip(self._feed_names, self.obs_keys, strict=True)}
-            feeds["lang"] = r0.lang[None]
-        else:
-            feeds = {
-                name: np.stack([r.obs[k] for r in batch])
-                for name, k in zip(self._feed_names, self.obs_keys, strict=True)
-            }
-            feeds["lang"] = np.stack([r.lang for r in batch])
+        feeds = self.runtime.stack([r.obs for r in batch], [r.lang for r in batch])
         want_coarse = self.has_stages and any(r.coarse is not None for r in batch)
-        use_fused = "fused" in self._sess
+        use_fused = self.runtime.has_fused
 
         def on_coarse(actions: np.ndarray, coeff_low: np.ndarray, infer_ms: float) -> None:
             done = time.perf_counter()

@@ -6,6 +6,7 @@ onto it: INVALID_ARGUMENT -> HTTP 400 / an error frame, UNAUTHENTICATED -> 401, 
 
 from __future__ import annotations
 
+from csp_core.contract import InstructionError
 from csp_protos.codec import CodecError
 
 __all__ = ["HTTP_STATUS", "ServeError", "as_serve_error"]
@@ -39,4 +40,6 @@ def as_serve_error(exc: BaseException) -> ServeError:
         return exc
     if isinstance(exc, CodecError):
         return ServeError(exc.code, exc.detail, exc.field)
+    if isinstance(exc, InstructionError):
+        return ServeError("INVALID_ARGUMENT", exc.detail, exc.field)
     return ServeError("INTERNAL", f"internal error ({type(exc).__name__})")

@@ -3,7 +3,7 @@
 ``/livez`` says the process runs; ``/readyz`` (and the ``/healthz`` alias) say 200 only after
 the model is loaded and warmed up and until shutdown starts, which is what a load balancer or
 the compose healthcheck needs. With a token, everything except ``/livez`` and ``/readyz``
-requires ``Authorization: Bearer <token>`` (CONTRACTS §5).
+requires ``Authorization: Bearer <token>`` (docs/interfaces.md §5).
 """
 
 from __future__ import annotations

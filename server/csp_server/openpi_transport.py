@@ -4,7 +4,7 @@ openpi's protocol: on connect the server sends one msgpack frame with its metada
 binary frame from the client is a msgpack dict (numpy arrays as ``{b"__ndarray__": True,
 b"data", b"dtype", b"shape"}``) and the reply is one such dict with ``actions``. A text frame
 from the server is an error; openpi's own server then closes the connection, we keep it open
-(CONTRACTS §5: errors never kill the connection's server). The API key arrives at connect in
+(docs/interfaces.md §5: errors never kill the connection's server). The API key arrives at connect in
 ``Authorization: Api-Key <token>``.
 
 The msgpack-numpy decoding here is strict: only bool/int/uint/float dtypes, shape and byte

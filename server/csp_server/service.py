@@ -19,38 +19,13 @@ from typing import Any
 import numpy as np
 from google.protobuf import json_format
 
-from csp_protos.codec import Limits, ObservationSchema, dtype_to_proto, pb, to_tensor
+from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
 from csp_server.engine import ChunkResult, InferRequest, PolicyEngine
 from csp_server.errors import ServeError, as_serve_error
 
-__all__ = ["PolicyService", "build_spec"]
+__all__ = ["PolicyService"]
 
 log = logging.getLogger("csp_server.service")
-
-
-def build_spec(engine: PolicyEngine) -> pb.PolicySpec:
-    m = engine.manifest
-    names = m.extra.get("action_names") or m.extra.get("action_layout") or []
-    return pb.PolicySpec(
-        method=m.method,
-        chunk=m.chunk,
-        split=m.split or 0,
-        control_hz=m.control_hz,
-        action_dim=m.action_dim,
-        spectral_dims=m.spectral_dims,
-        gripper_dims=m.gripper_dims,
-        observation=[
-            pb.ObservationField(
-                key=o.key, dtype=dtype_to_proto(o.dtype), shape=list(o.shape), is_image=o.is_image
-            )
-            for o in m.observation
-        ],
-        instructions=m.instructions,
-        model_version=m.model_version,
-        coarse_available=engine.has_stages,
-        max_batch=engine.config.max_batch,
-        action_names=[str(n) for n in names] if isinstance(names, list) else [],
-    )
 
 
 class PolicyService:
@@ -60,8 +35,9 @@ class PolicyService:
         self.engine = engine
         self.metrics = engine.metrics
         self.limits = limits or Limits()
-        self.schema = ObservationSchema.from_manifest(engine.manifest)
-        self.spec = build_spec(engine)
+        self.policy = engine.spec  # csp_core.contract.PolicySpec: the one description
+        self.schema = ObservationSchema(self.policy.observation)
+        self.spec = spec_to_proto(self.policy)
         self.spec_dict: dict[str, Any] = json_format.MessageToDict(
             self.spec, always_print_fields_with_no_presence=True, preserving_proto_field_name=True
         )

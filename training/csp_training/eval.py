@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from csp_training.onnx_policy import OnnxPolicy
+from csp_core.contract import InstructionError
+from csp_core.runtime import BundleRuntime
 
 __all__ = ["EpisodeResult", "EvalResult", "evaluate", "make_env", "rollout", "wilson_interval", "write_video"]
 
@@ -65,6 +66,7 @@ class EvalResult:
     infer_ms_p50: float
     seconds: float
     video: str | None = None
+    instruction: str | None = None  # the spelling sent to the policy (None: its only one)
     per_episode: list[EpisodeResult] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
@@ -107,7 +109,7 @@ def make_env(
 
 
 def rollout(
-    policy: OnnxPolicy,
+    policy: BundleRuntime,
     env: Any,
     seed: int,
     *,
@@ -179,13 +181,14 @@ def evaluate(
     seed: int = 0,
     horizon: int | None = None,
     graph: str = "fused",
+    instruction: str | None = None,
     video: str | None = None,
     env_factory: Callable[..., Any] | None = None,
     progress: Callable[[int, int, int], None] | None = None,
 ) -> EvalResult:
     """Success rate of ``bundle`` on ``task``; episode ``i`` is reset with seed ``seed + i``."""
     t_start = time.perf_counter()
-    policy = OnnxPolicy(bundle, graph=graph)
+    policy = BundleRuntime(bundle, graph=graph)
     m = policy.manifest
     h = min(m.chunk, 8) if horizon is None else horizon
     if not 1 <= h <= m.chunk:
@@ -200,12 +203,18 @@ def evaluate(
             cameras.append("agentview")
     factory = env_factory or make_env
     env = factory(task, variant, m.control_hz, cameras, size)
-    instruction = env.instruction if env.instruction in m.instructions else None
-    if instruction is None and len(m.instructions) != 1:
-        raise ValueError(
-            f"the task's instruction {env.instruction!r} is not one the bundle was trained on"
-            f" ({m.instructions})"
-        )
+    if instruction is not None:
+        policy.instructions.index(instruction)  # refused here exactly as the server refuses it
+    else:
+        try:
+            policy.instructions.index(env.instruction)
+            instruction = env.instruction
+        except InstructionError:
+            if len(m.instructions) != 1:
+                raise InstructionError(
+                    f"the task's instruction {env.instruction!r} is not one the bundle was trained on"
+                    f" ({m.instructions}); pass --instruction"
+                ) from None
     index = m.extra.get("env_action_index") or (list(range(7)) if m.action_dim == 7 else [0, 1, 2, 6])
     if len(index) != m.action_dim:
         raise ValueError(f"bundle maps {len(index)} action dims to the sim, but has {m.action_dim}")
@@ -248,5 +257,6 @@ def evaluate(
         infer_ms_p50=float(np.median(timings) * 1e3) if timings else 0.0,
         seconds=time.perf_counter() - t_start,
         video=video_path,
+        instruction=instruction,
         per_episode=results,
     )

@@ -1,4 +1,4 @@
-"""``csp-eval``: closed-loop success rate of a bundle in the sim, via onnxruntime (CONTRACTS §2)."""
+"""``csp-eval``: closed-loop success rate of a bundle in the sim, via onnxruntime (docs/interfaces.md §2)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=100_000, help="episode i is reset with seed + i")
     p.add_argument("--horizon", type=int, default=None, help="actions executed per chunk (default min(K, 8))")
     p.add_argument("--graph", choices=("fused", "stages", "fused_int8"), default="fused")
+    p.add_argument(
+        "--instruction",
+        default=None,
+        metavar="TEXT",
+        help="evaluate with this spelling of the instruction, accepted or refused exactly as"
+        " csp-server would (default: the task's own instruction)",
+    )
     p.add_argument("--video", default=None, metavar="PATH", help="MP4 (or .png strip) of the first episode")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_common_flags(p)
@@ -54,6 +61,7 @@ def _handler(args: argparse.Namespace) -> int:
             seed=args.seed,
             horizon=args.horizon,
             graph=args.graph,
+            instruction=args.instruction,
             video=args.video,
             progress=tick,
         )

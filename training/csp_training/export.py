@@ -1,4 +1,4 @@
-"""Checkpoint -> ONNX bundle (CONTRACTS §4), with a parity check against torch.
+"""Checkpoint -> ONNX bundle (docs/interfaces.md §4), with a parity check against torch.
 
 Graphs are exported with the dynamo exporter (``torch.onnx.export(dynamo=True)``), one
 self-contained file each (weights embedded, no external data), a dynamic batch axis, and
@@ -34,9 +34,10 @@ import onnx
 import torch
 from torch import nn
 
-from csp_core.bundle import LANGUAGE_FILE, Manifest, ObservationSpec, write_manifest
+from csp_core.bundle import LANGUAGE_FILE, Manifest, write_manifest
+from csp_core.contract import ObservationField
+from csp_core.runtime import BundleRuntime
 from csp_training.checkpoint import Checkpoint, load_policy
-from csp_training.onnx_policy import OnnxPolicy
 from csp_training.policy import Policy
 
 DEFAULT_OPSET = 20
@@ -216,7 +217,7 @@ def _manifest(
         action_dim=meta.action_dim,
         spectral_dims=list(meta.spectral_dims),
         control_hz=meta.control_hz,
-        observation=[ObservationSpec(o.key, o.shape, o.dtype) for o in meta.obs_keys],
+        observation=[ObservationField(o.key, o.shape, o.dtype) for o in meta.obs_keys],
         normalization=normalization,
         language={
             "encoder": meta.lang_encoder,
@@ -235,7 +236,7 @@ def parity(policy: Policy, bundle: Path, batches: tuple[int, ...] = PARITY_BATCH
     """Max |actions_onnx - actions_torch| per graph path over the given batch sizes."""
     rng = np.random.default_rng(1)
     graphs = ["fused"] + (["stages"] if (bundle / "low.onnx").exists() else [])
-    runners = {g: OnnxPolicy(bundle, graph=g) for g in graphs}
+    runners = {g: BundleRuntime(bundle, graph=g) for g in graphs}
     errs = dict.fromkeys(graphs, 0.0)
     instructions = policy.meta.instructions
     for b in batches:
@@ -303,8 +304,8 @@ def export_bundle(
             f"{root}: ONNX parity check failed, max abs action error {worst:.3g} > {PARITY_TOL:g} ({errs})"
         )
     if int8:
-        q = OnnxPolicy(root, graph="fused_int8")
-        f = OnnxPolicy(root, graph="fused")
+        q = BundleRuntime(root, graph="fused_int8")
+        f = BundleRuntime(root, graph="fused")
         rng = np.random.default_rng(2)
         xs = _example_inputs(policy, 8, rng)
         obs = {o.key: x.numpy() for o, x in zip(policy.meta.obs_keys, xs[:-1], strict=True)}

@@ -1,4 +1,4 @@
-"""``csp-export``: checkpoint -> ONNX policy bundle, with a parity check (CONTRACTS §2, §4)."""
+"""``csp-export``: checkpoint -> ONNX policy bundle, with a parity check (docs/interfaces.md §2, §4)."""
 
 from __future__ import annotations
 

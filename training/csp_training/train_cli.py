@@ -1,4 +1,4 @@
-"""``csp-train``: dataset files -> checkpoint directory (CONTRACTS §2).
+"""``csp-train``: dataset files -> checkpoint directory (docs/interfaces.md §2).
 
 Data-parallel: ``torchrun --nproc_per_node N -m csp_training.train_cli ...`` (rank 0 writes
 the checkpoint, the log and the ``--json`` line).

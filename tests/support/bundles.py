@@ -5,29 +5,29 @@ exist. These bundles honour exactly the graph I/O conventions of :mod:`csp_core.
 (``obs.<key>``/``lang`` inputs; ``low.onnx`` -> ``coeff_low``, ``gripper``; ``high.onnx`` ->
 ``coeff_high``; fused ``policy.onnx`` -> ``actions``, ``coeff_low``, ``coeff_high``; dynamic
 batch axis) and are written with :func:`csp_core.bundle.write_manifest`. The fused graph
-contains the same de-normalization and inverse DCT as :meth:`Manifest.decode`, so a test can
-check that the server's staged path and the fused graph agree.
+contains the same de-normalization and inverse DCT as
+:meth:`csp_core.runtime.BundleRuntime.decode`, so a test can check that the server's staged
+path and the fused graph agree.
 
 The network is an MLP over the concatenated low-dim observations, an optional small conv
 encoder per image and the language embedding: the shape of the training configs, with
-random weights. Needs the ``onnx`` package (dev/train extras), not torch; the server itself
-never imports this module.
+random weights. Needs the ``onnx`` package (dev/train extras), not torch. Test support: it
+lives under ``tests/`` and nothing in the shipped packages imports it.
 """
 
 from __future__ import annotations
 
-import asyncio
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from csp_core.bundle import LANGUAGE_FILE, Manifest, ObservationSpec, write_manifest
+from csp_core.bundle import LANGUAGE_FILE, Manifest, write_manifest
+from csp_core.contract import ObservationField
 from csp_core.spectral import dct_basis
 
-__all__ = ["FixtureConfig", "ServerThread", "build_bundle", "free_port", "sample_inputs"]
+__all__ = ["FixtureConfig", "build_bundle", "sample_inputs"]
 
 
 @dataclass
@@ -222,8 +222,8 @@ def build_bundle(out: str | Path, cfg: FixtureConfig | None = None) -> Manifest:
         )
         graphs["fused"] = "policy.onnx"
 
-    observation = [ObservationSpec(key, tuple(shape), "float32") for key, shape in cfg.state.items()]
-    observation += [ObservationSpec(key, (h, w, 3), "uint8") for key, (h, w) in cfg.images.items()]
+    observation = [ObservationField(key, tuple(shape), "float32") for key, shape in cfg.state.items()]
+    observation += [ObservationField(key, (h, w, 3), "uint8") for key, (h, w) in cfg.images.items()]
     manifest = Manifest(
         method="csp",
         chunk=k,
@@ -252,70 +252,6 @@ def build_bundle(out: str | Path, cfg: FixtureConfig | None = None) -> Manifest:
     return manifest
 
 
-class ServerThread:
-    """A whole :class:`csp_server.app.ServerApp` on its own event loop in a background thread.
-
-    Tests and benchmarks drive it with ordinary blocking clients (grpc, httpx, zenoh,
-    openpi-client) from the main thread, the way a robot would, without an async test
-    framework. Use as a context manager; ``endpoints`` holds the bound addresses (port 0 in
-    the config means "pick a free one").
-    """
-
-    def __init__(self, cfg: Any) -> None:
-        self.cfg = cfg
-        self.app: Any = None
-        self.endpoints: dict[str, Any] = {}
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread: threading.Thread | None = None
-        self._started = threading.Event()
-        self._error: BaseException | None = None
-
-    def _run(self) -> None:
-        from csp_server.app import ServerApp
-
-        loop = asyncio.new_event_loop()
-        self._loop = loop
-        asyncio.set_event_loop(loop)
-        try:
-            self.app = ServerApp(self.cfg)
-            self.endpoints = loop.run_until_complete(self.app.start())
-        except BaseException as exc:
-            self._error = exc
-            self._started.set()
-            loop.close()
-            return
-        self._started.set()
-        loop.run_forever()
-        loop.run_until_complete(loop.shutdown_asyncgens())
-        loop.close()
-
-    def __enter__(self) -> ServerThread:
-        self._thread = threading.Thread(target=self._run, name="csp-server-test", daemon=True)
-        self._thread.start()
-        self._started.wait(120)
-        if self._error is not None:
-            raise self._error
-        return self
-
-    def call(self, coro: Any, timeout: float = 30.0) -> Any:
-        """Run a coroutine on the server's loop and wait for its result."""
-        assert self._loop is not None
-        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
-
-    def stop(self) -> None:
-        if self._loop is None or self._thread is None:
-            return
-        try:
-            self.call(self.app.stop(), timeout=60)
-        finally:
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(30)
-            self._thread = None
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-
 def sample_inputs(manifest: Manifest, seed: int = 0) -> tuple[dict[str, Any], dict[str, Any]]:
     """Random (state, images) that satisfy ``manifest``'s observation spec."""
     rng = np.random.default_rng(seed)
@@ -326,12 +262,3 @@ def sample_inputs(manifest: Manifest, seed: int = 0) -> tuple[dict[str, Any], di
         o.key: rng.integers(0, 255, size=o.shape, dtype=np.uint8) for o in manifest.observation if o.is_image
     }
     return state, images
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (for transports that cannot bind 0)."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])

@@ -1,0 +1,127 @@
+"""Per-session state (last instruction, last tick) and the active-session estimate.
+
+Memory is bounded by construction, because session ids and instructions come from the
+network: a request is validated (id length, instruction length, known instruction) before
+any state is created for it, and at most ``max_sessions`` sessions are kept, least recently
+used evicted first. A flood of distinct or oversized ids therefore costs a bounded amount.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from csp_core.contract import InstructionError, InstructionTable
+from csp_server.errors import ServeError
+
+__all__ = ["MAX_INSTRUCTION_BYTES", "MAX_SESSION_ID_BYTES", "SessionState", "Sessions"]
+
+MAX_SESSION_ID_BYTES = 128
+MAX_INSTRUCTION_BYTES = 1024
+
+
+@dataclass
+class SessionState:
+    session_id: str
+    instruction: str = ""
+    lang: np.ndarray | None = None
+    last_tick: int = -1
+    last_seen: float = 0.0
+    requests: int = 0
+
+
+def _check_length(value: str, limit: int, field: str) -> None:
+    # len() first: a multi-megabyte id is refused without encoding it
+    if len(value) > limit or len(value.encode("utf-8", "replace")) > limit:
+        n = len(value.encode("utf-8", "replace"))
+        raise ServeError("INVALID_ARGUMENT", f"{n} bytes exceeds the limit of {limit}", field)
+
+
+class Sessions:
+    """Sessions by id, least recently used first; see the module doc for the bounds."""
+
+    def __init__(self, language: InstructionTable, window_s: float = 2.0, max_sessions: int = 10000) -> None:
+        if max_sessions < 1:
+            raise ValueError("max_sessions must be >= 1")
+        self.language = language
+        self.window_s = window_s
+        self.max_sessions = max_sessions
+        self._states: OrderedDict[str, SessionState] = OrderedDict()  # least recently used first
+        self._active = 0
+        self._active_at = 0.0
+        self.evicted = 0
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+    def touch(self, session_id: str, instruction: str, tick: int) -> tuple[SessionState, np.ndarray]:
+        """Record one request; returns the state and the embedding it should use.
+
+        An empty instruction means "the session's last one" (or the policy's only one), so a
+        client can send the text once instead of every tick. Nothing is stored for a request
+        that is refused.
+        """
+        _check_length(session_id, MAX_SESSION_ID_BYTES, "session_id")
+        _check_length(instruction, MAX_INSTRUCTION_BYTES, "instruction")
+        now = time.monotonic()
+        st = self._states.get(session_id)
+        try:
+            if instruction:
+                lang = (
+                    st.lang
+                    if st is not None and st.lang is not None and instruction == st.instruction
+                    else self.language.embed(instruction)
+                )
+            elif st is not None and st.lang is not None:
+                lang = st.lang
+            else:
+                lang = self.language.embed(None)
+                instruction = self.language.instructions[0]
+        except InstructionError as exc:
+            raise ServeError("INVALID_ARGUMENT", exc.detail, exc.field) from None
+        if st is None:
+            while len(self._states) >= self.max_sessions:
+                self._states.popitem(last=False)
+                self.evicted += 1
+            st = SessionState(session_id)
+            self._states[session_id] = st
+        else:
+            self._states.move_to_end(session_id)
+        if instruction:
+            st.instruction = instruction
+        st.lang = lang
+        st.last_tick = tick
+        st.last_seen = now
+        st.requests += 1
+        return st, lang
+
+    def recent(self, window_s: float) -> int:
+        """Distinct sessions with a request in the last ``window_s``: how many requests a batch
+        can expect soon. O(result), newest first, so it is cheap on the hot path."""
+        return max(1, self._seen_since(time.monotonic() - window_s))
+
+    def _seen_since(self, cutoff: float) -> int:
+        n = 0
+        for st in reversed(self._states.values()):
+            if st.last_seen < cutoff:
+                break
+            n += 1
+        return n
+
+    def forget(self, session_id: str) -> None:
+        self._states.pop(session_id, None)
+
+    def active(self) -> int:
+        """Sessions seen within the window (recomputed at most every 50 ms: it is on the hot
+        path); the LRU order lets it stop at the first stale session."""
+        now = time.monotonic()
+        if now - self._active_at > 0.05:
+            self._active = self._seen_since(now - self.window_s)
+            self._active_at = now
+        return self._active
+
+    def get(self, session_id: str) -> SessionState | None:
+        return self._states.get(session_id)
