@@ -187,6 +187,12 @@ def test_token_is_required_on_every_call(bundle, tmp_path):
         assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
         ok = [("authorization", "Bearer s3cret")]
         assert stub.Infer(obs_msg(bundle), timeout=5, metadata=ok).stage == pb.FINAL
+        channel, infer = raw_call(srv, "Infer")
+        with channel:  # the token is checked before the message is even parsed
+            for metadata, code in ((None, "UNAUTHENTICATED"), (ok, "INVALID_ARGUMENT")):
+                with pytest.raises(grpc.RpcError) as info:
+                    infer(b"\xff\xff not protobuf", timeout=5, metadata=metadata)
+                assert info.value.code().name == code
 
 
 def _openssl(*args, cwd):
@@ -225,3 +231,70 @@ def test_mutual_tls(bundle, tmp_path):
             assert info.value.code() == grpc.StatusCode.UNAVAILABLE
         with grpc.insecure_channel(target) as ch, pytest.raises(grpc.RpcError):  # plaintext against TLS
             pb_grpc.PolicyServiceStub(ch).GetSpec(pb.GetSpecRequest(), timeout=2)
+
+
+def raw_call(server, method, kind="unary"):
+    """A PolicyService method that sends raw bytes: what an attacker (or a broken client) sends."""
+    channel = grpc.insecure_channel(server.endpoints["grpc"].removeprefix("grpc://"))
+    path = f"/csp.v1.PolicyService/{method}"
+    if kind == "unary":
+        return channel, channel.unary_unary(path, response_deserializer=pb.ActionChunk.FromString)
+    return channel, channel.stream_stream(path, response_deserializer=pb.StreamReply.FromString)
+
+
+def test_undecodable_messages_are_invalid_argument_and_streams_go_on(server, bundle):
+    channel, infer = raw_call(server, "Infer")
+    with channel, pytest.raises(grpc.RpcError) as info:
+        infer(b"\xff\xff\xff\xff garbage", timeout=5)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "payload" in info.value.details() and "not a csp.v1.Observation" in info.value.details()
+    good = obs_msg(bundle, request_id=2).SerializeToString()
+    channel, stream = raw_call(server, "StreamInfer", "stream")
+    with channel:
+        replies = list(stream(iter([b"\xff\xff\xff\xff garbage", good]), timeout=10))
+    kinds = sorted(r.WhichOneof("body") for r in replies)
+    assert kinds == ["chunk", "error"], replies  # the bad message did not end the stream
+    err = next(r.error for r in replies if r.WhichOneof("body") == "error")
+    assert err.code == "INVALID_ARGUMENT" and err.field == "payload"
+
+
+def test_hostile_shapes_and_huge_values_are_refused_with_short_errors(stub, bundle):
+    """Overflowing shapes, too many dims and an 8 MiB prompt: INVALID_ARGUMENT, never INTERNAL,
+    and the error quotes at most a few hundred characters of the bad input."""
+    cases = {
+        "deep": lambda o: o.state["robot0_eef_pos"].shape.extend([1] * 70),
+        "overflow": lambda o: (
+            o.state["robot0_eef_pos"].ClearField("shape"),
+            o.state["robot0_eef_pos"].shape.extend([0, 2**62, 2**62]),
+        ),
+        "prompt": lambda o: setattr(o, "instruction", "x" * (8 << 20)),
+        "session": lambda o: setattr(o, "session_id", "s" * (1 << 20)),
+        "key": lambda o: to_tensor(np.ones(1, np.float32), o.state["k" * 100_000]),
+    }
+    for name, mutate in cases.items():
+        msg = obs_msg(bundle)
+        mutate(msg)
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Infer(msg, timeout=10)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, (name, info.value.code())
+        assert len(info.value.details()) < 700, (name, len(info.value.details()))
+
+
+def test_a_non_finite_chunk_is_never_sent(server, stub, bundle):
+    engine = server.app.engine
+    original = engine.runtime.run_fused
+
+    def poisoned(feeds, role="fused"):
+        out = original(feeds, role)
+        out.actions[:] = np.nan
+        return out
+
+    engine.runtime.run_fused = poisoned
+    try:
+        with pytest.raises(grpc.RpcError) as info:
+            stub.Infer(obs_msg(bundle), timeout=5)
+    finally:
+        engine.runtime.run_fused = original
+    assert info.value.code() == grpc.StatusCode.OUT_OF_RANGE and "not finite" in info.value.details()
+    assert "csp_nonfinite_chunks_total 1.0" in engine.metrics.render().decode()
+    assert stub.Infer(obs_msg(bundle), timeout=5).stage == pb.FINAL

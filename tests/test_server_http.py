@@ -32,8 +32,9 @@ def test_probes_metrics_and_spec(bundle):
         with httpx.Client(base_url=base, timeout=5) as http:
             assert http.get("/livez").json() == {"status": "alive"}
             ready = http.get("/readyz")
-            assert ready.status_code == 200 and ready.json()["model_version"] == "fixture-1"
-            assert http.get("/healthz").status_code == 200
+            assert ready.status_code == 200 and ready.json() == {"status": "ready"}  # no model details
+            health = http.get("/healthz")
+            assert health.status_code == 200 and health.json()["model_version"] == "fixture-1"
             spec = http.get("/v1/spec").json()
             assert spec["chunk"] == 16 and spec["observation"][0]["key"] == "robot0_eef_pos"
             state, _ = sample_inputs(read_manifest(bundle))
@@ -91,8 +92,35 @@ def test_token_protects_everything_but_livez_and_readyz(bundle, tmp_path):
         httpx.Client(base_url=srv.endpoints["http"], timeout=5) as http,
     ):
         assert http.get("/livez").status_code == 200
-        assert http.get("/readyz").status_code == 200
+        ready = http.get("/readyz")
+        assert ready.status_code == 200 and ready.json() == {"status": "ready"}
+        assert str(bundle) not in ready.text and "fixture-1" not in ready.text  # nothing leaks
         for path in ("/healthz", "/metrics", "/v1/spec"):
             assert http.get(path).status_code == 401, path
             assert http.get(path, headers={"Authorization": "Bearer nope"}).status_code == 401, path
             assert http.get(path, headers={"Authorization": "Bearer tok"}).status_code == 200, path
+
+
+def test_keep_alive_requests_are_not_held_back_by_delayed_acks(bundle):
+    """The listening socket sets TCP_NODELAY: keep-alive requests took ~44 ms each without it."""
+    import http.client
+    import socket
+    import statistics
+    import time
+
+    with ServerThread(config(bundle, grpc="off")) as srv:
+        host, port = srv.endpoints["http"].removeprefix("http://").rsplit(":", 1)
+        conn = http.client.HTTPConnection(host, int(port), timeout=5)
+        times = []
+        for _ in range(15):
+            t0 = time.perf_counter()
+            conn.request("GET", "/v1/spec")
+            resp = conn.getresponse()
+            resp.read()
+            times.append(time.perf_counter() - t0)
+            assert resp.status == 200 and not resp.will_close  # one connection throughout
+        conn.close()
+        listening = srv.app.http.server.servers[0].sockets[0]
+        assert listening.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+    median = statistics.median(times[1:])
+    assert median < 0.02, f"keep-alive median {median * 1e3:.1f} ms"

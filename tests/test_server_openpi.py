@@ -85,6 +85,27 @@ def test_raw_frames_that_are_not_openpi_get_error_frames(server):
         assert "is not allowed" in ws.recv()
 
 
+def test_ragged_lists_and_mixed_keys_are_invalid_argument_not_internal(server, bundle):
+    import msgpack
+
+    with websockets.sync.client.connect(server.endpoints["openpi"], compression=None) as ws:
+        unpack(ws.recv())
+        ragged = {k: v.tolist() for k, v in request(bundle).items() if k != "prompt"}
+        ragged["robot0_eef_pos"] = [[1.0, 2.0], [3.0]]
+        ws.send(msgpack.packb({**ragged, "prompt": "press the G key"}))
+        assert ws.recv().startswith("error: INVALID_ARGUMENT: obs.robot0_eef_pos: not a rectangular array")
+        mixed = {
+            "robot0_eef_pos": [0.0, 0.0, 0.0],
+            b"robot0_eef_quat": [0.0] * 4,
+            "prompt": "press the G key",
+        }
+        ws.send(msgpack.packb(mixed, use_bin_type=True))
+        assert ws.recv().startswith("error: INVALID_ARGUMENT: obs: keys must be strings")
+        ws.send(pack(request(bundle)))  # and the connection still serves
+        assert unpack(ws.recv())["actions"].shape == (16, 7)
+    assert "INTERNAL" not in server.app.metrics.render().decode()
+
+
 def test_strict_unpack_checks_sizes():
     good = pack({"a": np.arange(6, dtype=np.float32).reshape(2, 3)})
     assert unpack(good)["a"].shape == (2, 3)

@@ -15,8 +15,9 @@ from support import FixtureConfig, ServerThread, build_bundle, free_port, sample
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import decode_chunk, make_observation, pb, to_tensor
+from csp_protos.reply_auth import reply_key, verify_reply
+from csp_protos.zenoh_config import build_config
 from csp_server.config import ServerConfig
-from csp_server.zenoh_transport import zenoh_config
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def start(bundle, **kw):
 
 
 def client(endpoint):
-    return zenoh.open(zenoh_config(listen=[], connect=[endpoint], scout=False))
+    return zenoh.open(build_config(connect=[endpoint]))
 
 
 def obs(bundle, **kw):
@@ -144,3 +145,68 @@ def test_token_in_the_attachment(bundle, tmp_path):
             assert ok
         finally:
             session.close()
+
+
+def test_replies_are_authenticated_and_outsiders_get_no_answer(bundle, tmp_path):
+    """With a token every reply carries an HMAC tag over key and payload; a peer without the
+    token can neither get an answer published on a robot's key nor forge a tag."""
+    (tmp_path / "t").write_text("zz")
+    key = reply_key("zz")
+    srv, endpoint = start(bundle, token_file=str(tmp_path / "t"))
+    with srv:
+        session = client(endpoint)
+        got: queue.Queue = queue.Queue()
+        sub = session.declare_subscriber(
+            "csp/r7/actions",
+            lambda s: got.put(
+                (str(s.key_expr), s.payload.to_bytes(), s.attachment and s.attachment.to_bytes())
+            ),
+        )
+        pub = session.declare_publisher("csp/r7/obs")
+        try:
+            deadline = time.monotonic() + 10
+            while got.empty() and time.monotonic() < deadline:  # peers link lazily: resend
+                pub.put(obs(bundle).SerializeToString(), attachment=b"Bearer zz")
+                with contextlib.suppress(queue.Empty):
+                    got.put(got.get(timeout=0.3))
+            key_expr, payload, tag = got.get(timeout=5)
+            assert pb.StreamReply.FromString(payload).WhichOneof("body") == "chunk"
+            assert verify_reply(key, key_expr, payload, tag)
+            assert not verify_reply(key, "csp/r8/actions", payload, tag)  # bound to the robot's key
+            assert not verify_reply(reply_key("other"), key_expr, payload, tag)
+            while not got.empty():
+                got.get_nowait()
+            for _ in range(5):  # an outsider's observations are ignored, not answered
+                pub.put(obs(bundle).SerializeToString())
+            time.sleep(0.5)
+            assert got.empty()
+            for reply in session.get(
+                "csp/infer", payload=obs(bundle).SerializeToString(), attachment=b"Bearer zz", timeout=5
+            ):
+                assert reply.ok is not None
+                assert verify_reply(
+                    key, "csp/infer", reply.ok.payload.to_bytes(), reply.ok.attachment.to_bytes()
+                )
+        finally:
+            sub.undeclare()
+            pub.undeclare()
+            session.close()
+
+
+def test_zenoh_config_file_is_used_as_is(bundle, tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    conf = tmp_path / "zenoh.json5"
+    listen = '{ endpoints: ["%s"] }'.replace("%s", endpoint)
+    conf.write_text("{ mode: 'peer', listen: " + listen + ", scouting: { multicast: { enabled: false } } }")
+    srv, _ = start(bundle, zenoh_config=str(conf))  # its own listen endpoint is ignored
+    with srv:
+        session = client(endpoint)
+        try:
+            replies = query(session, "csp/spec", b"")
+            assert replies and replies[0][0] and pb.PolicySpec.FromString(replies[0][1]).chunk == 16
+        finally:
+            session.close()
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(ValueError, match="not a valid Zenoh config"):
+        build_config(config_file=str(bad))

@@ -136,6 +136,7 @@ class ServerApp:
                         scout=cfg.zenoh_scout,
                         mode=cfg.zenoh_mode,
                         prefix=cfg.zenoh_prefix,
+                        config_file=cfg.zenoh_config,
                     ),
                 )
                 await self.zenoh.start()

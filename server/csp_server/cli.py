@@ -64,6 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     a("--zenoh-prefix", metavar="KEY", help=f"key expression prefix (default {d.zenoh_prefix})")
     a(
+        "--zenoh-config",
+        metavar="FILE",
+        help="Zenoh's own JSON5 config, used as is instead of the --zenoh-listen/-connect/-scout/-mode"
+        " flags: how to turn on Zenoh TLS, mutual TLS and access control (the token alone encrypts"
+        " nothing)",
+    )
+    a(
         "--token-file",
         metavar="F",
         help="require this token on every transport (gRPC/HTTP Bearer, openpi Api-Key)",

@@ -36,6 +36,7 @@ class ServerConfig:
     no_zenoh: bool = False
     zenoh_mode: str = "peer"
     zenoh_prefix: str = "csp"
+    zenoh_config: str | None = None  # Zenoh's own JSON5 config file (TLS, ACL); replaces the flags above
     token_file: str | None = None
     tls_cert: str | None = None
     tls_key: str | None = None

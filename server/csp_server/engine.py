@@ -363,22 +363,7 @@ class PolicyEngine:
         use_fused = self.runtime.has_fused
 
         def on_coarse(actions: np.ndarray, coeff_low: np.ndarray, infer_ms: float) -> None:
-            done = time.perf_counter()
-            results = [
-                ChunkResult(
-                    "COARSE",
-                    actions[i],
-                    coeff_low[i],
-                    None,
-                    (t_start - r.arrival) * 1000.0,
-                    infer_ms,
-                    (done - r.arrival) * 1000.0,
-                    n,
-                )
-                if r.coarse is not None
-                else None
-                for i, r in enumerate(batch)
-            ]
+            results = self._results("COARSE", batch, t_start, infer_ms, actions, coeff_low, None)
             loop.call_soon_threadsafe(self._deliver, batch, results, True)
 
         def still_wanted() -> bool:
@@ -397,26 +382,63 @@ class PolicyEngine:
             loop.call_soon_threadsafe(self._deliver, batch, None, False)
             return
         actions, coeff_low, coeff_high, infer_ms = out
-        done = time.perf_counter()
-        results = [
-            ChunkResult(
-                "FINAL",
-                actions[i],
-                None if coeff_low is None else coeff_low[i],
-                None if coeff_high is None else coeff_high[i],
-                (t_start - r.arrival) * 1000.0,
-                infer_ms,
-                (done - r.arrival) * 1000.0,
-                n,
-            )
-            for i, r in enumerate(batch)
-        ]
+        results = self._results("FINAL", batch, t_start, infer_ms, actions, coeff_low, coeff_high)
         loop.call_soon_threadsafe(self._deliver, batch, results, False)
 
+    def _results(
+        self,
+        stage: str,
+        batch: list[InferRequest],
+        t_start: float,
+        infer_ms: float,
+        actions: np.ndarray,
+        coeff_low: np.ndarray | None,
+        coeff_high: np.ndarray | None,
+    ) -> list[ChunkResult | ServeError | None]:
+        """Per-request results of one batch; a request whose chunk is not finite gets an error.
+
+        Finite inputs far outside the training range (say 1e35) can drive a network to NaN: such
+        a chunk must never reach a robot, and the metric shows how often it happens.
+        """
+        done = time.perf_counter()
+        n = len(batch)
+        finite = np.isfinite(actions.reshape(n, -1)).all(axis=1)
+        out: list[ChunkResult | ServeError | None] = []
+        for i, r in enumerate(batch):
+            if stage == "COARSE" and r.coarse is None:
+                out.append(None)
+            elif not finite[i]:
+                self.metrics.nonfinite.inc()
+                out.append(
+                    ServeError(
+                        "OUT_OF_RANGE",
+                        "the policy's actions for this observation are not finite"
+                        " (is the observation far outside the training range?)",
+                        "actions",
+                    )
+                )
+            else:
+                out.append(
+                    ChunkResult(
+                        stage,
+                        actions[i],
+                        None if coeff_low is None else coeff_low[i],
+                        None if coeff_high is None else coeff_high[i],
+                        (t_start - r.arrival) * 1000.0,
+                        infer_ms,
+                        (done - r.arrival) * 1000.0,
+                        n,
+                    )
+                )
+        return out
+
     def _deliver(
-        self, batch: list[InferRequest], results: list[ChunkResult | None] | None, coarse: bool
+        self,
+        batch: list[InferRequest],
+        results: list[ChunkResult | ServeError | None] | None,
+        coarse: bool,
     ) -> None:
-        if results and not coarse and results[0] is not None:
+        if results and not coarse and isinstance(results[0], ChunkResult):
             self._latency_ema += 0.1 * (results[0].total_ms / 1000.0 - self._latency_ema)
         for i, r in enumerate(batch):
             fut = r.coarse if coarse else r.final
@@ -424,7 +446,9 @@ class PolicyEngine:
                 _set_exception(fut, ServeError("DEADLINE_EXCEEDED", "dropped after the coarse chunk"))
                 continue
             res = results[i]
-            if res is not None:
+            if isinstance(res, ServeError):
+                _set_exception(fut, res)
+            elif res is not None:
                 _set_result(fut, res)
 
     # -- shutdown -------------------------------------------------------------------------------

@@ -26,7 +26,6 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from csp_protos.codec import pb
-from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.errors import ServeError
 from csp_server.service import PolicyService
 
@@ -47,15 +46,50 @@ class GrpcOptions:
     grace_s: float = 10.0
 
 
-class _Servicer(pb_grpc.PolicyServiceServicer):
+def _parse(data: bytes, cls: type[Any]) -> Any:
+    """Raw request bytes -> message; a malformed one is INVALID_ARGUMENT, never UNKNOWN."""
+    msg = cls()
+    try:
+        msg.ParseFromString(data)
+    except Exception:
+        raise ServeError(
+            "INVALID_ARGUMENT", f"{len(data)} bytes that are not a {cls.DESCRIPTOR.full_name}", "payload"
+        ) from None
+    return msg
+
+
+class _Servicer:
+    """The PolicyService methods, registered on raw bytes (see :meth:`handler`).
+
+    Why raw bytes: with the generated deserializers, grpc parses a request before any of our
+    code runs, so an undecodable message ended a StreamInfer with status OK and made a unary
+    call fail with UNKNOWN and a traceback, before the token was checked. Parsing here lets
+    the token be checked first and every bad message be answered as INVALID_ARGUMENT.
+    """
+
     def __init__(self, service: PolicyService) -> None:
         self.service = service
         self._streams = itertools.count(1)
 
+    def handler(self) -> grpc.GenericRpcHandler:
+        return grpc.method_handlers_generic_handler(
+            SERVICE_NAME,
+            {
+                "GetSpec": grpc.unary_unary_rpc_method_handler(
+                    self.GetSpec, response_serializer=pb.PolicySpec.SerializeToString
+                ),
+                "Infer": grpc.unary_unary_rpc_method_handler(
+                    self.Infer, response_serializer=pb.ActionChunk.SerializeToString
+                ),
+                "StreamInfer": grpc.stream_stream_rpc_method_handler(
+                    self.StreamInfer, response_serializer=pb.StreamReply.SerializeToString
+                ),
+            },
+        )
+
     async def _check(self, context: grpc.aio.ServicerContext) -> None:
-        if not self.service.engine.ready:
-            self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "model is not loaded yet")
+        """The token first (an outsider learns nothing, not even whether the model is loaded),
+        then readiness."""
         if self.service.auth_required:
             header = None
             for key, value in context.invocation_metadata() or ():
@@ -67,38 +101,44 @@ class _Servicer(pb_grpc.PolicyServiceServicer):
                 await context.abort(
                     grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (authorization: Bearer ...)"
                 )
+        if not self.service.engine.ready:
+            self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
+            await context.abort(grpc.StatusCode.UNAVAILABLE, "model is not loaded yet")
 
-    async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException) -> None:
-        err = self.service.failed("grpc", exc)
+    async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException, transport: str) -> None:
+        err = self.service.failed(transport, exc)
         await context.abort(grpc.StatusCode[err.code], str(err))
 
-    async def GetSpec(self, request: pb.GetSpecRequest, context: grpc.aio.ServicerContext) -> pb.PolicySpec:
+    async def GetSpec(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.PolicySpec:
         await self._check(context)
         return self.service.spec
 
-    async def Infer(self, request: pb.Observation, context: grpc.aio.ServicerContext) -> pb.ActionChunk:
+    async def Infer(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.ActionChunk:
         arrival = time.perf_counter()
         await self._check(context)
         try:
+            msg = _parse(request, pb.Observation)
             req = self.service.prepare(
-                request, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
+                msg, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
             )
             res = await self.service.final(req, "grpc")
         except ServeError as exc:
-            await self._abort(context, exc)
+            await self._abort(context, exc, "grpc")
             raise  # unreachable: abort raises
-        return self.service.chunk_message(res, request)
+        return self.service.chunk_message(res, msg)
 
     async def StreamInfer(
-        self, request_iterator: AsyncIterator[pb.Observation], context: grpc.aio.ServicerContext
+        self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamReply]:
         await self._check(context)
         default_session = f"{context.peer()}#{next(self._streams)}"
         out: asyncio.Queue[pb.StreamReply | None] = asyncio.Queue()
         pending: set[asyncio.Task[None]] = set()
 
-        async def answer(msg: pb.Observation, arrival: float) -> None:
+        async def answer(data: bytes, arrival: float) -> None:
+            msg: pb.Observation | None = None
             try:
+                msg = _parse(data, pb.Observation)
                 req = self.service.prepare(
                     msg,
                     "grpc_stream",
@@ -114,8 +154,8 @@ class _Servicer(pb_grpc.PolicyServiceServicer):
 
         async def reader() -> None:
             try:
-                async for msg in request_iterator:
-                    t = asyncio.create_task(answer(msg, time.perf_counter()))
+                async for data in request_iterator:
+                    t = asyncio.create_task(answer(data, time.perf_counter()))
                     pending.add(t)
                     t.add_done_callback(pending.discard)
                 if pending:
@@ -170,7 +210,7 @@ class GrpcTransport:
 
     async def start(self) -> int:
         server = grpc.aio.server(options=self.channel_options())
-        pb_grpc.add_PolicyServiceServicer_to_server(_Servicer(self.service), server)
+        server.add_generic_rpc_handlers((_Servicer(self.service).handler(),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         o = self.options
         if o.tls_cert:

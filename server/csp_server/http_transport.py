@@ -1,9 +1,10 @@
 """HTTP (FastAPI on uvicorn, in the server's event loop): health, metrics, spec.
 
-``/livez`` says the process runs; ``/readyz`` (and the ``/healthz`` alias) say 200 only after
-the model is loaded and warmed up and until shutdown starts, which is what a load balancer or
-the compose healthcheck needs. With a token, everything except ``/livez`` and ``/readyz``
-requires ``Authorization: Bearer <token>`` (docs/interfaces.md §5).
+``/livez`` says the process runs; ``/readyz`` (and ``/healthz``) say 200 only after the model
+is loaded and warmed up and until shutdown starts, which is what a load balancer or the
+compose healthcheck needs. ``/readyz`` reveals nothing else; ``/healthz`` adds the model
+version and bundle. With a token, everything except ``/livez`` and ``/readyz`` requires
+``Authorization: Bearer <token>`` (docs/interfaces.md §5, §7).
 """
 
 from __future__ import annotations
@@ -49,11 +50,12 @@ def create_app(
             headers={"WWW-Authenticate": "Bearer"},
         )
 
-    def readiness() -> Response:
+    def readiness(details: bool) -> Response:
         ok = is_ready()
-        return JSONResponse(
-            {"status": "ready" if ok else "not ready", **info()}, status_code=200 if ok else 503
-        )
+        body: dict[str, Any] = {"status": "ready" if ok else "not ready"}
+        if details:
+            body.update(info())
+        return JSONResponse(body, status_code=200 if ok else 503)
 
     @app.get("/livez")
     async def livez() -> dict[str, str]:
@@ -61,11 +63,12 @@ def create_app(
 
     @app.get("/readyz")
     async def readyz() -> Response:
-        return readiness()
+        # open to probes, so it says ready or not and nothing about the model or the host
+        return readiness(details=False)
 
     @app.get("/healthz")
     async def healthz(request: Request) -> Response:
-        return denied(request) or readiness()
+        return denied(request) or readiness(details=True)
 
     @app.get("/metrics")
     async def metrics(request: Request) -> Response:
@@ -100,6 +103,10 @@ class HttpTransport:
         family = socket.AF_INET6 if ":" in self.config.host else socket.AF_INET
         sock = socket.socket(family, socket.SOCK_STREAM)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # Accepted connections inherit this on Linux. Without it a keep-alive response that
+        # uvicorn writes in two parts waits for the client's delayed ACK: ~44 ms a request
+        # instead of ~1 ms (measured). asyncio only sets it on sockets it creates itself.
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         try:
             sock.bind((self.config.host, self.config.port))
         except OSError:

@@ -55,6 +55,14 @@ class Metrics:
         self.dropped = Counter(
             "csp_dropped_total", "Work dropped before compute, by reason", ["reason"], registry=r
         )
+        self.nonfinite = Counter(
+            "csp_nonfinite_chunks_total",
+            "Chunks withheld because the policy produced NaN or inf actions",
+            registry=r,
+        )
+        self.sessions_evicted = Counter(
+            "csp_sessions_evicted_total", "Sessions evicted to keep the session table bounded", registry=r
+        )
         self.ready = Gauge("csp_ready", "1 once the model is loaded and warmed up", registry=r)
 
     def track_sessions(self, count: Callable[[], float]) -> None:

@@ -20,8 +20,9 @@ import numpy as np
 from google.protobuf import json_format
 
 from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
+from csp_protos.reply_auth import reply_key
 from csp_server.engine import ChunkResult, InferRequest, PolicyEngine
-from csp_server.errors import ServeError, as_serve_error
+from csp_server.errors import RateLimitedLog, ServeError, as_serve_error
 
 __all__ = ["PolicyService"]
 
@@ -42,6 +43,9 @@ class PolicyService:
             self.spec, always_print_fields_with_no_presence=True, preserving_proto_field_name=True
         )
         self._token = token.encode() if token else None
+        # Zenoh replies are tagged with a key derived from the token (csp_protos.reply_auth).
+        self.reply_key = reply_key(token) if token else None
+        self._bad_input_log = RateLimitedLog(log)
 
     # -- auth -----------------------------------------------------------------------------------
     @property
@@ -155,8 +159,11 @@ class PolicyService:
     def failed(self, transport: str, exc: BaseException) -> ServeError:
         """Count an error and return its ServeError form (unexpected ones are logged)."""
         err = as_serve_error(exc)
-        if err.code == "INTERNAL" and not isinstance(exc, ServeError):
-            log.error("%s: unexpected error", transport, exc_info=exc)
+        if err.code == "INTERNAL":
+            # an INTERNAL is a bug or a broken model, never a bad request: keep the traceback
+            log.error("%s: internal error: %s", transport, err, exc_info=exc if exc.__traceback__ else None)
+        elif err.code == "INVALID_ARGUMENT":
+            self._bad_input_log.warning(transport, "%s: refused a malformed request: %s", transport, err)
         self.metrics.errors.labels(transport, err.code).inc()
         return err
 

@@ -10,8 +10,13 @@ Key expressions (``<p>`` is the prefix, ``csp`` by default):
 * ``<p>/<robot_id>/obs`` subscriber -> ``<p>/<robot_id>/actions`` publisher of ``StreamReply``
   (chunk or error), the robot id doubling as the session id.
 
-With a token, the query or sample must carry the attachment ``Bearer <token>``. The session
-is a peer listening on loopback with multicast scouting off unless asked otherwise.
+With a token, the query or sample must carry the attachment ``Bearer <token>``, and every
+reply the server sends (query replies, pub/sub chunks and errors; not query errors, which
+Zenoh gives no attachment) carries an HMAC tag as
+its attachment (:mod:`csp_protos.reply_auth`) so robots execute only chunks from a holder of
+the token; the token does not encrypt anything (use Zenoh TLS through ``--zenoh-config``).
+The session is a peer listening on loopback with multicast scouting off unless asked
+otherwise, or exactly what a ``--zenoh-config`` file says.
 
 Zenoh calls our callbacks on its own threads; they only hand the message to the event loop
 (``call_soon_threadsafe``), where validation, batching and the reply happen.
@@ -21,21 +26,22 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import zenoh
 
 from csp_protos.codec import pb
-from csp_server.errors import ServeError
+from csp_protos.keys import DEFAULT_PREFIX, ZenohKeys
+from csp_protos.reply_auth import sign_reply
+from csp_protos.zenoh_config import build_config
+from csp_server.errors import RateLimitedLog, ServeError
 from csp_server.service import PolicyService
 
-__all__ = ["ZenohOptions", "ZenohTransport", "zenoh_config"]
+__all__ = ["ZenohOptions", "ZenohTransport"]
 
 log = logging.getLogger("csp_server.zenoh")
 
@@ -46,19 +52,8 @@ class ZenohOptions:
     connect: list[str] = field(default_factory=list)
     scout: bool = False  # multicast scouting
     mode: str = "peer"
-    prefix: str = "csp"
-
-
-def zenoh_config(
-    listen: Sequence[str], connect: Sequence[str], scout: bool, mode: str = "peer"
-) -> zenoh.Config:
-    """A zenoh Config with exactly these endpoints; multicast scouting only when asked."""
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(scout)))
-    return cfg
+    prefix: str = DEFAULT_PREFIX
+    config_file: str | None = None  # Zenoh's own JSON5 config; replaces the four above
 
 
 def _bytes(z: Any) -> bytes | None:
@@ -69,11 +64,12 @@ class ZenohTransport:
     def __init__(self, service: PolicyService, options: ZenohOptions | None = None) -> None:
         self.service = service
         self.options = options or ZenohOptions()
-        p = self.options.prefix.strip("/")
-        self.key_infer = f"{p}/infer"
-        self.key_spec = f"{p}/spec"
-        self.key_obs = f"{p}/*/obs"
-        self._robot_index = len(p.split("/"))
+        self.keys = ZenohKeys(self.options.prefix)
+        self.key_infer = self.keys.infer
+        self.key_spec = self.keys.spec
+        self.key_obs = self.keys.all_obs
+        self._reply_key = service.reply_key
+        self._bad_sample_log = RateLimitedLog(log)
         self._session: zenoh.Session | None = None
         self._decls: list[Any] = []
         self._publishers: OrderedDict[str, Any] = OrderedDict()
@@ -83,7 +79,9 @@ class ZenohTransport:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         o = self.options
-        cfg = zenoh_config(o.listen, o.connect, o.scout, o.mode)
+        cfg = build_config(
+            listen=o.listen, connect=o.connect, scout=o.scout, mode=o.mode, config_file=o.config_file
+        )
         self._session = await self._loop.run_in_executor(None, zenoh.open, cfg)
         s = self._session
         self._decls = [
@@ -111,6 +109,23 @@ class ZenohTransport:
             self._loop.call_soon_threadsafe(self._spawn, self._answer_sample(sample, time.perf_counter()))
 
     # -- event loop -------------------------------------------------------------------------------
+    def _tag(self, key_expr: str, payload: bytes) -> bytes | None:
+        """The reply's attachment: its HMAC tag when a token is set (see the module doc)."""
+        return None if self._reply_key is None else sign_reply(self._reply_key, key_expr, payload)
+
+    def _reply(self, query: zenoh.Query, key_expr: str, payload: bytes) -> None:
+        query.reply(key_expr, payload, attachment=self._tag(key_expr, payload))
+
+    @staticmethod
+    def _reply_err(query: zenoh.Query, payload: bytes) -> None:
+        # Zenoh's reply_err carries no attachment, so query errors are not tagged: a client
+        # only counts errors and never moves the robot on one.
+        query.reply_err(payload)
+
+    def _publish(self, pub: Any, key_expr: str, reply: pb.StreamReply) -> None:
+        payload = reply.SerializeToString()
+        pub.put(payload, attachment=self._tag(key_expr, payload))
+
     def _auth(self, attachment: Any) -> None:
         if not self.service.authorized(_bytes(attachment)):
             raise ServeError("UNAUTHENTICATED", "missing or wrong token (attachment 'Bearer <token>')")
@@ -136,10 +151,12 @@ class ZenohTransport:
                         raise ServeError("UNAVAILABLE", "model is not loaded yet")
                     req = self.service.prepare(msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival)
                     async for res in self.service.results(req, "zenoh"):
-                        query.reply(self.key_infer, self.service.chunk_message(res, msg).SerializeToString())
+                        self._reply(
+                            query, self.key_infer, self.service.chunk_message(res, msg).SerializeToString()
+                        )
                 except ServeError as exc:
                     err = self.service.failed("zenoh", exc)
-                    query.reply_err(self.service.error_message(err, msg).SerializeToString())
+                    self._reply_err(query, self.service.error_message(err, msg).SerializeToString())
         except Exception:  # a reply to a vanished querier must not take the transport down
             log.debug("zenoh query reply failed", exc_info=True)
 
@@ -148,10 +165,10 @@ class ZenohTransport:
             with query:
                 try:
                     self._auth(query.attachment)
-                    query.reply(self.key_spec, self.service.spec.SerializeToString())
+                    self._reply(query, self.key_spec, self.service.spec.SerializeToString())
                 except ServeError as exc:
                     err = self.service.failed("zenoh", exc)
-                    query.reply_err(self.service.error_message(err).SerializeToString())
+                    self._reply_err(query, self.service.error_message(err).SerializeToString())
         except Exception:
             log.debug("zenoh spec reply failed", exc_info=True)
 
@@ -159,7 +176,7 @@ class ZenohTransport:
         pub = self._publishers.get(robot)
         if pub is None:
             assert self._session is not None
-            pub = self._session.declare_publisher(f"{self.options.prefix.strip('/')}/{robot}/actions")
+            pub = self._session.declare_publisher(self.keys.actions(robot))
             self._publishers[robot] = pub
             if len(self._publishers) > 1024:
                 _, old = self._publishers.popitem(last=False)
@@ -170,12 +187,22 @@ class ZenohTransport:
         return pub
 
     async def _answer_sample(self, sample: zenoh.Sample, arrival: float) -> None:
-        robot = str(sample.key_expr).split("/")[self._robot_index]
+        robot = self.keys.robot_of(str(sample.key_expr))
+        if robot is None:
+            return  # "csp/*/obs" matches only such keys; nothing to answer otherwise
+        try:
+            self._auth(sample.attachment)
+        except ServeError as exc:
+            # No reply to an unauthenticated peer: answering on the robot's actions key would
+            # let anyone make the server publish there. Counted and logged, rate-limited.
+            self.service.failed("zenoh_pubsub", exc)
+            self._bad_sample_log.warning("auth", "zenoh: unauthenticated sample on %s ignored", robot)
+            return
         msg: pb.Observation | None = None
+        key = self.keys.actions(robot)
         try:
             pub = self._publisher(robot)
             try:
-                self._auth(sample.attachment)
                 msg = self._parse(_bytes(sample.payload))
                 if not self.service.engine.ready:
                     raise ServeError("UNAVAILABLE", "model is not loaded yet")
@@ -183,10 +210,10 @@ class ZenohTransport:
                     msg.session_id = robot
                 req = self.service.prepare(msg, "zenoh_pubsub", robot, arrival=arrival)
                 async for res in self.service.results(req, "zenoh_pubsub"):
-                    pub.put(pb.StreamReply(chunk=self.service.chunk_message(res, msg)).SerializeToString())
+                    self._publish(pub, key, pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
             except ServeError as exc:
                 err = self.service.failed("zenoh_pubsub", exc)
-                pub.put(pb.StreamReply(error=self.service.error_message(err, msg, robot)).SerializeToString())
+                self._publish(pub, key, pb.StreamReply(error=self.service.error_message(err, msg, robot)))
         except Exception:
             log.warning("zenoh pub/sub answer for %r failed", robot, exc_info=True)
 
