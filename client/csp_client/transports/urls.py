@@ -1,12 +1,15 @@
-"""``--server`` URLs (CONTRACTS §2): ``grpc://HOST:PORT``, ``zenoh://tcp/HOST:PORT``.
+"""``--server`` URLs (docs/interfaces.md §2): ``grpc://HOST:PORT``, ``zenoh://tcp/HOST:PORT``.
 
 ``fake://`` (the client's own extension) selects the in-process policy that tests, the
 benchmark and the demo use when no server is running; it is never a network address.
+``HOST:PORT`` is read by :func:`csp_core.hostport.parse_hostport`, the server's parser too.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from csp_core.hostport import format_hostport, parse_hostport
 
 __all__ = ["ServerURL", "parse_server_url"]
 
@@ -24,25 +27,7 @@ class ServerURL:
     @property
     def target(self) -> str:
         """``HOST:PORT`` (gRPC target string)."""
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{host}:{self.port}"
-
-
-def _host_port(text: str, url: str) -> tuple[str, int]:
-    if text.startswith("["):
-        host, _, rest = text[1:].partition("]")
-        port_text = rest[1:] if rest.startswith(":") else ""
-    else:
-        host, _, port_text = text.rpartition(":")
-    if not host or not port_text:
-        raise ValueError(f"server URL {url!r} must name HOST:PORT")
-    try:
-        port = int(port_text)
-    except ValueError:
-        raise ValueError(f"server URL {url!r} has a non-numeric port {port_text!r}") from None
-    if not 0 < port < 65536:
-        raise ValueError(f"server URL {url!r} has port {port} outside 1..65535")
-    return host, port
+        return format_hostport(self.host, self.port)
 
 
 def parse_server_url(url: str) -> ServerURL:
@@ -52,14 +37,15 @@ def parse_server_url(url: str) -> ServerURL:
         raise ValueError(f"server URL {url!r} needs a scheme: grpc://HOST:PORT or zenoh://tcp/HOST:PORT")
     scheme = scheme.lower()
     rest = rest.rstrip("/")
+    what = f"server URL {url!r}"
     if scheme == "grpc":
-        host, port = _host_port(rest, url)
+        host, port = parse_hostport(rest, what)
         return ServerURL("grpc", host, port)
     if scheme == "zenoh":
         proto, slash, addr = rest.partition("/")
         if not slash or proto not in ("tcp", "udp", "tls", "quic", "ws"):
             raise ValueError(f"server URL {url!r} must look like zenoh://tcp/HOST:PORT")
-        host, port = _host_port(addr, url)
+        host, port = parse_hostport(addr, what)
         return ServerURL("zenoh", host, port, endpoint=f"{proto}/{addr}")
     if scheme == "fake":
         return ServerURL("fake", name=rest or "auto")
