@@ -2,7 +2,7 @@
 
 1. Control-loop period error (|period - 50 ms|) p50/p99 at 20 Hz with the sim Panda, against
    (a) the in-process oracle policy and (b) a live ``csp-server`` over gRPC (synthetic
-   bundle from csp_server.fixtures) when the server side is installed; plus the machine's
+   bundle from support) when the server side is installed; plus the machine's
    own ``time.sleep`` overshoot as the floor, and the loop's per-tick work time.
 2. Starvation ticks and closed-loop quality per merge with injected latency 0 / 100 / 300 ms
    and with 10 % round-trip loss, K = 16 at 20 Hz, sim ``press_key`` with the in-process
@@ -33,12 +33,16 @@ import tracemalloc
 
 import numpy as np
 
-from csp_client.faults import FaultInjector
+from csp_client.faults import FaultyLink
 from csp_client.loop import ControlLoop, LoopConfig
+from csp_client.mailbox import Mailbox
 from csp_client.merges import MERGES
 from csp_client.policies import GoalPolicy, SimExpertPolicy, fake_spec
 from csp_client.robots.mock import MockRobot
-from csp_client.transports.inprocess import InProcessTransport
+from csp_client.subscribers import OnTick
+from csp_client.transports.inprocess import InProcessLink
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))  # test support
 
 HZ = 20.0
 K = 16
@@ -79,15 +83,22 @@ def sim_episodes(
     policy, spec = oracle(task, chunk_noise, seed)
     # fault_seed 3: 2 of its first 20 draws are below 0.1, i.e. ~10 % loss even over episode sets as
     # short as these (seed 0 has none in its first 26); the report prints the actual lost/requests.
-    inner = InProcessTransport(policy, spec)
-    tr = FaultInjector(inner, latency_s=latency, loss=loss, seed=fault_seed) if latency or loss else inner
+    link = InProcessLink(policy, spec)
+    if latency or loss:
+        link = FaultyLink(link, latency_s=latency, loss=loss, seed=fault_seed)
+    tr = Mailbox(link)
     spec = tr.connect(10.0)
     out = []
     with tr, SimRobot(task, control_hz=HZ, expose_state=True, max_steps=max_steps) as robot:
-        loop = ControlLoop(robot, tr, spec, LoopConfig(merge=merge, max_steps=max_steps))
-        fault_stats = getattr(tr, "fault_stats", None)
         cmds = []
-        loop.tick_hook = lambda tick, now, cmd: cmds.append(cmd.copy())
+        loop = ControlLoop(
+            robot,
+            tr,
+            spec,
+            LoopConfig(merge=merge, max_steps=max_steps),
+            subscribers=[OnTick(lambda t: cmds.append(t.cmd.copy()))],
+        )
+        fault_stats = getattr(link, "fault_stats", None)
         for ep in range(episodes):
             cmds.clear()
             dropped0 = fault_stats.dropped_requests if fault_stats is not None else 0
@@ -147,7 +158,7 @@ def _server(bundle: str, port: int) -> subprocess.Popen | None:
 
 def _bundle() -> str | None:
     try:
-        from csp_server.fixtures import FixtureConfig, build_bundle
+        from support import FixtureConfig, build_bundle
     except ImportError:
         return None
     d = tempfile.mkdtemp(prefix="bench_client_bundle_")
@@ -172,16 +183,17 @@ def sim_against_server(ticks: int) -> dict | None:
     b = bundle()
     if b is None:
         return None
+    from support import free_port
+
     from csp_client.robots.sim import SimRobot
-    from csp_client.transports.grpc_transport import GrpcTransport
-    from csp_server.fixtures import free_port
+    from csp_client.transports.grpc_link import GrpcLink
 
     port = free_port()
     proc = _server(b, port)
     if proc is None:
         return None
     try:
-        tr = GrpcTransport(f"127.0.0.1:{port}", session_id="bench")
+        tr = Mailbox(GrpcLink(f"127.0.0.1:{port}", session_id="bench"))
         with tr:
             spec = tr.connect(60.0)
             with SimRobot("reach", control_hz=spec.control_hz, max_steps=ticks) as robot:
@@ -246,7 +258,8 @@ def _time_to_zero(kill, loop: ControlLoop, kill_tick: int = 30) -> tuple[float, 
     """(kill -> plan dropped, kill -> zero twist) in ms, and the speed at the kill (m/s)."""
     events: dict[str, float] = {}
 
-    def hook(tick, now, cmd):
+    def hook(t):
+        tick, now, cmd = t.index, t.now, t.cmd
         if tick == kill_tick:
             kill()
             events["kill"] = time.monotonic()
@@ -257,7 +270,7 @@ def _time_to_zero(kill, loop: ControlLoop, kill_tick: int = 30) -> tuple[float, 
             events["zero"] = time.monotonic()
             loop.stop.set()
 
-    loop.tick_hook = hook
+    loop.subscribers.append(OnTick(hook))
     loop.stop.clear()
     loop.run_episode(0)
     k = events.get("kill", math.nan)
@@ -283,16 +296,18 @@ def part_kill(quick: bool) -> dict:
     inproc = []
     for _ in range(reps):
         spec = fake_spec(K, HZ)
-        tr = InProcessTransport(GoalPolicy(spec, max_speed=0.2), spec)
+        link = InProcessLink(GoalPolicy(spec, max_speed=0.2), spec)
+        tr = Mailbox(link)
         spec = tr.connect()
         robot = MockRobot(HZ, max_steps=400, tolerance=0.0, goal=(0.9, 0.3, 0.1))
         with tr:
-            inproc.append(_time_to_zero(tr.kill, ControlLoop(robot, tr, spec, LoopConfig(max_steps=400))))
+            inproc.append(_time_to_zero(link.kill, ControlLoop(robot, tr, spec, LoopConfig(max_steps=400))))
     out["inprocess_kill_to_zero_ms"] = _kill_stats(inproc)
     b = bundle()
     if b is not None:
-        from csp_client.transports.grpc_transport import GrpcTransport
-        from csp_server.fixtures import free_port
+        from support import free_port
+
+        from csp_client.transports.grpc_link import GrpcLink
 
         times = []
         for _ in range(reps):
@@ -300,7 +315,7 @@ def part_kill(quick: bool) -> dict:
             proc = _server(b, port)
             if proc is None:
                 break
-            tr = GrpcTransport(f"127.0.0.1:{port}", session_id="bench-kill")
+            tr = Mailbox(GrpcLink(f"127.0.0.1:{port}", session_id="bench-kill"))
             try:
                 spec = tr.connect(60.0)
                 robot = MockRobot(spec.control_hz, max_steps=400, tolerance=0.0)
@@ -319,7 +334,7 @@ def part_kill(quick: bool) -> dict:
 
 def part_alloc() -> dict:
     spec = fake_spec(K, HZ * 5)
-    tr = InProcessTransport(GoalPolicy(spec), spec)
+    tr = Mailbox(InProcessLink(GoalPolicy(spec), spec))
     spec = tr.connect()
     robot = MockRobot(spec.control_hz, max_steps=300, tolerance=0.0)
     loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=300))

@@ -1,39 +1,53 @@
-"""Control loop with the mock robot and the in-process policy: asynchrony, starvation, faults, stop.
+"""Control loop with the mock robot and the in-process link: asynchrony, starvation, faults, stop.
 
-Loopback only and short: 50 Hz episodes of at most a few seconds.
+Also the link composition under it: the mailbox (one slot, one ticket per request, link
+state) and the fault decorator over the in-process link. Loopback only and short: 50 Hz
+episodes of at most a few seconds.
 """
 
+import dataclasses
 import threading
 import time
 
 import numpy as np
 import pytest
 
-from csp_client.faults import FaultInjector
-from csp_client.loop import ControlLoop, LoopConfig, LoopError, summarize
+from csp_client.faults import FaultyLink
+from csp_client.link import LinkError
+from csp_client.loop import ControlLoop, LoopConfig, LoopError
+from csp_client.mailbox import Mailbox
+from csp_client.messages import Chunk, ReplyError
 from csp_client.policies import GoalPolicy, fake_spec
 from csp_client.recorder import EpisodeRecorder, RolloutWriter
+from csp_client.results import summarize
 from csp_client.robots.mock import MockRobot
 from csp_client.safety import SafetyConfig
-from csp_client.transport import BackgroundTransport
-from csp_client.transports.inprocess import InProcessTransport
+from csp_client.subscribers import OnTick, Subscriber
+from csp_client.transports.inprocess import InProcessLink
 from csp_core.dataset import DatasetFile
 
 HZ = 50.0
 
 
 def setup(latency=0.0, loss=0.0, jitter=0.0, chunk=16, compute=0.0, steps=60, **loop_kw):
+    """mailbox -> (FaultyLink ->) InProcessLink, connected; the loop on the mock robot."""
     spec = fake_spec(chunk, HZ)
-    inner = InProcessTransport(GoalPolicy(spec), spec, compute_s=compute)
-    tr = (
-        FaultInjector(inner, latency_s=latency, loss=loss, jitter_s=jitter, seed=1)
+    inner = InProcessLink(GoalPolicy(spec), spec, compute_s=compute)
+    link = (
+        FaultyLink(inner, latency_s=latency, loss=loss, jitter_s=jitter, seed=1)
         if latency or loss or jitter
         else inner
     )
-    spec = tr.connect(5.0)
+    mb = Mailbox(link)
+    spec = mb.connect(5.0)
     robot = MockRobot(HZ, max_steps=steps, tolerance=0.0, goal=(0.6, 0.1, 0.25))
     cfg = LoopConfig(max_steps=steps, **loop_kw)
-    return tr, inner, robot, ControlLoop(robot, tr, spec, cfg), spec
+    return mb, link, robot, ControlLoop(robot, mb, spec, cfg), spec
+
+
+def connected(link):
+    mb = Mailbox(link)
+    return mb, mb.connect(5.0)
 
 
 def test_episode_runs_at_the_control_rate_without_starvation():
@@ -77,26 +91,25 @@ def test_a_chunk_longer_than_the_latency_budget_starves_and_decelerates():
 
 
 def test_lost_round_trips_are_retried():
-    tr, _, _robot, loop, _ = setup(latency=0.02, loss=0.3, steps=80)
+    tr, link, _robot, loop, _ = setup(latency=0.02, loss=0.3, steps=80)
     with tr:
         res = loop.run_episode(0)
-        dropped = tr.fault_stats.dropped_requests
+        dropped = link.fault_stats.dropped_requests
     assert dropped > 0
     assert res.retries > 0
     assert res.starvation_ticks <= 10
 
 
 def test_network_io_never_blocks_the_control_thread():
-    """A transport whose send blocks for 300 ms must not stretch any control period."""
+    """A link whose send blocks for 300 ms must not stretch any control period."""
 
-    class SlowSend(InProcessTransport):
-        def _send(self, req):
+    class SlowSend(InProcessLink):
+        def send(self, request):
             time.sleep(0.3)
-            super()._send(req)
+            super().send(request)
 
     spec = fake_spec(16, HZ)
-    tr = SlowSend(GoalPolicy(spec), spec)
-    spec = tr.connect(5.0)
+    tr, spec = connected(SlowSend(GoalPolicy(spec), spec))
     robot = MockRobot(HZ, max_steps=40, tolerance=0.0)
     loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=40, first_chunk_timeout_s=5.0))
     with tr:
@@ -111,14 +124,14 @@ def test_server_death_drops_the_plan_and_stops_the_robot_quickly():
     killed_at = []
     zero_at = []
 
-    def hook(tick, now, cmd):
-        if tick == 20:
+    def hook(t):
+        if t.index == 20:
             inner.kill()
             killed_at.append(time.monotonic())
-        if killed_at and not zero_at and np.all(cmd[:6] == 0.0):
-            zero_at.append(now)
+        if killed_at and not zero_at and np.all(t.cmd[:6] == 0.0):
+            zero_at.append(t.now)
 
-    loop.tick_hook = hook
+    loop.subscribers.append(OnTick(hook))
     with tr:
         res = loop.run_episode(0)
     assert res.link_downs >= 1
@@ -138,13 +151,12 @@ def test_stop_event_ends_the_episode_with_zero_twist():
 
 
 def test_no_first_chunk_is_a_clear_error():
-    class Mute(InProcessTransport):
-        def _send(self, req):
+    class Mute(InProcessLink):
+        def send(self, request):
             pass
 
     spec = fake_spec(16, HZ)
-    tr = Mute(GoalPolicy(spec), spec)
-    spec = tr.connect(5.0)
+    tr, spec = connected(Mute(GoalPolicy(spec), spec))
     loop = ControlLoop(MockRobot(HZ, max_steps=10), tr, spec, LoopConfig(first_chunk_timeout_s=0.3))
     with tr, pytest.raises(LoopError, match="no action chunk"):
         loop.run_episode(0)
@@ -152,14 +164,9 @@ def test_no_first_chunk_is_a_clear_error():
 
 def test_missing_observation_is_reported_before_anything_moves():
     spec = fake_spec(16, HZ)
-    spec = type(spec)(
-        **{
-            **spec.__dict__,
-            "observation": (*spec.observation, type(spec.observation[0])("cam", (8, 8, 3), "uint8", True)),
-        }
-    )
-    tr = InProcessTransport(GoalPolicy(spec), spec)
-    spec = tr.connect(5.0)
+    cam = type(spec.observation[0])("cam", (8, 8, 3), "uint8")
+    spec = dataclasses.replace(spec, observation=(*spec.observation, cam))
+    tr, spec = connected(InProcessLink(GoalPolicy(spec), spec))
     robot = MockRobot(HZ, max_steps=10)
     loop = ControlLoop(robot, tr, spec, LoopConfig())
     with tr, pytest.raises(LoopError, match="'cam'"):
@@ -186,8 +193,7 @@ def test_coarse_first_executes_coarse_chunks_then_final_ones():
 
 def test_recording_writes_the_dataset_layout(tmp_path):
     spec = fake_spec(16, HZ)
-    tr = InProcessTransport(GoalPolicy(spec), spec)
-    spec = tr.connect(5.0)
+    tr, spec = connected(InProcessLink(GoalPolicy(spec), spec))
     robot = MockRobot(HZ, max_steps=30, tolerance=0.0)
     rec = EpisodeRecorder(spec.action_dim, spec.chunk)
     loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=30), recorder=rec)
@@ -224,8 +230,7 @@ def test_recording_writes_the_dataset_layout(tmp_path):
 
 def test_safety_limits_from_the_config_are_applied():
     spec = fake_spec(16, HZ)
-    tr = InProcessTransport(GoalPolicy(spec, max_speed=0.2), spec)
-    spec = tr.connect(5.0)
+    tr, spec = connected(InProcessLink(GoalPolicy(spec, max_speed=0.2), spec))
     robot = MockRobot(HZ, max_steps=40, tolerance=0.0)
     loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=40), safety=SafetyConfig(max_twist=(0.05,) * 6))
     with tr:
@@ -233,18 +238,138 @@ def test_safety_limits_from_the_config_are_applied():
     assert np.abs(robot.sent[:, :6]).max() <= 0.05 + 1e-12
 
 
-def test_background_transport_keeps_only_the_newest_unsent_observation():
-    class Never(BackgroundTransport):
-        def _open(self, timeout_s):
-            return fake_spec()
+# ------------------------------------------------------------------ the link composition
+OBS = {"robot0_eef_pos": np.zeros(3), "object": np.ones(3)}
 
-        def _send(self, req):
-            pass
 
-    t = Never()
-    rid1 = t.request({"x": np.zeros(1)}, 0)
-    rid2 = t.request({"x": np.ones(1)}, 1)
-    assert rid2 == rid1 + 1 and t.stats.replaced_unsent == 1
-    req = t._take(0.0)
-    assert req.tick == 1 and t._take(0.0) is None
-    t.close()
+def next_reply(mb, timeout=2.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        reply = mb.poll()
+        if reply is not None:
+            return reply
+        time.sleep(0.002)
+    return None
+
+
+class Gated(InProcessLink):
+    """Holds its first send until ``gate`` is set; remembers which ticks it was given."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.gate = threading.Event()
+        self.seen = []
+
+    def send(self, request):
+        self.seen.append(request.tick)
+        self.gate.wait(5.0)
+        super().send(request)
+
+
+def test_mailbox_keeps_only_the_newest_unsent_observation():
+    spec = fake_spec(8, HZ)
+    link = Gated(GoalPolicy(spec), spec)
+    mb, _ = connected(link)
+    with mb:
+        mb.request(OBS, 0)
+        deadline = time.monotonic() + 2.0
+        while link.seen != [0] and time.monotonic() < deadline:
+            time.sleep(0.002)
+        t1, t2 = mb.request(OBS, 1), mb.request(OBS, 2)  # the link is busy: 2 replaces 1
+        assert t2.request_id == t1.request_id + 1 and mb.stats.replaced_unsent == 1
+        link.gate.set()
+        replies = [next_reply(mb), next_reply(mb)]
+    assert link.seen == [0, 2]
+    assert [r.start_tick for r in replies] == [0, 2] and mb.stats.sent == 2
+
+
+def test_the_ticket_is_the_one_send_time_record_latency_is_measured_from():
+    spec = fake_spec(8, HZ)
+    mb, _ = connected(FaultyLink(InProcessLink(GoalPolicy(spec), spec), latency_s=0.06))
+    with mb:
+        ticket = mb.request(OBS, 5)
+        reply = next_reply(mb)
+    assert isinstance(reply, Chunk) and reply.start_tick == 5
+    assert reply.ticket is ticket  # no copy of the send time anywhere on the way
+    assert reply.latency_s == reply.received_at - ticket.sent_at
+    assert 0.055 <= reply.latency_s < 0.5  # the decorator's delay is in it
+
+
+def test_loop_latencies_come_from_the_tickets_it_requested():
+    class Watch(Subscriber):
+        def __init__(self):
+            self.tickets, self.chunks = {}, []
+
+        def on_request(self, ticket):
+            self.tickets[ticket.request_id] = ticket
+
+        def on_reply(self, reply, tick, verdict):
+            self.chunks.append(reply)
+
+    mb, _link, _robot, loop, _ = setup(latency=0.04, steps=40)
+    watch = Watch()
+    loop.subscribers.append(watch)
+    with mb:
+        res = loop.run_episode(0)
+    assert watch.chunks and all(c.ticket is watch.tickets[c.request_id] for c in watch.chunks)
+    assert res.latencies_ms == pytest.approx([1000.0 * c.latency_s for c in watch.chunks])
+    assert min(res.latencies_ms) >= 35.0
+
+
+def test_an_outage_holds_requests_back_and_drops_the_stale_one_at_reconnect():
+    spec = fake_spec(8, HZ)
+    inner = InProcessLink(GoalPolicy(spec), spec)
+    mb = Mailbox(inner, stale_s=0.05)
+    mb.connect(5.0)
+    with mb:
+        inner.kill()
+        assert not mb.connected and mb.stats.disconnects == 1
+        mb.request(OBS, 1)
+        time.sleep(0.1)  # older than stale_s when the server is back
+        inner.revive()
+        assert mb.connected and mb.stats.reconnects == 1
+        assert next_reply(mb, 0.2) is None and mb.stats.stale_unsent == 1 and mb.stats.sent == 0
+        mb.request(OBS, 2)
+        reply = next_reply(mb)
+    assert reply.start_tick == 2 and mb.stats.sent == 1
+
+
+def test_a_request_the_link_cannot_encode_is_answered_and_the_link_stays_up():
+    class Picky(InProcessLink):
+        def send(self, request):
+            if request.tick == 1:
+                raise ValueError("images.cam: expected (H, W, 3) uint8")
+            if request.tick == 2:
+                raise LinkError("cable pulled")
+            super().send(request)
+
+    spec = fake_spec(8, HZ)
+    mb, _ = connected(Picky(GoalPolicy(spec), spec))
+    with mb:
+        t1 = mb.request(OBS, 1)
+        err = next_reply(mb)
+        assert isinstance(err, ReplyError) and err.request_id == t1.request_id
+        assert err.code == "INVALID_ARGUMENT" and "uint8" in err.message and mb.connected
+        mb.request(OBS, 3)
+        assert next_reply(mb).start_tick == 3
+        mb.request(OBS, 2)
+        deadline = time.monotonic() + 2.0
+        while mb.connected and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert not mb.connected and mb.stats.disconnects == 1
+
+
+def test_episode_counts_are_the_episodes_own():
+    """Counters come from the subscriber, reset per episode: a bad first episode leaves no trace."""
+    mb, inner, _robot, loop, _ = setup(steps=60)
+    loop.subscribers.append(OnTick(lambda t: t.index == 20 and inner.kill()))
+    with mb:
+        first = loop.run_episode(0)
+        loop.subscribers.pop()
+        inner.revive()
+        second = loop.run_episode(1)
+    assert first.link_downs >= 1 and first.starvation_ticks > 0 and first.watchdog_trips >= 1
+    assert second.link_downs == 0 and second.starvation_ticks == 0 and second.watchdog_trips == 0
+    assert second.requests >= 3 and second.chunks_accepted >= 3 and second.steps == 60
+    assert len(second.latencies_ms) >= second.chunks_accepted
+    assert loop.scheduler.stats.accepted == first.chunks_accepted + second.chunks_accepted

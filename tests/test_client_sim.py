@@ -9,10 +9,11 @@ import pytest
 sim_env = pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
 
 from csp_client.loop import ControlLoop, LoopConfig  # noqa: E402
+from csp_client.mailbox import Mailbox  # noqa: E402
 from csp_client.policies import SimExpertPolicy, fake_spec  # noqa: E402
 from csp_client.recorder import EpisodeRecorder, RolloutWriter  # noqa: E402
 from csp_client.robots.sim import SimRobot  # noqa: E402
-from csp_client.transports.inprocess import InProcessTransport  # noqa: E402
+from csp_client.transports.inprocess import InProcessLink  # noqa: E402
 from csp_core.dataset import DatasetFile  # noqa: E402
 
 
@@ -21,7 +22,7 @@ def _oracle(task, hz=20.0):
     obj = int(probe.reset(0)["object"].shape[0])
     probe.close()
     spec = fake_spec(16, hz, object_dim=obj)
-    return InProcessTransport(SimExpertPolicy(task, None, spec), spec), spec
+    return Mailbox(InProcessLink(SimExpertPolicy(task, None, spec), spec)), spec
 
 
 def test_sim_reach_succeeds_records_and_replays_exactly(tmp_path):

@@ -1,6 +1,6 @@
-"""Transports: URL parsing, fault injection, and end to end against a live csp-server on loopback.
+"""Links: URL parsing, the wire mapping, fault injection, and end to end against a live csp-server.
 
-The end-to-end tests build a synthetic bundle (csp_server.fixtures, needs onnx) and skip
+The end-to-end tests build a synthetic bundle (support, needs onnx) and skip
 cleanly when the server side is not installed. One test runs ``csp-server`` as a process so
 it can be killed with SIGKILL and restarted on the same port (reconnection, session resume).
 """
@@ -16,12 +16,28 @@ import time
 import numpy as np
 import pytest
 
-from csp_client.faults import FaultInjector
-from csp_client.loop import ControlLoop, LoopConfig, summarize
+from csp_client.faults import FaultyLink
+from csp_client.loop import ControlLoop, LoopConfig
+from csp_client.mailbox import Mailbox
+from csp_client.messages import Chunk, ReplyError, Request, Stage, Ticket
 from csp_client.policies import GoalPolicy, fake_spec
+from csp_client.results import summarize
 from csp_client.robots.mock import MockRobot
-from csp_client.transports.inprocess import InProcessTransport
+from csp_client.subscribers import OnTick
+from csp_client.transports.inprocess import InProcessLink
 from csp_client.transports.urls import parse_server_url
+from csp_core.hostport import format_hostport, parse_hostport
+
+
+def test_hostport_is_parsed_one_way():
+    assert parse_hostport("127.0.0.1:50051") == ("127.0.0.1", 50051)
+    assert parse_hostport(" [::1]:7447 ") == ("::1", 7447)
+    assert parse_hostport("localhost:0", allow_port_zero=True) == ("localhost", 0)
+    assert format_hostport("::1", 50051) == "[::1]:50051" and format_hostport("h", 1) == "h:1"
+    for bad, msg in [("localhost:0", "outside 1..65535"), ("h:x", "non-numeric"), ("h", "HOST:PORT"),
+                     (":80", "HOST:PORT"), ("[::1]", "HOST:PORT"), ("h:65536", "outside")]:  # fmt: skip
+        with pytest.raises(ValueError, match=msg):
+            parse_hostport(bad, "--grpc")
 
 
 def test_server_urls():
@@ -36,17 +52,42 @@ def test_server_urls():
             parse_server_url(bad)
 
 
-def test_fault_injector_delays_and_drops():
+def test_wire_casts_to_the_spec_and_refuses_bad_chunks_as_replies():
+    pytest.importorskip("grpc")
+    from csp_client.transports.wire import encode_request, reply_from_chunk
+    from csp_protos.codec import ObservationSchema, pb, to_tensor
+
+    spec = fake_spec(8, 20.0)
+    obs = {"robot0_eef_pos": np.arange(3.0), "robot0_eef_quat": np.zeros(4), "robot0_gripper_qpos": [0, 0]}
+    obs |= {"object": np.ones(3), "_sim_state": np.zeros(9), "extra": np.zeros(2)}
+    msg = encode_request(Request(Ticket(7, 3, 0.0), obs, "reach", True), spec, "arm")
+    assert (msg.request_id, msg.tick, msg.session_id, msg.coarse_first) == (7, 3, "arm", True)
+    assert set(msg.state) == set(spec.obs_keys)  # exactly the spec's keys
+    decoded = ObservationSchema(spec.observation).decode(msg)  # what the server accepts: float32
+    np.testing.assert_array_equal(decoded["robot0_eef_pos"], np.arange(3, dtype=np.float32))
+    good = pb.ActionChunk(start_tick=3, request_id=7, stage=pb.FINAL, model_version="m")
+    to_tensor(np.ones((8, 7), np.float32), good.actions)
+    chunk = reply_from_chunk(good)
+    assert isinstance(chunk, Chunk) and chunk.stage is Stage.FINAL and chunk.actions.shape == (8, 7)
+    assert not chunk.actions.flags.writeable  # a view of the message, not a copy
+    bad = pb.ActionChunk(start_tick=3, request_id=8)
+    to_tensor(np.full((8, 7), np.nan, np.float32), bad.actions)
+    err = reply_from_chunk(bad)
+    assert isinstance(err, ReplyError) and err.code == "DATA_LOSS" and err.request_id == 8
+
+
+def test_fault_decorator_over_the_in_process_link_delays_drops_and_partitions():
     spec = fake_spec(8, 50.0)
-    inner = InProcessTransport(GoalPolicy(spec), spec)
     obs = {"robot0_eef_pos": np.zeros(3), "object": np.ones(3)}
-    with FaultInjector(inner, latency_s=0.06, jitter_s=0.02, seed=3) as tr:
-        tr.connect()
-        for t in range(5):
-            tr.request(obs, t)
+    link = FaultyLink(InProcessLink(GoalPolicy(spec), spec), latency_s=0.06, jitter_s=0.02, seed=3)
+    with Mailbox(link) as mb:
+        mb.connect()
         got, deadline = [], time.monotonic() + 2.0
+        for t in range(5):
+            mb.request(obs, t)
+            time.sleep(0.005)  # one at a time: the slot keeps only the newest unsent observation
         while len(got) < 5 and time.monotonic() < deadline:
-            r = tr.poll()
+            r = mb.poll()
             if r is None:
                 time.sleep(0.002)
             else:
@@ -55,25 +96,43 @@ def test_fault_injector_delays_and_drops():
     lat = [c.latency_s for c in got]
     assert min(lat) >= 0.045 and max(lat) < 0.5
     assert {c.start_tick for c in got} == set(range(5))
-    inner = InProcessTransport(GoalPolicy(spec), spec)
-    with FaultInjector(inner, loss=0.5, seed=0) as tr:
-        tr.connect()
+    link = FaultyLink(InProcessLink(GoalPolicy(spec), spec), loss=0.5, seed=0)
+    with Mailbox(link) as mb:
+        mb.connect()
         n = 0
-        for t in range(100):  # one at a time: the outbox keeps only the newest unsent request
-            tr.request(obs, t)
+        for t in range(100):
+            mb.request(obs, t)
             time.sleep(0.003)
-            while tr.poll() is not None:
+            while mb.poll() is not None:
                 n += 1
         time.sleep(0.05)
-        while tr.poll() is not None:
+        while mb.poll() is not None:
             n += 1
-        dropped = tr.fault_stats.dropped_requests
+        dropped = link.fault_stats.dropped_requests
         assert 25 < dropped < 75 and 0 < n <= 100 - dropped  # (a loaded machine may merge unsent ones)
-        tr.partition(True)
-        assert not tr.connected
-        tr.request(obs, 300)
+        link.partition(True)
+        assert not mb.connected and mb.stats.disconnects == 1
+        mb.request(obs, 300)
         time.sleep(0.05)
-        assert tr.poll() is None
+        assert mb.poll() is None and mb.stats.sent == 100 - mb.stats.replaced_unsent
+        link.loss = 0.0
+        link.partition(False)  # healed: the held-back observation goes out now
+        assert mb.connected and mb.stats.reconnects == 1
+        deadline, reply = time.monotonic() + 2.0, None
+        while reply is None and time.monotonic() < deadline:
+            reply = mb.poll() or time.sleep(0.002)
+    assert reply is not None and reply.start_tick == 300
+
+
+def test_reply_loss_drops_single_replies():
+    spec = fake_spec(8, 50.0)
+    link = FaultyLink(InProcessLink(GoalPolicy(spec), spec), reply_loss=1.0)
+    with Mailbox(link) as mb:
+        mb.connect()
+        mb.request({"robot0_eef_pos": np.zeros(3), "object": np.ones(3)}, 0, coarse_first=True)
+        time.sleep(0.05)
+        assert mb.poll() is None and link.fault_stats.dropped_replies == 2  # COARSE and FINAL
+        assert mb.connected
 
 
 # ----------------------------------------------------------------------- live server
@@ -81,7 +140,7 @@ def test_fault_injector_delays_and_drops():
 def bundle(tmp_path_factory):
     pytest.importorskip("onnx")
     pytest.importorskip("onnxruntime")
-    fixtures = pytest.importorskip("csp_server.fixtures")
+    fixtures = pytest.importorskip("support")
     d = tmp_path_factory.mktemp("client_bundle")
     fixtures.build_bundle(d, fixtures.FixtureConfig(hidden=16))
     return d
@@ -89,8 +148,9 @@ def bundle(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def live(bundle):
+    from support import ServerThread, free_port
+
     from csp_server.config import ServerConfig
-    from csp_server.fixtures import ServerThread, free_port
 
     zport = free_port()
     cfg = ServerConfig(
@@ -111,10 +171,10 @@ def live(bundle):
     [("grpc", False, ""), ("grpc", True, ""), ("zenoh", True, "pubsub"), ("zenoh", False, "query")],
 )
 def test_end_to_end_against_a_live_server(live, kind, coarse, zmode):
-    from csp_client.transports.factory import open_transport
+    from csp_client.transports.factory import open_link
 
-    tr = open_transport(live[kind], session_id=f"arm-{kind}-{zmode or 'g'}", zenoh_mode=zmode or "pubsub")
-    with tr:
+    link = open_link(live[kind], session_id=f"arm-{kind}-{zmode or 'g'}", zenoh_mode=zmode or "pubsub")
+    with Mailbox(link) as tr:
         spec = tr.connect(10.0)
         assert (spec.chunk, spec.action_dim, spec.control_hz) == (16, 7, 20.0)
         assert spec.coarse_available and spec.instructions
@@ -132,10 +192,9 @@ def test_end_to_end_against_a_live_server(live, kind, coarse, zmode):
 
 def test_server_errors_come_back_as_replies(live):
     """An instruction the bundle does not know is refused per observation; the link stays up."""
-    from csp_client.transports.factory import open_transport
+    from csp_client.transports.factory import open_link
 
-    tr = open_transport(live["grpc"], session_id="arm-err")
-    with tr:
+    with Mailbox(open_link(live["grpc"], session_id="arm-err")) as tr:
         spec = tr.connect(10.0)
         obs = {
             "robot0_eef_pos": np.zeros(3),
@@ -166,12 +225,13 @@ def _server_cmd(bundle, port):
 @pytest.mark.slow
 def test_server_kill_zero_twist_then_reconnect_and_resume(bundle):
     """SIGKILL the server mid-episode: zero twist quickly; restart it: the same episode resumes."""
-    from csp_client.transports.grpc_transport import GrpcTransport
-    from csp_server.fixtures import free_port
+    from support import free_port
+
+    from csp_client.transports.grpc_link import GrpcLink
 
     port = free_port()
     proc = subprocess.Popen(_server_cmd(bundle, port), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    tr = GrpcTransport(f"127.0.0.1:{port}", session_id="arm-restart")
+    tr = Mailbox(GrpcLink(f"127.0.0.1:{port}", session_id="arm-restart"))
     procs = [proc]
     try:
         spec = tr.connect(30.0)
@@ -179,7 +239,8 @@ def test_server_kill_zero_twist_then_reconnect_and_resume(bundle):
         loop = ControlLoop(robot, tr, spec, LoopConfig(max_steps=400, instruction=spec.instructions[0]))
         events = {}
 
-        def hook(tick, now, cmd):
+        def hook(t):
+            tick, now, cmd = t.index, t.now, t.cmd
             if tick == 20:
                 procs[0].send_signal(signal.SIGKILL)
                 events["killed"] = time.monotonic()
@@ -194,7 +255,7 @@ def test_server_kill_zero_twist_then_reconnect_and_resume(bundle):
             elif "resumed_at" in events and tick > events["resumed_at"] + 10:
                 loop.stop.set()
 
-        loop.tick_hook = hook
+        loop.subscribers.append(OnTick(hook))
         res = loop.run_episode(0)
     finally:
         tr.close()
@@ -210,7 +271,7 @@ def test_server_kill_zero_twist_then_reconnect_and_resume(bundle):
 def test_signal_handler_thread_safety_smoke():
     """The stop event is a plain threading.Event: setting it from another thread ends the loop."""
     spec = fake_spec(16, 50.0)
-    tr = InProcessTransport(GoalPolicy(spec), spec)
+    tr = Mailbox(InProcessLink(GoalPolicy(spec), spec))
     spec = tr.connect()
     loop = ControlLoop(MockRobot(50.0, max_steps=1000, tolerance=0.0), tr, spec, LoopConfig(max_steps=1000))
     threading.Timer(0.3, loop.stop.set).start()

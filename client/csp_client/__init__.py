@@ -3,22 +3,29 @@
 Modules, one job each:
 
 ========================  ===========================================================
-``messages``              PolicySpec / Chunk / ReplyError (no protobuf)
-``transport``             PolicyTransport protocol + BackgroundTransport plumbing
-``transports.grpc_transport`` / ``zenoh_transport`` / ``inprocess``  the links
-``transports.wire``       field mapping to csp.v1 messages via ``csp_protos.codec``
-``faults``                FaultInjector: latency / jitter / loss / partition wrapper
+``messages``              Ticket / Request / Chunk / ReplyError; the contract's types
+``link``                  the Link interface (open / send / close) and LinkEvents
+``mailbox``               Mailbox: the slot, pending tickets, link state; the loop's side
+``transports.grpc_link`` / ``zenoh_link`` / ``inprocess``  the links
+``transports.wire``       requests and replies <-> csp.v1 messages via ``csp_protos.codec``
+``faults``                FaultyLink: latency / jitter / loss / partition link decorator
 ``scheduler``             ChunkScheduler: tick alignment, request threshold, retries
 ``merges``                replace / crossfade / ACT ensemble / spectral merges
 ``safety``                SafetyFilter: limits, workspace, watchdog, starvation ramp
-``loop``                  ControlLoop: the control thread, per-episode results
+``loop``                  ControlLoop: the control thread, one episode in named steps
+``subscribers``           what watches an episode: counters, recording, hooks
+``results``               EpisodeResult, the run's summary
 ``recorder``              rollouts in the dataset layout (csp_core.dataset)
 ``robots.{base,mock,sim,panda}``  the robot interface and its implementations
-``policies``              stand-in policies for the in-process transport
+``policies``              stand-in policies for the in-process link
 ``runner`` / ``cli`` / ``demo``  csp-client, and the demo entry point
 ========================  ===========================================================
 
+A run is ``Mailbox(FaultyLink(GrpcLink(...)))`` (the decorator only with ``--inject-*``):
+the control loop talks to the mailbox, the mailbox to the outermost link, and each link to
+the next one down; replies come back up through the same objects as events.
+
 Nothing here imports torch; mujoco only through ``robots.sim`` / ``policies.SimExpertPolicy``;
-grpcio / zenoh only through their transports; franky / panda-python only in ``robots.panda``
+grpcio / zenoh only through their links; franky / panda-python only in ``robots.panda``
 backends, when they are created.
 """

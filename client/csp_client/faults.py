@@ -1,48 +1,106 @@
-"""Fault injection between client and server: latency, jitter and loss as a transport wrapper.
+"""Fault injection as a link decorator: latency, jitter, loss and partitions between client and server.
 
-:class:`FaultInjector` wraps any :class:`~csp_client.transport.PolicyTransport` and delays
-each request (uplink) and each reply (downlink) by half the configured latency plus a
-uniform jitter, and drops a fraction ``loss`` of round trips (the request never reaches
-the server). A single timer thread with a heap delivers delayed messages, so the wrapped
-transport's threads never sleep on our behalf and the control loop's ``request``/``poll``
-stay non-blocking. Jitter may reorder replies, as a real network can; the scheduler has to
-cope with that anyway.
+:class:`FaultyLink` wraps any :class:`~csp_client.link.Link`. It is the inner link's
+:class:`~csp_client.link.LinkEvents` (``open`` hands it itself), so every request on the way
+down and every reply on the way up passes through it: each direction is delayed by half the
+configured latency plus a uniform jitter, a fraction ``loss`` of requests never reaches the
+inner link, a fraction ``reply_loss`` of replies never comes back, and :meth:`partition`
+cuts both directions and reports the link down. One delay line per direction (a heap and a
+thread) carries the delayed messages, so the inner link's threads never sleep on our behalf
+and a slow inner ``send`` (model time) never holds replies back. Jitter may reorder
+replies, as a real network can; the scheduler copes with that anyway.
 
-Latency seen by the client is measured on the client's clock from the moment
-:meth:`FaultInjector.request` is called, so injected delay shows up in its statistics.
+Nothing here keeps request ids or send times: the mailbox above stamps each reply when it
+finally arrives, so injected delay shows up in the measured latency.
 """
 
 from __future__ import annotations
 
-import collections
 import heapq
 import itertools
 import random
 import threading
 import time
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Generic, TypeVar
 
-import numpy as np
+from .link import Link, LinkError, LinkEvents
+from .messages import PolicySpec, Reply, ReplyError, Request
 
-from .messages import Chunk, PolicySpec
-from .transport import PolicyTransport, Reply, TransportStats
+__all__ = ["DelayLine", "FaultStats", "FaultyLink"]
 
-__all__ = ["FaultInjector", "FaultStats"]
+T = TypeVar("T")
 
 
+@dataclass
 class FaultStats:
-    def __init__(self) -> None:
-        self.dropped_requests = 0
-        self.dropped_replies = 0
-        self.delayed = 0
+    dropped_requests: int = 0
+    dropped_replies: int = 0
+    delayed: int = 0
 
 
-class FaultInjector:
-    """Wrap ``inner`` with latency / jitter / loss (see module doc).
+class DelayLine(Generic[T]):
+    """Hands each item to ``fn`` on one thread after its own delay (zero delay: at once)."""
+
+    def __init__(
+        self, fn: Callable[[T], None], name: str, on_error: Callable[[T, Exception], None] | None = None
+    ) -> None:
+        self._fn = fn
+        self._on_error = on_error
+        self._heap: list[tuple[float, int, T]] = []
+        self._seq = itertools.count()
+        self._cv = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def put(self, delay_s: float, item: T) -> bool:
+        """Queue ``item``; True when it was delayed, False when it went through at once.
+
+        At once means on the caller's thread, and ``fn``'s exceptions are the caller's; a
+        delayed item's exception goes to ``on_error(item, exc)`` on the line's thread.
+        """
+        if delay_s <= 0:
+            self._fn(item)
+            return False
+        with self._cv:
+            if not self._thread.is_alive() and not self._closed:
+                self._thread.start()
+            heapq.heappush(self._heap, (time.monotonic() + delay_s, next(self._seq), item))
+            self._cv.notify()
+        return True
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        if self._thread.is_alive() and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+
+    def _call(self, item: T) -> None:
+        try:
+            self._fn(item)
+        except Exception as exc:
+            if self._on_error is None:
+                raise
+            self._on_error(item, exc)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
+                    self._cv.wait(None if not self._heap else max(0.0, self._heap[0][0] - time.monotonic()))
+                if self._closed:
+                    return
+                _, _, item = heapq.heappop(self._heap)
+            self._call(item)
+
+
+class FaultyLink:
+    """Wrap ``inner`` with latency / jitter / loss / partitions (see module doc).
 
     Args:
-        inner: the transport to wrap (already constructed, not necessarily connected).
+        inner: the link to wrap (not yet opened).
         latency_s: mean extra round-trip time, split evenly between the two directions.
         jitter_s: each direction gets an extra uniform delay in ``[-jitter/2, +jitter/2]``
             (clipped so no delay is negative).
@@ -53,7 +111,7 @@ class FaultInjector:
 
     def __init__(
         self,
-        inner: PolicyTransport,
+        inner: Link,
         *,
         latency_s: float = 0.0,
         jitter_s: float = 0.0,
@@ -70,153 +128,81 @@ class FaultInjector:
         self.jitter_s = float(jitter_s)
         self.loss = float(loss)
         self.reply_loss = float(reply_loss)
-        self._rng = random.Random(seed)
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
-        self._seq = itertools.count()
-        self._cv = threading.Condition()
-        self._closed = False
-        self._inbox: collections.deque[Reply] = collections.deque()
-        self._partitioned = False
         self.fault_stats = FaultStats()
-        self._timer = threading.Thread(target=self._run_timer, name="FaultInjector-timer", daemon=True)
-        self._pump = threading.Thread(target=self._run_pump, name="FaultInjector-pump", daemon=True)
-        self._ids = itertools.count(1)
-        self._sent_at: dict[int, float] = {}
-        self._inner_to_outer: dict[int, int] = {}
-        self._map_lock = threading.Lock()
-        self._push = False
+        self._rng = random.Random(seed)
+        self._events: LinkEvents | None = None
+        self._inner_up = True
+        self._partitioned = False
+        self._uplink: DelayLine[Request] = DelayLine(inner.send, "FaultyLink-up", on_error=self._send_failed)
+        self._downlink: DelayLine[Reply] = DelayLine(self._arrive, "FaultyLink-down")
 
-    # --------------------------------------------------------------------- control
     def partition(self, on: bool = True) -> None:
-        """Drop everything in both directions while on (a cable pulled, a router down)."""
+        """Cut both directions while on (a cable pulled, a router down): the link reports down."""
         self._partitioned = on
+        events = self._events
+        if events is None:
+            return
+        if on:
+            events.link_down()
+        elif self._inner_up:
+            events.link_up()
 
-    # ------------------------------------------------------------------- interface
-    def connect(self, timeout_s: float = 10.0) -> PolicySpec:
-        set_listener = getattr(self.inner, "set_listener", None)
-        self._push = callable(set_listener)
-        if self._push:
-            set_listener(self._on_inner_reply)
-        spec = self.inner.connect(timeout_s)
-        if not self._timer.is_alive():
-            self._timer.start()
-            if not self._push:
-                self._pump.start()
-        return spec
+    # -------------------------------------------------------------------- Link
+    def open(self, events: LinkEvents, timeout_s: float) -> PolicySpec:
+        self._events = events
+        return self.inner.open(self, timeout_s)
 
-    def request(
-        self, obs: Mapping[str, np.ndarray], tick: int, *, instruction: str = "", coarse_first: bool = False
-    ) -> int:
-        outer_id = next(self._ids)
-        now = time.monotonic()
-        with self._map_lock:
-            self._sent_at[outer_id] = now
-            if len(self._sent_at) > 512:
-                for k in sorted(self._sent_at)[:256]:
-                    self._sent_at.pop(k, None)
-        if self._partitioned or (self.loss > 0 and self._rng.random() < self.loss):
+    def send(self, request: Request) -> None:
+        if self._partitioned:
             self.fault_stats.dropped_requests += 1
-            return outer_id
-
-        def forward() -> None:
-            # The lock is held across inner.request so a reply that comes back before the
-            # mapping is stored (a fast in-process policy) waits for it in _on_inner_reply.
-            with self._map_lock:
-                inner_id = self.inner.request(obs, tick, instruction=instruction, coarse_first=coarse_first)
-                self._inner_to_outer[inner_id] = outer_id
-                if len(self._inner_to_outer) > 512:
-                    for k in sorted(self._inner_to_outer)[:256]:
-                        self._inner_to_outer.pop(k, None)
-
-        self._schedule(self._delay(), forward)
-        return outer_id
-
-    def poll(self) -> Reply | None:
-        try:
-            return self._inbox.popleft()
-        except IndexError:
-            return None
-
-    @property
-    def connected(self) -> bool:
-        return self.inner.connected and not self._partitioned
-
-    @property
-    def stats(self) -> TransportStats:
-        return self.inner.stats
+            raise LinkError("partitioned")
+        if self.loss > 0 and self._rng.random() < self.loss:
+            self.fault_stats.dropped_requests += 1
+            return
+        self._count(self._uplink.put(self._delay(), request))
 
     def close(self) -> None:
-        with self._cv:
-            self._closed = True
-            self._cv.notify_all()
+        self._uplink.close()
+        self._downlink.close()
         self.inner.close()
-        for t in (self._timer, self._pump):
-            if t.is_alive():
-                t.join(timeout=2.0)
 
-    def __enter__(self) -> FaultInjector:
-        return self
+    # ------------------------------------------------- LinkEvents (from inner)
+    def deliver(self, reply: Reply) -> None:
+        if self._partitioned or (self.reply_loss > 0 and self._rng.random() < self.reply_loss):
+            self.fault_stats.dropped_replies += 1
+            return
+        self._count(self._downlink.put(self._delay(), reply))
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def link_up(self) -> None:
+        self._inner_up = True
+        if not self._partitioned and self._events is not None:
+            self._events.link_up()
 
-    def __getattr__(self, name: str) -> Any:
-        # kill()/revive() and friends of the wrapped transport stay reachable.
-        return getattr(self.inner, name)
+    def link_down(self) -> None:
+        self._inner_up = False
+        if self._events is not None:
+            self._events.link_down()
 
-    # --------------------------------------------------------------------- helpers
+    # ---------------------------------------------------------------- helpers
+    def _send_failed(self, request: Request, exc: Exception) -> None:
+        """What the mailbox does when ``send`` raises, for a send we delayed."""
+        if isinstance(exc, LinkError):
+            self.link_down()
+        else:
+            self.deliver(ReplyError.not_sent(request, exc))
+
+    def _arrive(self, reply: Reply) -> None:
+        if self._partitioned:
+            self.fault_stats.dropped_replies += 1
+        elif self._events is not None:
+            self._events.deliver(reply)
+
+    def _count(self, delayed: bool) -> None:
+        if delayed:
+            self.fault_stats.delayed += 1
+
     def _delay(self) -> float:
         d = self.latency_s / 2.0
         if self.jitter_s > 0:
             d += self._rng.uniform(-self.jitter_s / 2.0, self.jitter_s / 2.0)
         return max(0.0, d)
-
-    def _schedule(self, delay_s: float, fn: Callable[[], None]) -> None:
-        if delay_s <= 0:
-            fn()
-            return
-        self.fault_stats.delayed += 1
-        with self._cv:
-            heapq.heappush(self._heap, (time.monotonic() + delay_s, next(self._seq), fn))
-            self._cv.notify()
-
-    def _run_timer(self) -> None:
-        while True:
-            with self._cv:
-                while not self._closed and (not self._heap or self._heap[0][0] > time.monotonic()):
-                    timeout = None if not self._heap else max(0.0, self._heap[0][0] - time.monotonic())
-                    self._cv.wait(timeout)
-                if self._closed:
-                    return
-                _, _, fn = heapq.heappop(self._heap)
-            fn()
-
-    def _run_pump(self) -> None:
-        """For inner transports without a listener hook: poll them (rarely needed)."""
-        while True:
-            with self._cv:
-                if self._closed:
-                    return
-            reply = self.inner.poll()
-            if reply is None:
-                time.sleep(0.0005)
-                continue
-            self._on_inner_reply(reply)
-
-    def _on_inner_reply(self, reply: Reply) -> None:
-        """Route one reply from the inner transport through the downlink delay line."""
-        if self._partitioned or (self.reply_loss > 0 and self._rng.random() < self.reply_loss):
-            self.fault_stats.dropped_replies += 1
-            return
-        with self._map_lock:
-            outer = self._inner_to_outer.get(reply.request_id)
-            sent = self._sent_at.get(outer, float("nan")) if outer is not None else float("nan")
-        if outer is not None:
-            reply.request_id = outer
-        if isinstance(reply, Chunk):
-            reply.sent_at = sent
-        self._schedule(self._delay(), lambda r=reply: self._arrive(r))
-
-    def _arrive(self, reply: Reply) -> None:
-        reply.received_at = time.monotonic()
-        self._inbox.append(reply)

@@ -1,106 +1,84 @@
-"""The client's own view of what crosses the wire: the policy spec, chunks, errors.
+"""What crosses between the control loop and the link to the server, in the client's terms.
 
-Transports (gRPC, Zenoh, the in-process fake) translate their payloads into these plain
-dataclasses so the scheduler, the control loop and the recorder never depend on protobuf
-or on any one transport. Times are on the client's monotonic clock (``time.monotonic``):
-the only clock the client trusts, since the server's clock is on another machine.
+The policy contract (:class:`PolicySpec`, :class:`ObservationField`, :class:`Stage`) is
+:mod:`csp_core.contract`'s, re-exported here for the client's modules; this module adds
+what only the client has: the request it sends and the replies it receives.
+
+* :class:`Ticket`: the client's record of one request: its id, the tick of its
+  observation and when the loop handed it over. Made once by the mailbox; the scheduler
+  (for retries and coverage) and every reply to it (for latency) refer to the same object,
+  so the send time exists in exactly one place.
+* :class:`Request`: a ticket plus the observation, on its way through a link.
+* :class:`Chunk` / :class:`ReplyError`: what came back.
+
+No protobuf here: links translate their payloads into these, so the scheduler, the control
+loop and the recorder never depend on the wire or on any one link. Times are on the
+client's monotonic clock (``time.monotonic``), the only clock the client trusts.
 """
 
 from __future__ import annotations
 
-import enum
 import math
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Chunk", "ObsField", "PolicySpec", "ReplyError", "Stage"]
+from csp_core.contract import ObservationField, PolicySpec, Stage
 
-
-class Stage(enum.IntEnum):
-    """Wire values of ``csp.v1.Stage``; COARSE is the low band only, FINAL both bands."""
-
-    UNSPECIFIED = 0
-    COARSE = 1
-    FINAL = 2
+__all__ = ["Chunk", "ObservationField", "PolicySpec", "Reply", "ReplyError", "Request", "Stage", "Ticket"]
 
 
 @dataclass(frozen=True)
-class ObsField:
-    """One observation entry the policy wants, as the spec lists it."""
+class Ticket:
+    """One request as the client remembers it (see module doc)."""
 
-    key: str
-    shape: tuple[int, ...]
-    dtype: str = "float32"
-    is_image: bool = False
+    request_id: int
+    tick: int
+    #: Client monotonic time at which the loop handed the observation over; latency is
+    #: measured from here, so queueing, encoding and injected delays all count.
+    sent_at: float
 
 
 @dataclass(frozen=True)
-class PolicySpec:
-    """What the served policy is; only the server chooses it (``GetSpec``)."""
+class Request:
+    """An observation taken at ``ticket.tick``, on its way to the server."""
 
-    chunk: int
-    control_hz: float
-    action_dim: int
-    split: int = 0
-    spectral_dims: tuple[int, ...] = ()
-    gripper_dims: tuple[int, ...] = ()
-    observation: tuple[ObsField, ...] = ()
-    instructions: tuple[str, ...] = ()
-    method: str = ""
-    model_version: str = ""
-    coarse_available: bool = False
-    max_batch: int = 0
-
-    def __post_init__(self) -> None:
-        if self.chunk < 1:
-            raise ValueError(f"spec chunk must be >= 1, got {self.chunk}")
-        if not (self.control_hz > 0 and math.isfinite(self.control_hz)):
-            raise ValueError(f"spec control_hz must be a positive number, got {self.control_hz}")
-        if self.action_dim < 1:
-            raise ValueError(f"spec action_dim must be >= 1, got {self.action_dim}")
-        for d in (*self.spectral_dims, *self.gripper_dims):
-            if not 0 <= d < self.action_dim:
-                raise ValueError(f"spec dim {d} outside action_dim {self.action_dim}")
+    ticket: Ticket
+    obs: Mapping[str, np.ndarray]
+    instruction: str = ""
+    coarse_first: bool = False
 
     @property
-    def dt(self) -> float:
-        return 1.0 / self.control_hz
+    def request_id(self) -> int:
+        return self.ticket.request_id
 
     @property
-    def dct_dims(self) -> tuple[int, ...]:
-        """Dims that go through the DCT: the spec's, else all but the gripper dims."""
-        if self.spectral_dims:
-            return self.spectral_dims
-        return tuple(d for d in range(self.action_dim) if d not in self.gripper_dims)
-
-    @property
-    def obs_keys(self) -> tuple[str, ...]:
-        return tuple(f.key for f in self.observation)
-
-    @property
-    def image_keys(self) -> tuple[str, ...]:
-        return tuple(f.key for f in self.observation if f.is_image)
+    def tick(self) -> int:
+        return self.ticket.tick
 
 
 @dataclass
 class Chunk:
     """K actions starting at control tick ``start_tick``, as received by the client.
 
-    ``sent_at`` / ``received_at`` are client monotonic times of the request and of this
-    reply's arrival; ``latency_s`` is their difference (NaN when the request is unknown,
-    e.g. after a reconnect).
+    ``actions`` may be a read-only view of the received message (nothing downstream writes
+    to it). The mailbox stamps ``received_at`` and ``ticket`` on arrival; ``latency_s`` is
+    NaN when the request is unknown (forgotten, or from before a restart).
     """
 
     start_tick: int
     actions: np.ndarray
     stage: Stage = Stage.FINAL
     request_id: int = 0
-    sent_at: float = math.nan
-    received_at: float = math.nan
     server_total_ms: float = math.nan
     model_version: str = ""
-    extra: dict = field(default_factory=dict)
+    ticket: Ticket | None = None
+    received_at: float = math.nan
+
+    @property
+    def sent_at(self) -> float:
+        return math.nan if self.ticket is None else self.ticket.sent_at
 
     @property
     def latency_s(self) -> float:
@@ -113,10 +91,19 @@ class Chunk:
 
 @dataclass
 class ReplyError:
-    """The server's answer that one observation failed (the stream goes on)."""
+    """The answer that one observation failed (the stream goes on)."""
 
     code: str
     message: str
     request_id: int = 0
     field: str = ""
     received_at: float = math.nan
+
+    @staticmethod
+    def not_sent(request: Request, exc: Exception) -> ReplyError:
+        """The client's own answer for a request its link could not encode."""
+        field = str(getattr(exc, "field", ""))
+        return ReplyError("INVALID_ARGUMENT", f"not sent: {exc}", request.request_id, field)
+
+
+Reply = Chunk | ReplyError

@@ -1,4 +1,4 @@
-"""Stand-in policies for the in-process transport (tests, benchmarks, demos without a server).
+"""Stand-in policies for the in-process link (tests, benchmarks, demos without a server).
 
 * :class:`GoalPolicy` - predicts the K-step trajectory of a saturated proportional reach
   towards ``obs["object"][:3]`` (the mock robot's goal, the sim ``reach`` task's target):
@@ -17,7 +17,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from .messages import ObsField, PolicySpec
+from .messages import ObservationField, PolicySpec
 
 __all__ = ["GoalPolicy", "SimExpertPolicy", "fake_spec"]
 
@@ -38,7 +38,7 @@ def fake_spec(
     instructions: tuple[str, ...] = (),
 ) -> PolicySpec:
     """The spec an in-process fake policy serves (7-D twist + gripper actions)."""
-    obs = (*tuple(ObsField(k, s) for k, s in LOW_DIM_KEYS), ObsField("object", (object_dim,)))
+    obs = (*(ObservationField(k, s) for k, s in LOW_DIM_KEYS), ObservationField("object", (object_dim,)))
     return PolicySpec(
         chunk=chunk,
         control_hz=control_hz,

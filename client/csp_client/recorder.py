@@ -1,4 +1,4 @@
-"""Record rollouts in the dataset layout (CONTRACTS §3), so they replay and train like demos.
+"""Record rollouts in the dataset layout (docs/interfaces.md §3), so they replay and train like demos.
 
 Per tick ``t`` the recorder keeps the observation taken before the command (``obs/<key>``),
 the full sim state when the robot has one (``states``), the command actually sent after

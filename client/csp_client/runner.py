@@ -1,4 +1,4 @@
-"""Assemble a run from options: transport (+ fault injection), robot, loop, recorder.
+"""Assemble a run from options: link (+ fault injection) in a mailbox, robot, loop, recorder.
 
 The CLI (:mod:`csp_client.cli`), the demo (:mod:`csp_client.demo`) and the benchmark all go
 through :func:`run_client`, so there is one place that decides how a ``--server`` URL, a
@@ -14,14 +14,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .faults import FaultInjector
-from .loop import ControlLoop, EpisodeResult, LoopConfig, RunSummary, summarize
+from .faults import FaultyLink
+from .link import Link, LinkError
+from .loop import ControlLoop, LoopConfig
+from .mailbox import Mailbox
 from .messages import PolicySpec
 from .recorder import EpisodeRecorder, RolloutWriter
+from .results import EpisodeResult, RunSummary, summarize
 from .robots.base import Robot
 from .safety import SafetyConfig
-from .transport import PolicyTransport, TransportError
-from .transports.factory import open_transport
+from .transports.factory import open_link
 from .transports.urls import parse_server_url
 
 __all__ = ["ClientOptions", "RunOutcome", "build_robot", "run_client"]
@@ -139,26 +141,125 @@ def _fake_policy(opts: ClientOptions) -> Callable[[], tuple[Callable, PolicySpec
     return make
 
 
-def _transport(opts: ClientOptions) -> PolicyTransport:
-    tr = open_transport(
+def _link(opts: ClientOptions) -> Link:
+    """The link ``--server`` names, wrapped in fault injection when any is asked for."""
+    link = open_link(
         opts.server,
         session_id=opts.session_id,
         token=opts.token,
         image_encoding=opts.image_encoding,
         zenoh_mode=opts.zenoh_mode,
         fake_policy=_fake_policy(opts),
+        fake_compute_s=opts.fake_compute_s,
     )
-    if hasattr(tr, "compute_s"):
-        tr.compute_s = opts.fake_compute_s  # type: ignore[attr-defined]
     if opts.inject_latency_s > 0 or opts.inject_jitter_s > 0 or opts.inject_loss > 0:
-        tr = FaultInjector(
-            tr,
+        link = FaultyLink(
+            link,
             latency_s=opts.inject_latency_s,
             jitter_s=opts.inject_jitter_s,
             loss=opts.inject_loss,
             seed=opts.seed,
         )
-    return tr
+    return link
+
+
+def _connect(opts: ClientOptions, mailbox: Mailbox) -> PolicySpec:
+    try:
+        return mailbox.connect(opts.connect_timeout_s)
+    except LinkError:
+        raise
+    except Exception as exc:
+        raise LinkError(f"cannot connect to {opts.server}: {exc}") from exc
+
+
+def _safety(opts: ClientOptions, robot: Robot) -> SafetyConfig | None:
+    """The options' limits, with the robot's own workspace box when none was given."""
+    safety = opts.safety
+    if safety is not None and opts.robot_workspace and safety.workspace_low is None and robot.workspace:
+        low, high = robot.workspace
+        safety = dataclasses.replace(safety, workspace_low=low, workspace_high=high)
+    return safety
+
+
+def _writer(opts: ClientOptions, spec: PolicySpec, loop: ControlLoop) -> RolloutWriter | None:
+    """The ``--record`` file's writer, with what the run is in its ``env_args``."""
+    if not opts.record:
+        return None
+    return RolloutWriter(
+        opts.record,
+        env_args={
+            "env_name": opts.task or opts.robot,
+            "type": "csp-client-rollout",
+            "robot": opts.robot,
+            "variant": opts.variant,
+            "control_hz": spec.control_hz,
+            "action_layout": list(spec.action_names) or ACTION_NAMES[: spec.action_dim],
+            "policy": {
+                "method": spec.method,
+                "model_version": spec.model_version,
+                "chunk": spec.chunk,
+                "split": spec.split,
+            },
+            "merge": loop.merge.describe(),
+            "server": opts.server,
+        },
+        instruction=loop.instruction_for(),
+    )
+
+
+def _run_episodes(
+    opts: ClientOptions,
+    loop: ControlLoop,
+    writer: RolloutWriter | None,
+    stop: threading.Event,
+    on_episode: Callable[[int, EpisodeResult], None] | None,
+) -> tuple[list[EpisodeResult], Path | None]:
+    """Run the episodes; the recording is published only when something was recorded."""
+    results: list[EpisodeResult] = []
+    record_path = None
+    try:
+        for i in range(opts.episodes):
+            if stop.is_set():
+                break
+            res = loop.run_episode(opts.seed + i)
+            results.append(res)
+            if writer is not None and res.record is not None:
+                writer.add_rollout(res.record)
+                res.record = None
+            if on_episode is not None:
+                on_episode(i, res)
+            if res.interrupted:
+                break
+        if writer is not None and writer.count:
+            record_path = writer.commit()
+    finally:
+        if writer is not None and record_path is None:
+            writer.abort()  # nothing recorded, or an error: publish no file
+    return results, record_path
+
+
+def _outcome(
+    opts: ClientOptions,
+    spec: PolicySpec,
+    loop: ControlLoop,
+    results: list[EpisodeResult],
+    record: Path | None,
+    videos: list[Path],
+) -> RunOutcome:
+    fixed = loop.scheduler.fixed_threshold
+    summary = summarize(
+        results,
+        spec,
+        merge=loop.merge.describe(),
+        threshold=fixed if fixed is not None else "auto",
+        robot=opts.robot,
+        server=opts.server,
+        model_version=spec.model_version,
+        record=str(record) if record else None,
+        videos=[str(v) for v in videos],
+        per_episode=[r.as_dict() for r in results],
+    )
+    return RunOutcome(summary, results, spec, record, videos)
 
 
 def run_client(
@@ -166,101 +267,25 @@ def run_client(
     *,
     stop: threading.Event | None = None,
     on_episode: Callable[[int, EpisodeResult], None] | None = None,
-    transport: PolicyTransport | None = None,
+    link: Link | None = None,
 ) -> RunOutcome:
     """Connect, run ``opts.episodes`` episodes, write the recording; returns the outcome."""
     stop = stop or threading.Event()
-    tr = transport or _transport(opts)
-    try:
-        try:
-            spec = tr.connect(opts.connect_timeout_s)
-        except TransportError:
-            raise
-        except Exception as exc:
-            raise TransportError(f"cannot connect to {opts.server}: {exc}") from exc
-        fake = parse_server_url(opts.server).scheme == "fake" if transport is None else False
+    with Mailbox(link or _link(opts)) as mailbox:
+        spec = _connect(opts, mailbox)
+        fake = link is None and parse_server_url(opts.server).scheme == "fake"
         robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim")
         recorder = EpisodeRecorder(spec.action_dim, spec.chunk) if opts.record else None
-        writer = None
-        results: list[EpisodeResult] = []
         with robot:
-            loop_cfg = opts.loop
             if opts.instruction:
-                loop_cfg.instruction = opts.instruction
-            safety = opts.safety
-            if (
-                safety is not None
-                and opts.robot_workspace
-                and safety.workspace_low is None
-                and robot.workspace
-            ):
-                safety = dataclasses.replace(
-                    safety, workspace_low=robot.workspace[0], workspace_high=robot.workspace[1]
-                )
-            loop = ControlLoop(robot, tr, spec, loop_cfg, safety=safety, recorder=recorder, stop=stop)
-            instruction = (
-                loop_cfg.instruction
-                or robot.instruction
-                or (spec.instructions[0] if spec.instructions else "")
+                opts.loop.instruction = opts.instruction
+            loop = ControlLoop(
+                robot, mailbox, spec, opts.loop, safety=_safety(opts, robot), recorder=recorder, stop=stop
             )
-            if opts.record:
-                writer = RolloutWriter(
-                    opts.record,
-                    env_args={
-                        "env_name": opts.task or opts.robot,
-                        "type": "csp-client-rollout",
-                        "robot": opts.robot,
-                        "variant": opts.variant,
-                        "control_hz": spec.control_hz,
-                        "action_layout": ACTION_NAMES[: spec.action_dim],
-                        "policy": {
-                            "method": spec.method,
-                            "model_version": spec.model_version,
-                            "chunk": spec.chunk,
-                            "split": spec.split,
-                        },
-                        "merge": loop.merge.describe(),
-                        "server": opts.server,
-                    },
-                    instruction=instruction,
-                )
-            record_path = None
-            try:
-                for i in range(opts.episodes):
-                    if stop.is_set():
-                        break
-                    res = loop.run_episode(opts.seed + i)
-                    results.append(res)
-                    if writer is not None and res.record is not None:
-                        writer.add_rollout(res.record)
-                        res.record = None
-                    if on_episode is not None:
-                        on_episode(i, res)
-                    if res.interrupted:
-                        break
-                if writer is not None and writer.count:
-                    record_path = writer.commit()
-            finally:
-                if writer is not None and record_path is None:
-                    writer.abort()  # nothing recorded, or an error: publish no file
+            results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
             videos = list(getattr(robot, "video_paths", []))
-        summary = summarize(
-            results,
-            spec,
-            merge=loop.merge.describe(),
-            threshold=loop.scheduler.fixed_threshold
-            if loop.scheduler.fixed_threshold is not None
-            else "auto",
-            robot=opts.robot,
-            server=opts.server,
-            model_version=spec.model_version,
-            record=str(record_path) if record_path else None,
-            videos=[str(v) for v in videos if v.exists()],
-            per_episode=[r.as_dict() for r in results],
-        )
-        return RunOutcome(summary, results, spec, record_path, [v for v in videos if v.exists()])
-    finally:
-        tr.close()
+        # after the robot is closed: its videos are written then
+        return _outcome(opts, spec, loop, results, record, [v for v in videos if v.exists()])
 
 
 def default_session_id() -> str:

@@ -13,21 +13,45 @@ before the current one runs out; a fixed value can be forced. A request that is 
 answered within ``retry_after`` (about twice the p99 latency) is presumed lost and asked
 again, so a lost round trip costs little more than one latency.
 
+Every reply gets a :class:`Verdict` (merged, or why not), which the control loop hands to
+its subscribers; the scheduler's own :class:`SchedulerStats` are its lifetime counts.
+
 Per tick the scheduler only indexes preallocated arrays; all copying happens when a chunk
 arrives (a few times per second).
 """
 
 from __future__ import annotations
 
+import collections
+import enum
 import math
 
 import numpy as np
 
 from .merges import EnsembleMerge, Merge
-from .messages import Chunk, PolicySpec, ReplyError, Stage
-from .transport import Reply
+from .messages import Chunk, PolicySpec, Reply, ReplyError, Stage, Ticket
 
-__all__ = ["ChunkScheduler", "LatencyTracker", "SchedulerStats"]
+__all__ = ["ChunkScheduler", "LatencyTracker", "SchedulerStats", "Verdict"]
+
+
+class Verdict(enum.Enum):
+    """What :meth:`ChunkScheduler.on_reply` did with a reply; true only for ``MERGED``."""
+
+    MERGED = "merged"
+    UNUSED = "unused"  # a COARSE chunk while coarse-first is off
+    FOREIGN = "foreign"  # an answer to a previous episode (or to nothing we asked)
+    STALE = "stale"  # entirely for ticks already executed
+    OUT_OF_ORDER = "out_of_order"  # older than what was merged (reordered by the network)
+    INVALID = "invalid"  # wrong shape, NaN/inf, or a start tick far in the future
+    ERROR = "error"  # a ReplyError
+
+    def __bool__(self) -> bool:
+        return self is Verdict.MERGED
+
+    @property
+    def rejected(self) -> bool:
+        """A chunk refused as unusable (what ``chunks_rejected`` counts)."""
+        return self in (Verdict.FOREIGN, Verdict.STALE, Verdict.OUT_OF_ORDER, Verdict.INVALID)
 
 
 class LatencyTracker:
@@ -62,18 +86,34 @@ class LatencyTracker:
 
 
 class SchedulerStats:
+    """Lifetime counts of one scheduler (per-episode counts are the loop's subscribers')."""
+
     def __init__(self) -> None:
-        self.accepted = 0
+        self.verdicts: collections.Counter[Verdict] = collections.Counter()
         self.accepted_coarse = 0
-        self.stale = 0
-        self.out_of_order = 0
-        self.invalid = 0
-        self.errors = 0
         self.dropped_ticks = 0  # chunk actions for ticks already executed
         self.retries = 0
         self.last_error = ""  # the last error reply, "CODE: message (field)"
-        self.latencies_ms: list[float] = []  # FINAL chunks, for the run's percentiles
-        self.coarse_latencies_ms: list[float] = []
+
+    @property
+    def accepted(self) -> int:
+        return self.verdicts[Verdict.MERGED]
+
+    @property
+    def stale(self) -> int:
+        return self.verdicts[Verdict.STALE] + self.verdicts[Verdict.FOREIGN]
+
+    @property
+    def out_of_order(self) -> int:
+        return self.verdicts[Verdict.OUT_OF_ORDER]
+
+    @property
+    def invalid(self) -> int:
+        return self.verdicts[Verdict.INVALID]
+
+    @property
+    def errors(self) -> int:
+        return self.verdicts[Verdict.ERROR]
 
 
 class ChunkScheduler:
@@ -139,7 +179,7 @@ class ChunkScheduler:
         self._coarse_rid = -1
         self._snap_start = 0
         self._snap_len = 0
-        self._inflight: dict[int, tuple[int, float]] = {}  # request id -> (tick, sent at)
+        self._inflight: dict[int, Ticket] = {}  # the mailbox's tickets, by request id
         self._first_rid: int | None = None  # replies to requests of earlier episodes are stale
         self._hist_tick[:] = -1
         self.last_chunk_at = -math.inf
@@ -168,6 +208,19 @@ class ChunkScheduler:
     def remaining(self, tick: int) -> int:
         return max(0, self._start + self._len - tick)
 
+    def expire(self, now: float) -> tuple[Ticket, ...]:
+        """Forget requests unanswered for ``retry_after`` (presumed lost); returns them."""
+        if not self._inflight:
+            return ()
+        retry = self.retry_after
+        if all(now - t.sent_at < retry for t in self._inflight.values()):
+            return ()  # the common case, without building anything
+        lost = tuple(t for t in self._inflight.values() if now - t.sent_at >= retry)
+        for t in lost:
+            del self._inflight[t.request_id]
+        self.stats.retries += len(lost)
+        return lost
+
     def covered_until(self, now: float) -> int:
         """First tick not covered by the plan or by a chunk still on its way.
 
@@ -175,91 +228,74 @@ class ChunkScheduler:
         requests overlap (pipelining) when the latency is a large part of the chunk: the
         next request goes out when even the chunks in flight will not last.
         """
+        self.expire(now)
         end = self._start + self._len
-        if self._inflight:
-            retry = self.retry_after
-            for rid, (t, at) in list(self._inflight.items()):
-                if now - at >= retry:
-                    del self._inflight[rid]  # presumed lost
-                    self.stats.retries += 1
-                else:
-                    end = max(end, t + self.spec.chunk)
+        for t in self._inflight.values():
+            end = max(end, t.tick + self.spec.chunk)
         return end
 
     def should_request(self, tick: int, now: float) -> bool:
-        if len(self._inflight) >= self.MAX_IN_FLIGHT:
-            self.covered_until(now)  # prunes lost ones
-            if len(self._inflight) >= self.MAX_IN_FLIGHT:
-                return False
-        return self.covered_until(now) - tick <= self.threshold
+        covered = self.covered_until(now)  # expires lost requests first
+        return len(self._inflight) < self.MAX_IN_FLIGHT and covered - tick <= self.threshold
 
-    def on_request(self, request_id: int, tick: int, now: float) -> None:
+    def on_request(self, ticket: Ticket) -> None:
         if self._first_rid is None:
-            self._first_rid = request_id
-        self._inflight[request_id] = (tick, now)
+            self._first_rid = ticket.request_id
+        self._inflight[ticket.request_id] = ticket
 
     @property
     def in_flight(self) -> bool:
         return bool(self._inflight)
 
     # ------------------------------------------------------------------ replies
-    def on_reply(self, reply: Reply, tick: int, now: float) -> bool:
-        """Take one reply; ``tick`` is the next tick to execute. True if merged."""
+    def on_reply(self, reply: Reply, tick: int, now: float) -> Verdict:
+        """Take one reply; ``tick`` is the next tick to execute."""
+        verdict = self._judge(reply, tick, now)
+        self.stats.verdicts[verdict] += 1
+        return verdict
+
+    def _judge(self, reply: Reply, tick: int, now: float) -> Verdict:
         if isinstance(reply, ReplyError):
-            self.stats.errors += 1
             where = f" ({reply.field})" if reply.field else ""
             self.stats.last_error = f"{reply.code}: {reply.message}{where}"
             self._inflight.pop(reply.request_id, None)
-            return False
+            return Verdict.ERROR
         chunk = reply
         if self._first_rid is not None and chunk.request_id < self._first_rid:
-            self.stats.stale += 1  # an answer to a previous episode (or to nothing we asked)
-            return False
+            return Verdict.FOREIGN
+        coarse = chunk.stage == Stage.COARSE
         lat = chunk.latency_s
-        if chunk.stage == Stage.COARSE:
-            if math.isfinite(lat):
-                self.stats.coarse_latencies_ms.append(1000.0 * lat)
-                if self.use_coarse:
-                    self.latency.add(lat)
-            if not self.use_coarse:
-                return False
-        else:
-            if math.isfinite(lat):
-                self.stats.latencies_ms.append(1000.0 * lat)
-                if not self.use_coarse:
-                    self.latency.add(lat)
+        if coarse == self.use_coarse and math.isfinite(lat):
+            self.latency.add(lat)  # the threshold follows the stage that is executed first
+        if coarse and not self.use_coarse:
+            return Verdict.UNUSED
+        if not coarse:
             self._inflight.pop(chunk.request_id, None)
+        verdict = self._check(chunk, tick)
+        if verdict is Verdict.MERGED:
+            self._merge(chunk, tick)
+            self._last_key = (int(chunk.start_tick), int(chunk.stage))
+            self.last_chunk_at = now
+            if coarse:
+                self.stats.accepted_coarse += 1
+        return verdict
+
+    def _check(self, chunk: Chunk, tick: int) -> Verdict:
+        """Whether ``chunk`` can be merged when ``tick`` is the next tick."""
         acts = chunk.actions
-        if (
-            acts.ndim != 2
-            or acts.shape[0] < 1
-            or acts.shape[1] != self.spec.action_dim
-            or acts.shape[0] > self.spec.chunk
-        ):
-            self.stats.invalid += 1
-            return False
+        k, s = self.spec.chunk, int(chunk.start_tick)
+        if acts.ndim != 2 or not 1 <= acts.shape[0] <= k or acts.shape[1] != self.spec.action_dim:
+            return Verdict.INVALID
         if not np.isfinite(acts).all():
-            self.stats.invalid += 1
-            return False
-        key = (int(chunk.start_tick), int(chunk.stage))
-        if key <= self._last_key:
-            self.stats.out_of_order += 1
-            return False
-        s, length = key[0], acts.shape[0]
-        if s > tick + self.spec.chunk:  # starts far in the future: not an answer to us
-            self.stats.invalid += 1
-            return False
-        if s + length <= tick:
-            self.stats.stale += 1
-            self.stats.dropped_ticks += length
-            return False
-        self._merge(chunk, tick)
-        self._last_key = key
-        self.last_chunk_at = now
-        self.stats.accepted += 1
-        if chunk.stage == Stage.COARSE:
-            self.stats.accepted_coarse += 1
-        return True
+            return Verdict.INVALID
+        if (s, int(chunk.stage)) <= self._last_key:
+            return Verdict.OUT_OF_ORDER
+        if s > tick + k:  # starts far in the future: not an answer to us
+            return Verdict.INVALID
+        if s + acts.shape[0] <= tick:
+            self.stats.dropped_ticks += acts.shape[0]
+            return Verdict.STALE
+        return Verdict.MERGED
 
     def _merge(self, chunk: Chunk, a: int) -> None:
         acts = chunk.actions

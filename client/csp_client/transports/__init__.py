@@ -1,8 +1,8 @@
-"""Concrete transports: in-process (tests, benchmarks), gRPC and Zenoh (the wire, §5).
+"""The links: in-process (tests, benchmarks), gRPC and Zenoh (the wire, docs/interfaces.md §5).
 
-:func:`csp_client.transports.open_transport` maps a ``--server`` URL to one of them; the
-network transports are imported lazily so the client starts without grpcio or zenoh when
-only the in-process one is used.
+:func:`csp_client.transports.factory.open_link` maps a ``--server`` URL to one of them; the
+network links are imported lazily so the client starts without grpcio or zenoh when only
+the in-process one is used.
 """
 
 from __future__ import annotations

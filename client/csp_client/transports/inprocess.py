@@ -1,10 +1,10 @@
-"""An in-process policy behind the transport interface: for tests, benchmarks and demos.
+"""An in-process policy behind the link interface: for tests, benchmarks and demos.
 
-It runs the policy on the transport's sender thread, exactly where a real transport would
-do network I/O, so the control loop sees the same asynchrony (replies arrive on another
+``send`` runs the policy on the mailbox's sender thread, exactly where a real link does
+network I/O, so the control loop sees the same asynchrony (replies arrive on another
 thread, some time after the request). ``compute_s`` emulates model time; latency and loss
-on the link come from :class:`csp_client.faults.FaultInjector` wrapped around it.
-:meth:`kill` / :meth:`revive` emulate a server process dying and coming back.
+come from wrapping it in :class:`csp_client.faults.FaultyLink`. :meth:`kill` /
+:meth:`revive` emulate a server process dying and coming back.
 """
 
 from __future__ import annotations
@@ -16,91 +16,83 @@ import numpy as np
 
 from csp_core.spectral import truncate_high
 
-from ..messages import Chunk, PolicySpec, ReplyError, Stage
-from ..transport import BackgroundTransport, Request, TransportError
+from ..link import LinkError, LinkEvents
+from ..messages import Chunk, PolicySpec, ReplyError, Request, Stage
 
-__all__ = ["InProcessTransport", "PolicyFn"]
+__all__ = ["InProcessLink", "PolicyFn"]
 
 #: ``policy(obs, tick, instruction) -> (K, A) actions`` in physical units.
 PolicyFn = Callable[[Mapping[str, np.ndarray], int, str], np.ndarray]
 
 
-class InProcessTransport(BackgroundTransport):
-    """Serve ``policy`` from a background thread of this process.
+class InProcessLink:
+    """Serve ``policy`` in this process.
 
     Args:
         policy: the policy function.
-        spec: the spec it answers ``connect`` with.
+        spec: the spec it answers ``open`` with.
         compute_s: seconds of emulated model time per FINAL chunk (COARSE takes half).
         model_version: echoed in chunks.
     """
 
     def __init__(
-        self,
-        policy: PolicyFn,
-        spec: PolicySpec,
-        *,
-        compute_s: float = 0.0,
-        model_version: str = "inprocess",
-        session_id: str = "csp-client",
+        self, policy: PolicyFn, spec: PolicySpec, *, compute_s: float = 0.0, model_version: str = "inprocess"
     ) -> None:
-        super().__init__(session_id=session_id)
         self._policy = policy
-        self._spec = spec
+        self.spec = spec
         self.compute_s = float(compute_s)
         self.model_version = model_version
         self._alive = True
+        self._events: LinkEvents | None = None
 
     def kill(self) -> None:
-        """The server dies: requests fail from now on (the link goes down)."""
+        """The server dies: the link goes down and requests fail from now on."""
         self._alive = False
-        self._on_link_down()
+        if self._events is not None:
+            self._events.link_down()
 
     def revive(self) -> None:
         self._alive = True
-        self._on_link_up()
+        if self._events is not None:
+            self._events.link_up()
 
-    def _open(self, timeout_s: float) -> PolicySpec:
+    def open(self, events: LinkEvents, timeout_s: float) -> PolicySpec:
         if not self._alive:
-            raise TransportError("in-process policy is not running")
-        return self._spec
+            raise LinkError("in-process policy is not running")
+        self._events = events
+        return self.spec
 
-    def _send(self, req: Request) -> None:
-        if not self._alive:
-            raise TransportError("in-process policy is not running")
-        spec = self._spec
+    def close(self) -> None:
+        self._events = None
+
+    def send(self, request: Request) -> None:
+        events = self._events
+        if not self._alive or events is None:
+            raise LinkError("in-process policy is not running")
+        spec, rid = self.spec, request.request_id
         try:
-            actions = np.asarray(self._policy(req.obs, req.tick, req.instruction), dtype=np.float64)
+            actions = np.asarray(self._policy(request.obs, request.tick, request.instruction), np.float64)
         except Exception as exc:  # a policy error is an answer about this observation, not a dead link
-            self._deliver(ReplyError("INTERNAL", str(exc), request_id=req.request_id))
+            events.deliver(ReplyError("INTERNAL", str(exc), request_id=rid))
             return
         if actions.shape != (spec.chunk, spec.action_dim):
-            self._deliver(
-                ReplyError(
-                    "INTERNAL",
-                    f"policy returned shape {actions.shape}, spec says {(spec.chunk, spec.action_dim)}",
-                    request_id=req.request_id,
-                )
-            )
+            said = f"policy returned shape {actions.shape}, spec says {(spec.chunk, spec.action_dim)}"
+            events.deliver(ReplyError("INTERNAL", said, rid))
             return
-        if req.coarse_first and spec.coarse_available and 0 < spec.split < spec.chunk:
-            if self.compute_s > 0:
-                time.sleep(self.compute_s / 2)
+        if request.coarse_first and spec.coarse_available and 0 < spec.split < spec.chunk:
+            self._compute(0.5)
             coarse = truncate_high(actions, spec.chunk - spec.split, dims=list(spec.dct_dims))
-            self._deliver(self._chunk(req, coarse, Stage.COARSE))
-            if self.compute_s > 0:
-                time.sleep(self.compute_s / 2)
-        elif self.compute_s > 0:
-            time.sleep(self.compute_s)
+            events.deliver(self._chunk(request, coarse, Stage.COARSE))
+            self._compute(0.5)
+        else:
+            self._compute(1.0)
         if not self._alive:
-            raise TransportError("in-process policy died while computing")
-        self._deliver(self._chunk(req, actions, Stage.FINAL))
+            raise LinkError("in-process policy died while computing")
+        events.deliver(self._chunk(request, actions, Stage.FINAL))
 
-    def _chunk(self, req: Request, actions: np.ndarray, stage: Stage) -> Chunk:
-        return Chunk(
-            start_tick=req.tick,
-            actions=actions,
-            stage=stage,
-            request_id=req.request_id,
-            model_version=self.model_version,
-        )
+    def _compute(self, share: float) -> None:
+        if self.compute_s > 0:
+            time.sleep(self.compute_s * share)
+
+    def _chunk(self, request: Request, actions: np.ndarray, stage: Stage) -> Chunk:
+        return Chunk(request.tick, actions, stage, request.request_id, model_version=self.model_version)

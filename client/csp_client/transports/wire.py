@@ -1,67 +1,40 @@
-"""Glue between the client's dataclasses and ``csp.v1`` messages, through the one codec.
+"""The client's requests and replies <-> ``csp.v1`` messages, through the one codec.
 
-All tensor and image (de)serialisation is :mod:`csp_protos.codec` (shared with the
-server); this module only maps fields: spec -> :class:`PolicySpec`, an observation dict ->
-``Observation`` (cast to the dtypes the spec asks for, images encoded as configured),
-``ActionChunk`` / ``Error`` -> :class:`Chunk` / :class:`ReplyError`.
+All (de)serialisation is :mod:`csp_protos.codec` (shared with the server), including the
+spec (``spec_from_proto``) and the typed chunk (``decode_chunk``); this module only maps a
+:class:`~csp_client.messages.Request` to an ``Observation`` (exactly the spec's keys, cast
+to the spec's dtypes) and a decoded reply to a :class:`Chunk` / :class:`ReplyError`. A
+reply the codec refuses (NaN actions, a tensor whose size disagrees with its shape) becomes
+a ``DATA_LOSS`` :class:`ReplyError` for its request: one bad message never takes the link down.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 
 import numpy as np
 
-from csp_protos.codec import decode_chunk, dtype_from_proto, make_observation, pb
+from csp_protos.codec import CodecError, decode_chunk, make_observation, pb
 
-from ..messages import Chunk, ObsField, PolicySpec, ReplyError, Stage
-from ..transport import Request
+from ..messages import Chunk, PolicySpec, Reply, ReplyError, Request
 
-__all__ = ["chunk_from_proto", "encode_request", "error_from_proto", "spec_from_proto"]
-
-
-def spec_from_proto(msg: pb.PolicySpec) -> PolicySpec:
-    fields = tuple(
-        ObsField(
-            key=f.key,
-            shape=tuple(int(s) for s in f.shape),
-            dtype=dtype_from_proto(f.dtype, f.key).name,
-            is_image=bool(f.is_image),
-        )
-        for f in msg.observation
-    )
-    return PolicySpec(
-        chunk=int(msg.chunk),
-        control_hz=float(msg.control_hz),
-        action_dim=int(msg.action_dim),
-        split=int(msg.split),
-        spectral_dims=tuple(int(d) for d in msg.spectral_dims),
-        gripper_dims=tuple(int(d) for d in msg.gripper_dims),
-        observation=fields,
-        instructions=tuple(msg.instructions),
-        method=msg.method,
-        model_version=msg.model_version,
-        coarse_available=bool(msg.coarse_available),
-        max_batch=int(msg.max_batch),
-    )
+__all__ = ["encode_request", "reply_from_chunk", "reply_from_error", "reply_from_stream"]
 
 
 def encode_request(
     req: Request, spec: PolicySpec, session_id: str, *, image_encoding: str = "jpeg"
 ) -> pb.Observation:
-    """One request -> ``Observation`` with exactly the spec's keys, in the spec's dtypes."""
+    """One request -> ``Observation`` with exactly the spec's keys, in the spec's dtypes.
+
+    A key the robot does not provide is left out: the server names it in its error reply.
+    """
     state: dict[str, np.ndarray] = {}
     images: dict[str, np.ndarray] = {}
-    obs: Mapping[str, np.ndarray] = req.obs
+    obs = req.obs
     for f in spec.observation:
         value = obs.get(f.key)
-        if value is None:
-            continue  # the server names the missing key in its error reply
-        if f.is_image:
-            images[f.key] = np.asarray(value, dtype=np.uint8)
-        else:
-            state[f.key] = np.asarray(value, dtype=f.dtype)
+        if value is not None:
+            (images if f.is_image else state)[f.key] = np.asarray(value, dtype=f.np_dtype)
     return make_observation(
         state,
         images,
@@ -74,18 +47,32 @@ def encode_request(
     )
 
 
-def chunk_from_proto(msg: pb.ActionChunk) -> Chunk:
-    d = decode_chunk(msg)
-    total = float(d["timings"]["total_ms"])
+def reply_from_chunk(msg: pb.ActionChunk) -> Reply:
+    """``ActionChunk`` -> :class:`Chunk` whose actions view the message's bytes (no copy)."""
+    try:
+        c = decode_chunk(msg)
+    except CodecError as exc:
+        return ReplyError("DATA_LOSS", f"unusable chunk: {exc}", int(msg.request_id), exc.field)
+    total = c.timings.total_ms
     return Chunk(
-        start_tick=int(d["start_tick"]),
-        actions=np.array(d["actions"], dtype=np.float64),  # a copy: the view is read-only
-        stage=Stage[d["stage"]] if d["stage"] in Stage.__members__ else Stage.FINAL,
-        request_id=int(d["request_id"]),
+        start_tick=c.start_tick,
+        actions=c.actions,
+        stage=c.stage,
+        request_id=c.request_id,
         server_total_ms=total if total > 0 else math.nan,
-        model_version=str(d["model_version"]),
+        model_version=c.model_version,
     )
 
 
-def error_from_proto(msg: pb.Error) -> ReplyError:
+def reply_from_error(msg: pb.Error) -> ReplyError:
     return ReplyError(code=msg.code, message=msg.message, request_id=int(msg.request_id), field=msg.field)
+
+
+def reply_from_stream(msg: pb.StreamReply) -> Reply | None:
+    """One ``StreamReply`` (gRPC stream, Zenoh pub/sub) -> a reply; None for an unknown body."""
+    kind = msg.WhichOneof("body")
+    if kind == "chunk":
+        return reply_from_chunk(msg.chunk)
+    if kind == "error":
+        return reply_from_error(msg.error)
+    return None

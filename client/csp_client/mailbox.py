@@ -1,0 +1,191 @@
+"""The mailbox between the control loop and a link: the one place that tracks requests.
+
+The control thread must never block on the network, so it only ever calls two things, both
+O(1): :meth:`Mailbox.request` puts an observation in a single slot and returns its
+:class:`~csp_client.messages.Ticket` at once, and :meth:`Mailbox.poll` pops a received reply
+or returns None. A sender thread takes the slot and calls ``link.send`` (encoding and
+network I/O happen there); the link reports replies and its state through the mailbox's
+:class:`~csp_client.link.LinkEvents` methods, on its own threads.
+
+What the mailbox tracks, and nothing else does:
+
+* the slot: the latest observation not yet sent. A newer one replaces it (a stale
+  observation is worth nothing), counted in ``stats.replaced_unsent``;
+* the pending requests: request id -> :class:`Ticket` (its tick and send time), the only
+  record of when a request was sent; each reply is stamped with its ticket and arrival time;
+* the link's state: up or down, with disconnect / reconnect counts. While the link is down
+  nothing is sent; an observation that waited through the outage and is older than
+  ``stale_s`` when the link comes back is dropped rather than sent late.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .link import Link, LinkError
+from .messages import Chunk, PolicySpec, Reply, ReplyError, Request, Ticket
+
+__all__ = ["Mailbox", "MailboxStats"]
+
+
+@dataclass
+class MailboxStats:
+    requests: int = 0
+    sent: int = 0
+    replaced_unsent: int = 0
+    stale_unsent: int = 0  # dropped at a reconnect: older than stale_s
+    not_encodable: int = 0  # the link could not encode it (answered with a ReplyError)
+    chunks: int = 0
+    errors: int = 0
+    disconnects: int = 0
+    reconnects: int = 0
+
+
+class Mailbox:
+    """The control loop's side of a :class:`~csp_client.link.Link` (see module doc).
+
+    Args:
+        link: the link (possibly wrapped by decorators), not yet opened.
+        stale_s: at a reconnect, an unsent observation older than this is dropped.
+    """
+
+    #: Tickets remembered for replies; older ones are forgotten (their replies get no latency).
+    MAX_PENDING = 256
+
+    def __init__(self, link: Link, *, stale_s: float = 0.5) -> None:
+        self.link = link
+        self.stale_s = float(stale_s)
+        self.spec: PolicySpec | None = None
+        self.stats = MailboxStats()
+        self._cv = threading.Condition()  # guards everything below
+        self._slot: Request | None = None
+        self._pending: collections.OrderedDict[int, Ticket] = collections.OrderedDict()
+        self._next_id = 1
+        self._up = False
+        self._closed = False
+        self._inbox: collections.deque[Reply] = collections.deque()
+        self._sender: threading.Thread | None = None
+
+    # ------------------------------------------------------------- control thread
+    def connect(self, timeout_s: float = 10.0) -> PolicySpec:
+        """Open the link and return the policy spec (blocking; before the loop starts)."""
+        with self._cv:
+            self._up = True  # a link that fails while opening reports down through us
+        spec = self.link.open(self, timeout_s)
+        self.spec = spec
+        if self._sender is None:
+            self._sender = threading.Thread(target=self._send_loop, name="Mailbox-send", daemon=True)
+            self._sender.start()
+        return spec
+
+    def request(
+        self, obs: Mapping[str, np.ndarray], tick: int, *, instruction: str = "", coarse_first: bool = False
+    ) -> Ticket:
+        """Queue an observation taken at ``tick``; never blocks."""
+        with self._cv:
+            ticket = Ticket(self._next_id, int(tick), time.monotonic())
+            self._next_id += 1
+            if self._slot is not None:
+                self.stats.replaced_unsent += 1
+            self._slot = Request(ticket, obs, instruction, coarse_first)
+            self.stats.requests += 1
+            self._pending[ticket.request_id] = ticket
+            while len(self._pending) > self.MAX_PENDING:
+                self._pending.popitem(last=False)
+            self._cv.notify()
+        return ticket
+
+    def poll(self) -> Reply | None:
+        """The next received reply, or None; never blocks."""
+        try:
+            return self._inbox.popleft()
+        except IndexError:
+            return None
+
+    @property
+    def connected(self) -> bool:
+        return self._up and not self._closed
+
+    def close(self) -> None:
+        with self._cv:
+            if self._closed:
+                return
+            self._closed = True
+            self._cv.notify_all()
+        with contextlib.suppress(Exception):
+            self.link.close()
+        if self._sender is not None and self._sender is not threading.current_thread():
+            self._sender.join(timeout=2.0)
+
+    def __enter__(self) -> Mailbox:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --------------------------------------------------- LinkEvents (link threads)
+    def deliver(self, reply: Reply) -> None:
+        """Stamp a reply with its arrival time and its request's ticket, then queue it."""
+        now = time.monotonic()
+        with self._cv:
+            ticket = self._pending.get(reply.request_id)
+            if isinstance(reply, Chunk):
+                self.stats.chunks += 1
+            else:
+                self.stats.errors += 1
+        reply.received_at = now
+        if isinstance(reply, Chunk):
+            reply.ticket = ticket
+        self._inbox.append(reply)
+
+    def link_up(self) -> None:
+        with self._cv:
+            if self._up:
+                return
+            self._up = True
+            self.stats.reconnects += 1
+            slot = self._slot
+            if slot is not None and time.monotonic() - slot.ticket.sent_at > self.stale_s:
+                self._slot = None
+                self.stats.stale_unsent += 1
+            self._cv.notify_all()
+
+    def link_down(self) -> None:
+        with self._cv:
+            if self._up:
+                self._up = False
+                self.stats.disconnects += 1
+
+    # -------------------------------------------------------------- sender thread
+    def _take(self) -> Request | None:
+        """The slot's request once the link is up, or None on close (or after 0.5 s)."""
+        with self._cv:
+            if not self._closed and (self._slot is None or not self._up):
+                self._cv.wait(0.5)
+            if self._closed or not self._up:
+                return None
+            req, self._slot = self._slot, None
+            return req
+
+    def _send_loop(self) -> None:
+        while not self._closed:
+            req = self._take()
+            if req is None:
+                continue
+            try:
+                self.link.send(req)
+            except LinkError:
+                self.link_down()
+                continue
+            except Exception as exc:  # this observation cannot be encoded: say so, like a server would
+                self.stats.not_encodable += 1
+                self.deliver(ReplyError.not_sent(req, exc))
+                continue
+            self.stats.sent += 1
