@@ -1,4 +1,4 @@
-"""csp-client: flags, exit codes, --json summary, SIGTERM handling (CONTRACTS §2)."""
+"""csp-client: flags, exit codes, --json summary, SIGTERM handling (docs/interfaces.md §2)."""
 
 import json
 import os

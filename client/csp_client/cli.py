@@ -1,4 +1,4 @@
-"""``csp-client``: drive a robot from a policy server (CONTRACTS §2).
+"""``csp-client``: drive a robot from a policy server (docs/interfaces.md §2).
 
     csp-client --robot {sim,panda,mock} --server URL [--task T | --instruction TEXT]
                [--episodes N] [--json]
@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from csp_core.cli import UsageError, add_common_flags, emit, parser, run
+from csp_core.cli import UsageError, add_common_flags, dispatch, emit, parser
 
 from .loop import LoopConfig
 from .merges import MERGES
@@ -307,11 +307,8 @@ def _handle(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = build_parser()
-    try:
-        args = p.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return run(_handle, args)
+    p.set_defaults(handler=_handle)
+    return dispatch(p, argv)
 
 
 if __name__ == "__main__":

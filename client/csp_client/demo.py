@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from csp_core.cli import CliError, add_common_flags, emit, parser, run
+from csp_core.cli import CliError, add_common_flags, dispatch, emit, parser
 
 from .cli import format_table
 from .loop import LoopConfig
@@ -131,11 +131,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", default="demo_out", help="output directory (default demo_out)")
     p.add_argument("--no-video", action="store_true", help="skip the video")
     add_common_flags(p)
-    try:
-        args = p.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return run(_handle, args)
+    p.set_defaults(handler=_handle)
+    return dispatch(p, argv)
 
 
 if __name__ == "__main__":
