@@ -1,0 +1,925 @@
+"""Fakes of the only franky / panda-python objects that need an arm, and tests that they are faithful.
+
+Only ``franky.Robot``, ``franky.Gripper``, ``panda_py.Panda`` and ``panda_py.libfranka.Gripper``
+are faked; every motion, twist, duration, state and controller the backends build is the
+library's own class (the fakes read them back: a franky fake runs the real motion's
+waypoints, the panda-py fake follows the real controller subclass's targets). The fakes
+behave like the real objects where the backends depend on it (read from franky 2.0's
+``robot.hpp`` / ``cartesian_velocity_motion.cpp`` and panda-py 1.1's ``panda.cpp``):
+
+* franky: the control signal type cannot change while a motion runs
+  (``InvalidMotionTypeException``); an exception in an asynchronous motion is stored and
+  rethrown by the next ``move`` / ``join_motion`` once the motion has ended; libfranka's
+  error recovery is refused during control (``InvalidOperationException``); a
+  ``CartesianVelocityMotion`` holds its target for at most its duration, then ramps to zero
+  and holds 50 ms; speed changes are limited by the dynamics factor times 9 m/s^2;
+* panda-py: ``recover()`` reads the state, which libfranka refuses while a controller runs
+  (``RuntimeError``); a reflex ends the control thread and ``raise_error()`` rethrows it
+  once; the arm follows the controller's 1 kHz-filtered target like a critically damped
+  spring; ``move_to_joint_position`` stops the running controller;
+* grippers: moves block for the finger travel; a width read blocks ~0.1 s, releasing the GIL
+  in franky (its bindings' ``gil_scoped_release``) and holding it in panda-py
+  (``read_once`` has no call guard), which is what stalls a control thread.
+
+Time comes from a clock object: :class:`ManualClock` for exact unit tests, the monotonic
+clock for runs of the real control loop. The last part of this file checks the fakes
+themselves: same call signatures as the real classes, and the behaviours above.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import functools
+import json
+import math
+import re
+import threading
+import time
+import types
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+franky = pytest.importorskip("franky")
+pytest.importorskip("panda_py")
+import panda_py.constants  # noqa: E402
+import panda_py.controllers  # noqa: E402
+import panda_py.libfranka  # noqa: E402
+
+from csp_client.robots.panda.common import quat_exp, quat_mul, quat_slerp  # noqa: E402
+
+HOME_Q = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
+MAX_WIDTH = 0.08
+INVALID_OPERATION = (
+    "libfranka robot: Cannot perform this operation while another control or motion loop is running."
+)
+
+# ------------------------------------------------------------------------------ clocks
+
+
+class RealClock:
+    """The monotonic clock; ``sleep`` really sleeps."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(max(0.0, seconds))
+
+
+class ManualClock:
+    """A clock that moves only when told to; ``sleep`` advances it."""
+
+    def __init__(self, t0: float = 100.0) -> None:
+        self.t = float(t0)
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        self.t += max(0.0, seconds)
+
+    advance = sleep
+
+
+_LIBC = ctypes.PyDLL(None)  # a PyDLL call keeps the GIL, like a binding without a call guard
+
+
+def hold_gil(seconds: float) -> None:
+    """Block for ``seconds`` without releasing the GIL (what ``read_once`` does)."""
+    _LIBC.usleep(int(seconds * 1e6))
+
+
+def _mat_to_quat(r: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix -> x y z w."""
+    w = math.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
+    x = math.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2.0
+    y = math.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2.0
+    z = math.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2.0
+    x = math.copysign(x, r[2, 1] - r[1, 2])
+    y = math.copysign(y, r[0, 2] - r[2, 0])
+    z = math.copysign(z, r[1, 0] - r[0, 1])
+    q = np.array([x, y, z, w])
+    return q / np.linalg.norm(q)
+
+
+# ------------------------------------------------------------------------------ franky.Robot
+
+
+class _Limit:
+    """Like ``franky.DoubleDynamicsLimit``: ``get()`` the current value, ``max`` Franka's."""
+
+    def __init__(self, value: float) -> None:
+        self.max = value
+        self._value = value
+
+    def get(self) -> float:
+        return self._value
+
+
+@dataclasses.dataclass
+class _Waypoint:
+    target: np.ndarray  # (6,) twist, or (7,) joint target
+    hold_s: float
+    max_total_s: float | None
+
+
+@dataclasses.dataclass
+class _Run:
+    kind: str
+    waypoints: list[_Waypoint]
+    accel: np.ndarray  # (6,) per-axis acceleration limit of this motion
+    t_wp: float
+    idx: int = 0
+    t_reached: float | None = None
+    q_from: np.ndarray | None = None
+    t_end: float = 0.0
+
+
+def _signal_type(motion: Any) -> str:
+    """The control signal type of a real franky motion (TypeError for anything else)."""
+    for base, kind in (
+        (franky.BaseCartesianVelocityMotion, "cartesian_velocity"),
+        (franky.BaseJointPositionMotion, "joint_position"),
+        (franky.BaseCartesianPoseMotion, "cartesian_pose"),
+        (franky.BaseJointVelocityMotion, "joint_velocity"),
+        (franky.BaseTorqueMotion, "torque"),
+    ):
+        if isinstance(motion, base):
+            return kind
+    raise TypeError(f"move(): incompatible function arguments: {type(motion).__name__}")
+
+
+def _twist6(robot_velocity: Any) -> np.ndarray:
+    tw = robot_velocity.end_effector_twist
+    return np.concatenate([np.asarray(tw.linear, float).reshape(3), np.asarray(tw.angular, float).reshape(3)])
+
+
+class FakeFrankyRobot:
+    """``franky.Robot`` without an arm (see the module doc).
+
+    A point in Cartesian space driven by the real motions' waypoints at 1 kHz; joint motions
+    interpolate ``q`` and, there being no kinematics, bring the hand back to its start pose.
+    ``reflex_at`` (clock time) makes the running motion end in a reflex.
+    """
+
+    def __init__(
+        self,
+        fci_hostname: str,
+        *,
+        clock: Any = None,
+        start: tuple[float, float, float] = (0.45, 0.0, 0.3),
+        q0: tuple[float, ...] = HOME_Q,
+        joint_speed: float = 2.0,
+    ) -> None:
+        self.fci_hostname = fci_hostname
+        self.clock = clock or RealClock()
+        self._start = np.asarray(start, dtype=np.float64)
+        self.pos = self._start.copy()
+        self.quat = np.array([1.0, 0.0, 0.0, 0.0])  # x y z w: the hand pointing down
+        self.q = np.asarray(q0, dtype=np.float64).copy()
+        self.vel = np.zeros(6)
+        self.joint_speed = joint_speed
+        self._rdf = franky.RelativeDynamicsFactor(1.0)
+        self.translation_acceleration_limit = _Limit(9.0)
+        self.translation_jerk_limit = _Limit(4500.0)
+        self.rotation_acceleration_limit = _Limit(17.0)
+        self.rotation_jerk_limit = _Limit(8500.0)
+        self._run: _Run | None = None
+        self._exception: BaseException | None = None
+        self._errors = False
+        self._t = self.clock.now()
+        self.reflex_at: float | None = None
+        self.log: list[tuple[float, str, Any]] = []
+        self.motions: list[tuple[Any, bool]] = []  # (the real motion object, asynchronous)
+        self.trace: list[tuple[float, float]] = []  # (t, x) every simulated millisecond
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def relative_dynamics_factor(self) -> Any:
+        return self._rdf
+
+    @relative_dynamics_factor.setter
+    def relative_dynamics_factor(self, value: Any) -> None:
+        self._rdf = (
+            value
+            if isinstance(value, franky.RelativeDynamicsFactor)
+            else franky.RelativeDynamicsFactor(value)
+        )
+
+    @property
+    def has_errors(self) -> bool:
+        return self._errors
+
+    @property
+    def is_in_control(self) -> bool:
+        self._advance()
+        return self._run is not None
+
+    @property
+    def current_cartesian_state(self) -> Any:
+        self._advance()
+        return franky.CartesianState(franky.RobotPose(franky.Affine(self.pos.copy(), self.quat.copy())))
+
+    @property
+    def current_joint_state(self) -> Any:
+        self._advance()
+        return franky.JointState(self.q.copy())
+
+    # ---------------------------------------------------------------- simulation
+    def _plan(self, motion: Any, kind: str) -> _Run:
+        now = self._t
+        if kind == "cartesian_velocity":
+            f = self._rdf.acceleration * motion.relative_dynamics_factor.acceleration
+            if hasattr(motion, "waypoints"):
+                wps = [
+                    _Waypoint(
+                        _twist6(w.target),
+                        w.hold_target_duration.to_sec(),
+                        None if w.max_total_duration is None else w.max_total_duration.to_sec(),
+                    )
+                    for w in motion.waypoints
+                ]
+            else:  # CartesianVelocityStopMotion: zero velocity, held 50 ms (franky's StopMotion)
+                wps = [_Waypoint(np.zeros(6), 0.05, None)]
+            lim = np.array(
+                [self.translation_acceleration_limit.get()] * 3 + [self.rotation_acceleration_limit.get()] * 3
+            )
+            return _Run(kind, wps, f * lim, now)
+        if kind == "joint_position":
+            target = np.asarray(motion.target.position, dtype=np.float64)
+            speed = self.joint_speed * self._rdf.velocity * motion.relative_dynamics_factor.velocity
+            dur = float(np.max(np.abs(target - self.q))) / speed
+            return _Run(
+                kind, [_Waypoint(target, 0.0, None)], np.zeros(6), now, q_from=self.q.copy(), t_end=now + dur
+            )
+        raise TypeError(f"the fake runs velocity and joint motions only, not {kind}")
+
+    def _fail(self, reason: str) -> None:
+        self._run = None
+        self.vel[:] = 0.0
+        self._errors = True
+        self._exception = franky.ControlException(
+            f'libfranka: Move command aborted: motion aborted by reflex! ["{reason}"]'
+        )
+        self.log.append((self._t, "reflex", reason))
+
+    def _step(self, h: float) -> None:
+        run = self._run
+        assert run is not None
+        t1 = self._t + h
+        if self.reflex_at is not None and t1 >= self.reflex_at:
+            self.reflex_at = None
+            self._fail("cartesian_reflex")
+            return
+        if run.kind == "joint_position":
+            target = run.waypoints[0].target
+            if t1 >= run.t_end:
+                self.q = target.copy()
+                self.pos, self.quat = self._start.copy(), np.array([1.0, 0.0, 0.0, 0.0])
+                self._run = None
+            else:
+                s = (t1 - run.t_wp) / max(1e-9, run.t_end - run.t_wp)
+                self.q = run.q_from + s * (target - run.q_from)
+            return
+        wp = run.waypoints[run.idx]
+        self.vel += np.clip(wp.target - self.vel, -run.accel * h, run.accel * h)
+        self.pos += self.vel[:3] * h
+        self.quat = quat_mul(quat_exp(self.vel[3:] * h), self.quat)
+        self.quat /= np.linalg.norm(self.quat)
+        if run.t_reached is None and np.allclose(self.vel, wp.target, atol=1e-12, rtol=0.0):
+            run.t_reached = t1
+        held = run.t_reached is not None and t1 - run.t_reached >= wp.hold_s - 1e-12
+        expired = wp.max_total_s is not None and t1 - run.t_wp >= wp.max_total_s - 1e-12
+        if held or expired:
+            run.idx += 1
+            run.t_wp, run.t_reached = t1, None
+            if run.idx == len(run.waypoints):
+                self._run = None
+
+    def _advance(self) -> None:
+        now = self.clock.now()
+        while self._t < now - 1e-12:
+            if self._run is None:
+                self._t = now
+                break
+            h = min(0.001, now - self._t)
+            self._step(h)
+            self._t += h
+            self.trace.append((self._t, float(self.pos[0])))
+
+    # ---------------------------------------------------------------- franky API
+    def move(
+        self,
+        motion: Any,
+        asynchronous: bool = False,
+        limit_rate: bool = False,
+        cutoff_frequency: float = 100.0,
+    ) -> None:
+        kind = _signal_type(motion)
+        self._advance()
+        self.log.append((self._t, "move", type(motion).__name__))
+        self.motions.append((motion, asynchronous))
+        if self._run is not None:
+            if kind != self._run.kind:
+                raise franky.InvalidMotionTypeException(
+                    "The type of motion cannot change during runtime. Please ensure that the previous "
+                    "motion finished before using a new type of motion."
+                )
+            self._run = self._plan(motion, kind)  # franky's updateMotion: replan from here
+        else:
+            if self._exception is not None:  # joinMotionUnsafe rethrows what ended the last one
+                exc, self._exception = self._exception, None
+                raise exc
+            if self._errors:  # the control thread fails at once; surfaces on the next call
+                self._exception = franky.ControlException(
+                    'libfranka: Move command rejected: command not possible in the current mode ("Reflex")!'
+                )
+            else:
+                self._run = self._plan(motion, kind)
+        if not asynchronous:
+            self.join_motion()
+
+    def join_motion(self, timeout: float | None = None) -> bool:
+        self._advance()
+        waited = 0.0
+        while self._run is not None:
+            if timeout is not None and waited >= timeout:
+                return False
+            self.clock.sleep(0.002)
+            waited += 0.002
+            self._advance()
+        if self._exception is not None:
+            exc, self._exception = self._exception, None
+            raise exc
+        return True
+
+    def poll_motion(self) -> bool:
+        self._advance()
+        if self._run is None and self._exception is not None:
+            exc, self._exception = self._exception, None
+            raise exc
+        return self._run is not None
+
+    def recover_from_errors(self) -> bool:
+        self._advance()
+        self.log.append((self._t, "recover_from_errors", None))
+        if self._run is not None:
+            raise franky.InvalidOperationException(INVALID_OPERATION)
+        self._errors = False
+        return True
+
+
+# ------------------------------------------------------------------------------ grippers
+
+
+class _Fingers:
+    """Finger travel shared by the two gripper fakes; ``call_log`` appends JSON lines."""
+
+    def __init__(
+        self,
+        *,
+        object_width: float | None = None,
+        read_s: float = 0.1,
+        time_scale: float = 1.0,
+        call_log: str | None = None,
+        start_width: float = MAX_WIDTH,
+    ) -> None:
+        self._d = float(start_width)
+        self._grasped = False
+        self.object_width = object_width
+        self.read_s = read_s
+        self.time_scale = time_scale
+        self.call_log = call_log
+        self.reads = 0
+
+    def _note(self, op: str, **kw: Any) -> None:
+        if self.call_log:
+            with open(self.call_log, "a") as fh:
+                fh.write(json.dumps({"op": op, **kw}) + "\n")
+
+    def _travel(self, to: float, speed: float) -> None:
+        time.sleep(abs(to - self._d) / speed * self.time_scale)  # the bindings release the GIL here
+        self._d = to
+
+    def move(self, width: float, speed: float) -> bool:
+        self._note("move", width=width, speed=speed)
+        self._travel(float(width), float(speed))
+        self._grasped = False
+        return True
+
+    def grasp(
+        self,
+        width: float,
+        speed: float,
+        force: float,
+        epsilon_inner: float = 0.005,
+        epsilon_outer: float = 0.005,
+    ) -> bool:
+        self._note(
+            "grasp", width=width, speed=speed, force=force, eps_in=epsilon_inner, eps_out=epsilon_outer
+        )
+        obj = self.object_width
+        stop = max(float(width), obj) if obj is not None and obj <= self._d + 1e-9 else float(width)
+        self._travel(stop, float(speed))
+        self._grasped = width - epsilon_inner < self._d < width + epsilon_outer
+        return self._grasped
+
+    def homing(self) -> bool:
+        self._note("homing")
+        self._travel(MAX_WIDTH, 0.05)
+        return True
+
+    def stop(self) -> bool:
+        return True
+
+
+class FakeFrankyGripper(_Fingers):
+    """``franky.Gripper``: blocking calls that release the GIL; reading the width takes ~0.1 s."""
+
+    def __init__(self, fci_hostname: str, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.fci_hostname = fci_hostname
+
+    @property
+    def width(self) -> float:
+        self.reads += 1
+        self._note("read")
+        time.sleep(self.read_s)  # franky >= 1.1 releases the GIL around the read
+        return self._d
+
+    @property
+    def is_grasped(self) -> bool:
+        time.sleep(self.read_s)
+        return self._grasped
+
+    @property
+    def max_width(self) -> float:
+        return MAX_WIDTH
+
+
+class FakeLibfrankaGripper(_Fingers):
+    """panda-py's ``libfranka.Gripper``: ``read_once`` blocks ~0.1 s holding the GIL."""
+
+    def __init__(self, franka_address: str, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.franka_address = franka_address
+
+    def read_once(self) -> Any:
+        self.reads += 1
+        self._note("read")
+        hold_gil(self.read_s)
+        return types.SimpleNamespace(
+            width=self._d, max_width=MAX_WIDTH, is_grasped=self._grasped, temperature=30, time=0
+        )
+
+    def server_version(self) -> int:
+        return 3
+
+
+# ------------------------------------------------------------------------------ panda_py
+
+
+class RecordingCartesianImpedance(panda_py.controllers.CartesianImpedance):
+    """The real controller (its bindings check every argument), recording what it is told.
+
+    panda-py's controllers have no getters, so the fake arm reads the targets from here.
+    """
+
+    def __init__(
+        self,
+        impedance: Any = None,
+        damping_ratio: float = 1.0,
+        nullspace_stiffness: float = 0.5,
+        filter_coeff: float = 1.0,
+    ) -> None:
+        kw: dict[str, Any] = {
+            "damping_ratio": damping_ratio,
+            "nullspace_stiffness": nullspace_stiffness,
+            "filter_coeff": filter_coeff,
+        }
+        if impedance is not None:
+            kw["impedance"] = impedance
+        super().__init__(**kw)
+        self.filter_coeff = float(filter_coeff)
+        self.targets: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self.target: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def set_control(self, position: Any, orientation: Any, q_nullspace: Any = None) -> None:
+        if q_nullspace is None:
+            super().set_control(position, orientation)
+            q_nullspace = panda_py.constants.JOINT_POSITION_START  # the binding's default
+        else:
+            super().set_control(position, orientation, q_nullspace)
+        self.target = (
+            np.asarray(position, float).reshape(3).copy(),
+            np.asarray(orientation, float).reshape(4).copy(),
+            np.asarray(q_nullspace, float).reshape(7).copy(),
+        )
+        self.targets.append(self.target)
+
+    def set_filter(self, filter_coeff: float) -> None:
+        super().set_filter(filter_coeff)
+        self.filter_coeff = float(filter_coeff)
+
+
+class FakePanda:
+    """``panda_py.Panda`` without an arm (see the module doc).
+
+    The hand is a critically damped spring (``omega`` rad/s) pulled by the controller's
+    target, which is filtered at 1 kHz with the controller's ``filter_coeff``, as panda-py
+    does. Poses come from ``panda_py.fk``. ``reflex_at`` (clock time) ends control in a reflex.
+    """
+
+    def __init__(
+        self,
+        hostname: str,
+        name: str = "panda",
+        realtime_config: Any = None,
+        *,
+        clock: Any = None,
+        q0: tuple[float, ...] = HOME_Q,
+        omega: float = 14.0,
+        joint_speed: float = 2.0,
+    ) -> None:
+        self.hostname = hostname
+        self.clock = clock or RealClock()
+        self.omega = omega
+        self.joint_speed = joint_speed
+        self._q = np.asarray(q0, dtype=np.float64).copy()
+        self.pos, self.quat = self._fk(self._q)
+        self.vel = np.zeros(3)
+        self.ctrl: RecordingCartesianImpedance | None = None
+        self._stopped = True
+        self._active = False  # libfranka's control loop runs
+        self._error: str | None = None
+        self._x_f = self.pos.copy()
+        self._quat_f = self.quat.copy()
+        self._t = self.clock.now()
+        self.reflex_at: float | None = None
+        self.log: list[tuple[float, str]] = []
+        self.trace: list[tuple[float, float]] = []
+
+    @staticmethod
+    def _fk(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pose = np.asarray(panda_py.fk(q))
+        return pose[:3, 3].copy(), _mat_to_quat(pose[:3, :3])
+
+    def _advance(self) -> None:
+        now = self.clock.now()
+        while self._t < now - 1e-12:
+            if not (self._active and self.ctrl is not None and self.ctrl.target is not None):
+                self.vel[:] = 0.0
+                self._t = now
+                break
+            h = min(0.001, now - self._t)
+            if self.reflex_at is not None and self._t + h >= self.reflex_at:
+                self.reflex_at = None
+                self._active = False  # the control thread ends; the controller is not stopped
+                self._error = (
+                    'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]'
+                )
+                self.log.append((self._t, "reflex"))
+                continue
+            c = self.ctrl.filter_coeff
+            x_t, q_t, _ = self.ctrl.target
+            self._x_f += c * (x_t - self._x_f)
+            self._quat_f = quat_slerp(self._quat_f, q_t, c)
+            w = self.omega
+            acc = w * w * (self._x_f - self.pos) - 2.0 * w * self.vel
+            self.vel += acc * h
+            self.pos += self.vel * h
+            self.quat = self._quat_f.copy()
+            self._t += h
+            self.trace.append((self._t, float(self.pos[0])))
+
+    # ---------------------------------------------------------------- panda-py API
+    def start_controller(self, controller: Any) -> None:
+        if not isinstance(controller, panda_py.controllers.TorqueController):
+            raise TypeError("start_controller(): incompatible function arguments")
+        self.stop_controller()
+        self.recover()  # panda-py's _startController recovers first
+        self.log.append((self._t, "start_controller"))
+        self.ctrl = controller
+        controller.set_control(self.pos.copy(), self.quat.copy(), self._q.copy())  # as start() does
+        self._x_f, self._quat_f = self.pos.copy(), self.quat.copy()
+        self._stopped = False
+        self._active = True
+
+    def stop_controller(self) -> None:
+        self._advance()
+        if self.ctrl is not None and not self._stopped:
+            self.log.append((self._t, "stop_controller"))
+        self._stopped = True
+        self._active = False
+
+    def is_moving(self) -> bool:
+        return self.ctrl is not None and not self._stopped  # stays True after a reflex, as in panda-py
+
+    def recover(self) -> None:
+        self._advance()
+        self.log.append((self._t, "recover"))
+        if self._active:
+            raise RuntimeError(INVALID_OPERATION)
+
+    def raise_error(self) -> None:
+        self._advance()
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise RuntimeError(err)
+
+    def get_position(self) -> np.ndarray:
+        self._advance()
+        return self.pos.copy()
+
+    def get_orientation(self, scalar_first: bool = False) -> np.ndarray:
+        self._advance()
+        return np.roll(self.quat, 1) if scalar_first else self.quat.copy()
+
+    @property
+    def q(self) -> np.ndarray:
+        self._advance()
+        return self._q.copy()
+
+    def move_to_joint_position(
+        self,
+        positions: Any,
+        speed_factor: float = 0.2,
+        stiffness: Any = None,
+        damping: Any = None,
+        dq_threshold: float = 0.001,
+        success_threshold: float = 0.01,
+    ) -> bool:
+        target = np.asarray(positions, dtype=np.float64).reshape(7)
+        self.stop_controller()
+        self.recover()
+        self.log.append((self._t, "move_to_joint_position"))
+        self.clock.sleep(float(np.max(np.abs(target - self._q))) / (self.joint_speed * speed_factor))
+        self._t = self.clock.now()
+        self._q = target.copy()
+        self.pos, self.quat = self._fk(self._q)
+        self.vel[:] = 0.0
+        return True
+
+
+# ------------------------------------------------------------------------------ wiring
+
+
+class ModuleProxy:
+    """A library module with some names replaced (for code that takes the module itself)."""
+
+    def __init__(self, module: Any, **overrides: Any) -> None:
+        self._module = module
+        self.__dict__.update(overrides)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+
+def franky_parts(
+    clock: Any = None,
+    *,
+    object_width: float | None = 0.03,
+    time_scale: float = 0.1,
+    read_s: float = 0.1,
+    **robot_kw: Any,
+) -> dict[str, Callable[[str], Any]]:
+    """``robot_factory`` / ``gripper_factory`` for :class:`FrankyBackend`."""
+    return {
+        "robot_factory": functools.partial(FakeFrankyRobot, clock=clock, **robot_kw),
+        "gripper_factory": functools.partial(
+            FakeFrankyGripper, object_width=object_width, time_scale=time_scale, read_s=read_s
+        ),
+    }
+
+
+def panda_py_parts(
+    clock: Any = None,
+    *,
+    object_width: float | None = 0.03,
+    time_scale: float = 0.1,
+    read_s: float = 0.1,
+    call_log: str | None = None,
+    **panda_kw: Any,
+) -> dict[str, Callable[..., Any]]:
+    """``panda_factory`` / ``gripper_factory`` / ``controller_factory`` for :class:`PandaPyBackend`."""
+    return {
+        "panda_factory": functools.partial(FakePanda, clock=clock, **panda_kw),
+        "gripper_factory": functools.partial(
+            FakeLibfrankaGripper,
+            object_width=object_width,
+            time_scale=time_scale,
+            read_s=read_s,
+            call_log=call_log,
+        ),
+        "controller_factory": RecordingCartesianImpedance,
+    }
+
+
+# ------------------------------------------------------------------------------ the fakes' own tests
+
+
+def _signatures(doc: str, name: str) -> list[list[str]]:
+    """Parameter names of every pybind11 signature of ``name`` in ``doc`` (without self)."""
+    out = []
+    for m in re.finditer(rf"{name}\((.*?)\) ->", doc or ""):
+        depth, cur, parts = 0, "", []
+        for ch in m.group(1):
+            if ch in "[(" or ch == "{":
+                depth += 1
+            elif ch in "])}":
+                depth -= 1
+            if ch == "," and depth == 0:
+                parts.append(cur)
+                cur = ""
+            else:
+                cur += ch
+        parts.append(cur)
+        names = [p.strip().split(":")[0].split("=")[0].strip() for p in parts if p.strip()]
+        out.append([n for n in names if n != "self"])
+    return out
+
+
+def _positional(fn: Callable[..., Any]) -> list[str]:
+    import inspect
+
+    return [
+        p.name
+        for p in inspect.signature(fn).parameters.values()
+        if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.name != "self"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("real", "fake", "methods"),
+    [
+        (
+            franky.Robot,
+            FakeFrankyRobot,
+            ["__init__", "move", "join_motion", "poll_motion", "recover_from_errors"],
+        ),
+        (franky.Gripper, FakeFrankyGripper, ["__init__", "move", "grasp", "homing", "stop"]),
+        (
+            panda_py.Panda,
+            FakePanda,
+            [
+                "__init__",
+                "start_controller",
+                "stop_controller",
+                "recover",
+                "raise_error",
+                "get_position",
+                "get_orientation",
+                "move_to_joint_position",
+                "is_moving",
+            ],
+        ),
+        (
+            panda_py.libfranka.Gripper,
+            FakeLibfrankaGripper,
+            ["__init__", "move", "grasp", "homing", "read_once"],
+        ),
+        (
+            panda_py.controllers.CartesianImpedance,
+            RecordingCartesianImpedance,
+            ["__init__", "set_control", "set_filter"],
+        ),
+    ],
+)
+def test_fakes_take_the_real_signatures(real, fake, methods):
+    """The fake's positional parameters lead one real overload's: a wrong keyword fails here too.
+
+    (A fake may leave out trailing optional parameters the backends never pass; its own
+    extras, such as the clock, are keyword-only.)
+    """
+    for name in methods:
+        variants = _signatures(getattr(real, name).__doc__, name)
+        assert variants, f"no signature for {real.__name__}.{name}"
+        mine = _positional(getattr(fake, name))
+        assert any(v[: len(mine)] == mine for v in variants), (name, mine, variants)
+
+
+def test_fake_properties_match_the_real_ones():
+    for real, fake, props in (
+        (franky.Robot, FakeFrankyRobot, ["current_cartesian_state", "current_joint_state", "has_errors"]),
+        (franky.Gripper, FakeFrankyGripper, ["width", "is_grasped", "max_width"]),
+        (panda_py.Panda, FakePanda, ["q"]),
+    ):
+        for p in props:
+            assert isinstance(getattr(real, p), property) or "property" in type(getattr(real, p)).__name__
+            assert isinstance(getattr(fake, p), property), p
+    assert isinstance(FakeFrankyRobot.relative_dynamics_factor, property)
+
+
+def test_franky_fake_refuses_a_type_switch_while_a_motion_runs_and_rethrows_async_errors():
+    clk = ManualClock()
+    r = FakeFrankyRobot("h", clock=clk)
+    r.move(
+        franky.CartesianVelocityMotion(franky.Twist([0.05, 0, 0], [0, 0, 0]), franky.Duration(150)),
+        asynchronous=True,
+    )
+    clk.advance(0.01)
+    with pytest.raises(franky.InvalidMotionTypeException):
+        r.move(franky.JointMotion(np.asarray(HOME_Q)))
+    with pytest.raises(franky.InvalidOperationException):
+        r.recover_from_errors()
+    assert r.join_motion(5.0) and not r.is_in_control
+    r.move(franky.JointMotion(np.asarray(HOME_Q)))  # after the join: fine
+    # a reflex in an asynchronous motion surfaces on the next move, then recovery is needed
+    r.move(
+        franky.CartesianVelocityMotion(franky.Twist([0.05, 0, 0], [0, 0, 0]), franky.Duration(150)),
+        asynchronous=True,
+    )
+    r.reflex_at = clk.now() + 0.02
+    clk.advance(0.05)
+    with pytest.raises(franky.ControlException, match="reflex"):
+        r.move(franky.CartesianVelocityStopMotion(), asynchronous=True)
+    assert r.has_errors
+    assert r.recover_from_errors() and not r.has_errors
+    with pytest.raises(TypeError):
+        r.move("not a motion")
+
+
+def test_franky_fake_holds_a_velocity_motion_for_its_duration_then_ramps_down():
+    clk = ManualClock()
+    r = FakeFrankyRobot("h", clock=clk)
+    r.relative_dynamics_factor = 0.1  # 0.9 m/s^2
+    x0 = float(r.pos[0])
+    r.move(
+        franky.CartesianVelocityMotion(franky.Twist([0.09, 0, 0], [0, 0, 0]), franky.Duration(150)),
+        asynchronous=True,
+    )
+    clk.advance(0.15)
+    assert r.is_in_control and float(r.vel[0]) == pytest.approx(0.09)  # 0.1 s ramp, then holding
+    assert r.join_motion(5.0)
+    # 0.1 s ramp up + 0.05 s at speed + 0.1 s ramp down: 0.45 + 0.45 + 0.45 cm
+    assert float(r.pos[0]) - x0 == pytest.approx(0.0135, abs=2e-4)
+
+
+def test_panda_fake_refuses_recover_during_control_and_reports_a_reflex_once():
+    clk = ManualClock()
+    p = FakePanda("h", clock=clk)
+    ctrl = RecordingCartesianImpedance(filter_coeff=1.0)
+    p.start_controller(ctrl)
+    with pytest.raises(RuntimeError, match="Cannot perform this operation"):
+        p.recover()
+    p.reflex_at = clk.now() + 0.01
+    clk.advance(0.02)
+    with pytest.raises(RuntimeError, match="reflex"):
+        p.raise_error()
+    p.raise_error()  # once
+    assert p.is_moving()  # panda-py does not stop the controller on a reflex
+    p.recover()  # the control loop is gone: libfranka reads the state again
+    with pytest.raises(TypeError):
+        p.start_controller("not a controller")
+
+
+def test_panda_fake_follows_the_filtered_target():
+    clk = ManualClock()
+    p = FakePanda("h", clock=clk)
+    ctrl = RecordingCartesianImpedance(filter_coeff=0.02)
+    p.start_controller(ctrl)
+    x0 = p.get_position()
+    ctrl.set_control(x0 + np.array([0.01, 0.0, 0.0]), p.get_orientation(), np.asarray(HOME_Q))
+    clk.advance(2.0)
+    np.testing.assert_allclose(p.get_position(), x0 + np.array([0.01, 0.0, 0.0]), atol=1e-4)
+    np.testing.assert_allclose(x0, panda_py.fk(np.asarray(HOME_Q))[:3, 3])
+
+
+@pytest.mark.parametrize("holds_gil", [False, True])
+def test_gripper_reads_block_and_the_libfranka_one_holds_the_gil(holds_gil):
+    g = FakeLibfrankaGripper("h") if holds_gil else FakeFrankyGripper("h")
+    gaps: list[float] = []
+    done = threading.Event()
+
+    def ticker() -> None:
+        last = time.monotonic()
+        while not done.is_set():
+            time.sleep(0.002)
+            now = time.monotonic()
+            gaps.append(now - last)
+            last = now
+
+    t = threading.Thread(target=ticker, name="ticker", daemon=True)
+    t.start()
+    time.sleep(0.02)
+    t0 = time.monotonic()
+    width = g.read_once().width if holds_gil else g.width
+    took = time.monotonic() - t0
+    done.set()
+    t.join()
+    assert width == pytest.approx(MAX_WIDTH) and took >= 0.09
+    assert (max(gaps) >= 0.09) is holds_gil  # only a GIL-holding read stops the other thread
+
+
+def test_grasp_window_and_finger_travel():
+    g = FakeFrankyGripper("h", object_width=0.03, time_scale=0.0)
+    assert g.grasp(0.0, 0.05, 20.0, epsilon_inner=0.005, epsilon_outer=0.08)
+    assert g._d == pytest.approx(0.03)
+    assert not g.grasp(0.0, 0.05, 20.0, epsilon_inner=0.005, epsilon_outer=0.005)  # 3 cm is outside
+    empty = FakeFrankyGripper("h", object_width=None, time_scale=0.0)
+    assert empty.grasp(0.0, 0.05, 20.0, epsilon_inner=0.005, epsilon_outer=0.08)  # libfranka says yes...
+    assert empty._d == 0.0  # ...but the fingers met nothing
