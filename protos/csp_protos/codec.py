@@ -7,8 +7,9 @@ be a silent wrong action. Both import this module.
 Rules (also in ``policy.proto``):
 
 * a ``Tensor`` is little-endian, C-order; ``len(data)`` must equal ``prod(shape) * itemsize``;
-* images decode to ``(H, W, 3)`` uint8 **RGB** (OpenCV decodes BGR; we convert once here);
-  JPEG/PNG headers are read *before* decoding, so an oversize image is refused without
+* images decode to ``(H, W, 3)`` uint8 **RGB**, straight into one buffer (simplejpeg when
+  installed, else OpenCV's ``IMREAD_COLOR_RGB``: no BGR copy); JPEG/PNG headers are read
+  *before* decoding, so an oversize, mis-sized or non-RGB image is refused without
   allocating it;
 * every refusal is a :class:`CodecError` whose ``field`` names the offending part
   (``state.<key>``, ``images.<key>``, ``instruction``) so transports can map it to
@@ -45,8 +46,10 @@ __all__ = [
     "encode_image",
     "from_tensor",
     "image_header_size",
+    "jpeg_backend",
     "make_observation",
     "pb",
+    "read_image_header",
     "spec_from_proto",
     "spec_to_proto",
     "to_tensor",
@@ -137,15 +140,41 @@ def from_tensor(msg: pb.Tensor, field: str = "tensor", limits: Limits = DEFAULT_
 # -- images ---------------------------------------------------------------------------------
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_PNG_LAYOUT = {
+    0: (1, "grayscale"),
+    2: (3, "RGB"),
+    3: (1, "palette"),
+    4: (2, "grayscale+alpha"),
+    6: (4, "RGBA"),
+}
+_JPEG_LAYOUT = {1: "grayscale", 3: "RGB", 4: "CMYK"}
+#: A JPEG's end-of-image marker must be in this many trailing bytes (catches truncation the
+#: same way for every decoder; OpenCV would otherwise fill the missing rows with grey).
+_JPEG_EOI_TAIL = 256
+#: JPEG codecs, fastest first (bench/bench_image_path.py); see :func:`jpeg_backend`.
+JPEG_BACKENDS = ("simplejpeg", "opencv")
+_jpeg_default: list[str] = []
 
 
-def image_header_size(data: bytes, encoding: int) -> tuple[int, int] | None:
-    """``(height, width)`` from a PNG IHDR or JPEG SOF header, without decoding pixels."""
+@dataclass(frozen=True)
+class ImageHeader:
+    """What a JPEG SOF or PNG IHDR header says, read without decoding a pixel."""
+
+    height: int
+    width: int
+    channels: int  # colour channels stored (3 for RGB / YCbCr)
+    depth: int  # bits per sample
+    layout: str  # "RGB", "grayscale", "RGBA", "palette", "CMYK", ...
+
+
+def read_image_header(data: bytes, encoding: int) -> ImageHeader | None:
+    """The :class:`ImageHeader` of a PNG (IHDR) or JPEG (first SOF), or None if there is none."""
     if encoding == pb.Image.PNG:
-        if len(data) < 24 or not data.startswith(_PNG_SIG) or data[12:16] != b"IHDR":
+        if len(data) < 26 or not data.startswith(_PNG_SIG) or data[12:16] != b"IHDR":
             return None
         w, h = struct.unpack(">II", data[16:24])
-        return int(h), int(w)
+        channels, layout = _PNG_LAYOUT.get(data[25], (0, f"color type {data[25]}"))
+        return ImageHeader(int(h), int(w), channels, int(data[24]), layout)
     if encoding == pb.Image.JPEG:
         if len(data) < 4 or data[:2] != b"\xff\xd8":
             return None
@@ -162,33 +191,99 @@ def image_header_size(data: bytes, encoding: int) -> tuple[int, int] | None:
                 continue
             (length,) = struct.unpack(">H", data[i + 2 : i + 4])
             if marker in _JPEG_SOF:
-                if i + 9 > len(data):
+                if i + 10 > len(data):
                     return None
-                h, w = struct.unpack(">HH", data[i + 5 : i + 9])
-                return int(h), int(w)
+                depth, h, w, nf = struct.unpack(">BHHB", data[i + 4 : i + 10])
+                return ImageHeader(
+                    int(h), int(w), int(nf), int(depth), _JPEG_LAYOUT.get(nf, f"{nf}-component")
+                )
             i += 2 + length
         return None
     return None
 
 
-def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> pb.Image:
-    """``(H, W, 3)`` uint8 RGB -> ``Image`` (``"jpeg"``, ``"png"`` or ``"raw"``)."""
+def image_header_size(data: bytes, encoding: int) -> tuple[int, int] | None:
+    """``(height, width)`` from a PNG IHDR or JPEG SOF header, without decoding pixels."""
+    hdr = read_image_header(data, encoding)
+    return None if hdr is None else (hdr.height, hdr.width)
+
+
+def jpeg_backend(name: str | None = None) -> str:
+    """The JPEG codec :func:`encode_image` / :func:`decode_image` use.
+
+    ``name`` picks one explicitly (``"simplejpeg"`` or ``"opencv"``); by default it is
+    ``$CSP_JPEG_BACKEND`` when set, else simplejpeg when installed (libjpeg-turbo straight to
+    RGB, measured faster), else OpenCV. The default is resolved once per process.
+    """
+    if name is None:
+        if not _jpeg_default:
+            import os
+
+            env = os.environ.get("CSP_JPEG_BACKEND", "").strip().lower()
+            if env:
+                _jpeg_default.append(jpeg_backend(env))
+            else:
+                try:
+                    import simplejpeg
+                except ImportError:
+                    _jpeg_default.append("opencv")
+                else:
+                    _jpeg_default.append("simplejpeg")
+        return _jpeg_default[0]
+    if name not in JPEG_BACKENDS:
+        raise ValueError(f"unknown JPEG backend {name!r} (one of {', '.join(JPEG_BACKENDS)})")
+    if name == "simplejpeg":
+        try:
+            import simplejpeg  # noqa: F401
+        except ImportError:
+            raise ImportError("JPEG backend 'simplejpeg' is not installed: pip install simplejpeg") from None
+    return name
+
+
+def _cv2_rgb_flags() -> tuple[Any, int, bool]:
+    """OpenCV and the imdecode flags that give RGB directly (OpenCV >= 4.10), EXIF ignored."""
+    import cv2
+
+    rgb = hasattr(cv2, "IMREAD_COLOR_RGB")
+    flags = (cv2.IMREAD_COLOR_RGB if rgb else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
+    return cv2, flags, rgb
+
+
+def encode_image(
+    rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90, *, backend: str | None = None
+) -> pb.Image:
+    """``(H, W, 3)`` uint8 RGB -> ``Image`` (``"jpeg"``, ``"png"`` or ``"raw"``).
+
+    JPEG takes RGB as it is with simplejpeg (no BGR copy), 4:2:0 chroma like OpenCV's default;
+    ``quality`` is 1..100. ``backend`` overrides :func:`jpeg_backend`.
+    """
     a = np.asarray(rgb)
     if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3:
         raise CodecError("image", f"expected (H, W, 3) uint8, got {a.shape} {a.dtype}")
     h, w, c = a.shape
+    if h == 0 or w == 0:
+        raise CodecError("image", f"empty image {h}x{w}")
+    a = np.ascontiguousarray(a)
     if encoding == "raw":
-        return pb.Image(
-            encoding=pb.Image.RAW, data=np.ascontiguousarray(a).tobytes(), height=h, width=w, channels=c
-        )
-    import cv2
-
-    bgr = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+        return pb.Image(encoding=pb.Image.RAW, data=a.tobytes(), height=h, width=w, channels=c)
     if encoding == "jpeg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= quality <= 100:
+            raise CodecError("image", f"JPEG quality must be an integer in 1..100, got {quality!r}")
+        if jpeg_backend(backend) == "simplejpeg":
+            import simplejpeg
+
+            data = simplejpeg.encode_jpeg(a, int(quality), "RGB", "420")
+            return pb.Image(encoding=pb.Image.JPEG, data=data, height=h, width=w, channels=c)
+        import cv2
+
+        ok, buf = cv2.imencode(
+            ".jpg", cv2.cvtColor(a, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+        )
         enc = pb.Image.JPEG
     elif encoding == "png":
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        import cv2
+
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(a, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         enc = pb.Image.PNG
     else:
         raise CodecError("image", f"unknown encoding {encoding!r} (jpeg, png, raw)")
@@ -197,52 +292,107 @@ def encode_image(rgb: np.ndarray, encoding: str = "jpeg", quality: int = 90) -> 
     return pb.Image(encoding=enc, data=buf.tobytes(), height=h, width=w, channels=c)
 
 
+def _check_out(out: np.ndarray, shape: tuple[int, int, int], field: str) -> None:
+    if out.dtype != np.uint8 or out.shape != shape or not out.flags.c_contiguous or not out.flags.writeable:
+        # A caller's bug, not the sender's: a plain ValueError, never INVALID_ARGUMENT.
+        raise ValueError(
+            f"{field}: out must be a writable C-contiguous uint8 array of shape {list(shape)}, "
+            f"got {list(out.shape)} {out.dtype}"
+        )
+
+
 def decode_image(
     msg: pb.Image,
     field: str = "image",
     expected_shape: tuple[int, ...] | None = None,
     limits: Limits = DEFAULT_LIMITS,
+    *,
+    out: np.ndarray | None = None,
+    backend: str | None = None,
 ) -> np.ndarray:
-    """``Image`` -> ``(H, W, 3)`` uint8 RGB, refusing oversize, undecodable or mis-sized images."""
+    """``Image`` -> ``(H, W, 3)`` uint8 RGB, refusing oversize, undecodable or mis-sized images.
+
+    Everything that can be refused from the bytes' length and the header is refused before a
+    pixel is decoded: encoded size, pixel count, size against ``expected_shape`` and the
+    message's ``height``/``width``/``channels``, and anything but 8-bit 3-channel colour
+    (grayscale, alpha, palette, CMYK, 16-bit: refused, never converted). JPEG decodes straight
+    to RGB in one buffer (simplejpeg, or OpenCV's ``IMREAD_COLOR_RGB``), PNG with OpenCV the
+    same way; EXIF orientation is ignored. ``out`` (a writable C-contiguous uint8 array of the
+    image's shape, e.g. one slot of a batch) receives the pixels instead of a new array;
+    ``backend`` overrides :func:`jpeg_backend`. RAW without ``out`` returns a read-only view
+    of the message's bytes. Every refusal is a :class:`CodecError` naming ``field``.
+    """
     data = msg.data
     if len(data) > limits.max_image_bytes:
         raise CodecError(field, f"{len(data)} encoded bytes exceeds the limit of {limits.max_image_bytes}")
-    if msg.encoding == pb.Image.RAW:
-        h, w, c = int(msg.height), int(msg.width), int(msg.channels or 3)
-        if c != 3:
-            raise CodecError(field, f"raw images must have 3 channels (RGB), got {c}")
-        if h * w > limits.max_image_pixels:
-            raise CodecError(field, f"{h}x{w} exceeds the limit of {limits.max_image_pixels} pixels")
-        if len(data) != h * w * c:
-            raise CodecError(field, f"raw image has {len(data)} bytes, {h}x{w}x{c} needs {h * w * c}")
-        img = np.frombuffer(data, dtype=np.uint8).reshape(h, w, c)
-    elif msg.encoding in (pb.Image.JPEG, pb.Image.PNG):
-        size = image_header_size(data, msg.encoding)
-        kind = "JPEG" if msg.encoding == pb.Image.JPEG else "PNG"
-        if size is None:
-            raise CodecError(field, f"not a decodable {kind} image")
-        if size[0] * size[1] > limits.max_image_pixels:
-            raise CodecError(
-                field, f"{size[0]}x{size[1]} exceeds the limit of {limits.max_image_pixels} pixels"
-            )
-        if expected_shape is not None and size != tuple(expected_shape[:2]):
-            raise CodecError(
-                field, f"image is {size[0]}x{size[1]}, expected {expected_shape[0]}x{expected_shape[1]}"
-            )
-        import cv2
-
-        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise CodecError(field, f"not a decodable {kind} image")
-        img = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    else:
+    if msg.encoding not in (pb.Image.RAW, pb.Image.JPEG, pb.Image.PNG):
         raise CodecError(field, "image encoding must be RAW, JPEG or PNG")
-    if msg.height and msg.width and (img.shape[0], img.shape[1]) != (msg.height, msg.width):
-        raise CodecError(
-            field, f"decoded {img.shape[0]}x{img.shape[1]} but the message says {msg.height}x{msg.width}"
-        )
-    if expected_shape is not None and img.shape != tuple(expected_shape):
-        raise CodecError(field, f"image has shape {list(img.shape)}, expected {list(expected_shape)}")
+    if not data:
+        raise CodecError(field, "empty image (0 bytes)")
+    if msg.channels not in (0, 3):
+        raise CodecError(field, f"has {msg.channels} channels, expected 3 (RGB)")
+    kind = {pb.Image.RAW: "raw", pb.Image.JPEG: "JPEG", pb.Image.PNG: "PNG"}[msg.encoding]
+    if msg.encoding == pb.Image.RAW:
+        h, w = int(msg.height), int(msg.width)
+    else:
+        hdr = read_image_header(data, msg.encoding)
+        if hdr is None:
+            raise CodecError(field, f"not a decodable {kind} image (no {kind} header)")
+        h, w = hdr.height, hdr.width
+    if h == 0 or w == 0:
+        raise CodecError(field, f"{kind} image is empty ({h}x{w})")
+    if h * w > limits.max_image_pixels:
+        raise CodecError(field, f"{h}x{w} exceeds the limit of {limits.max_image_pixels} pixels")
+    if expected_shape is not None and (h, w, 3) != tuple(expected_shape):
+        exp = tuple(expected_shape)
+        if len(exp) == 3 and exp[2] == 3:
+            raise CodecError(field, f"image is {h}x{w}, expected {exp[0]}x{exp[1]}")
+        raise CodecError(field, f"image has shape {[h, w, 3]}, expected {list(exp)}")
+    if msg.encoding != pb.Image.RAW:
+        if msg.height and msg.width and (h, w) != (msg.height, msg.width):
+            raise CodecError(
+                field, f"{kind} header says {h}x{w} but the message says {msg.height}x{msg.width}"
+            )
+        if hdr.layout != "RGB" or hdr.channels != 3:
+            raise CodecError(field, f"{kind} has {hdr.channels} channel(s) ({hdr.layout}), expected 3 (RGB)")
+        if hdr.depth != 8:
+            raise CodecError(field, f"{kind} has {hdr.depth}-bit samples, expected 8-bit")
+    shape = (h, w, 3)
+    if out is not None:
+        _check_out(out, shape, field)
+    if msg.encoding == pb.Image.RAW:
+        if len(data) != h * w * 3:
+            raise CodecError(field, f"raw image has {len(data)} bytes, {h}x{w}x3 needs {h * w * 3}")
+        img = np.frombuffer(data, dtype=np.uint8).reshape(shape)
+        if out is not None:
+            np.copyto(out, img)
+            img = out
+        return img
+    if msg.encoding == pb.Image.JPEG and b"\xff\xd9" not in data[-_JPEG_EOI_TAIL:]:
+        raise CodecError(field, "not a decodable JPEG image (truncated: no end-of-image marker)")
+    # The codec is chosen (and imported) outside the try: a missing or unknown backend is the
+    # server's configuration, not the sender's bytes.
+    use_simplejpeg = msg.encoding == pb.Image.JPEG and jpeg_backend(backend) == "simplejpeg"
+    if use_simplejpeg:
+        import simplejpeg
+    else:
+        cv2, flags, rgb = _cv2_rgb_flags()
+    try:
+        if use_simplejpeg:
+            img = simplejpeg.decode_jpeg(data, colorspace="RGB", buffer=out, strict=True)
+        else:
+            img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+            if img is not None and not rgb:
+                cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=img)  # in place: no second frame
+            if img is not None and out is not None and img.shape == shape:
+                np.copyto(out, img)
+                img = out
+    except Exception as exc:  # ValueError, cv2.error: whatever a decoder raises on hostile bytes
+        raise CodecError(field, f"not a decodable {kind} image ({type(exc).__name__}: {exc})") from None
+    if img is None:
+        raise CodecError(field, f"not a decodable {kind} image")
+    if img.shape != shape or img.dtype != np.uint8:
+        raise CodecError(field, f"decoded {list(img.shape)} {img.dtype} but the header says {h}x{w}x3")
     return img
 
 
