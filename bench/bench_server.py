@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test s
 
 from support import FixtureConfig, build_bundle, free_port, sample_inputs
 
-from csp_server.zenoh_transport import zenoh_config
+from csp_protos.zenoh_config import build_config
 
 PRESETS = {
     "small": FixtureConfig(hidden=128, layers=2, lang_dim=32, model_version="bench-small"),
@@ -170,7 +170,7 @@ def grpc_stream(
 
 
 def zenoh_query(endpoint: str, msg: pb.Observation, n: int) -> list[float]:
-    session = zenoh.open(zenoh_config(listen=[], connect=[endpoint], scout=False))
+    session = zenoh.open(build_config(connect=[endpoint]))
     try:
         payload = msg.SerializeToString()
         querier = session.declare_querier("csp/infer", timeout=5.0)

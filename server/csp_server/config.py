@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from csp_core.cli import UsageError
+from csp_core.hostport import parse_hostport as _parse_hostport
 
 __all__ = ["ENV_PREFIX", "ServerConfig", "is_loopback", "load_config", "parse_hostport"]
 
@@ -78,21 +79,12 @@ class ServerConfig:
 
 
 def parse_hostport(text: str, name: str = "address") -> tuple[str, int]:
-    """``"127.0.0.1:50051"``, ``"[::1]:50051"``, ``"localhost:0"`` -> (host, port)."""
-    t = text.strip()
-    if t.startswith("["):
-        host, sep, port = t[1:].partition("]:")
-    else:
-        host, sep, port = t.rpartition(":")
-    if not sep or not host:
-        raise UsageError(f"{name} must be HOST:PORT, got {text!r}")
+    """A listen address: ``HOST:PORT`` with port 0 meaning any free port; a UsageError naming
+    the flag otherwise (the one parser is :func:`csp_core.hostport.parse_hostport`)."""
     try:
-        p = int(port)
-    except ValueError:
-        raise UsageError(f"{name} port must be an integer, got {port!r}") from None
-    if not 0 <= p <= 65535:
-        raise UsageError(f"{name} port {p} out of range")
-    return host, p
+        return _parse_hostport(text, name, allow_port_zero=True)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def is_loopback(host: str) -> bool:

@@ -46,18 +46,6 @@ class GrpcOptions:
     grace_s: float = 10.0
 
 
-def _parse(data: bytes, cls: type[Any]) -> Any:
-    """Raw request bytes -> message; a malformed one is INVALID_ARGUMENT, never UNKNOWN."""
-    msg = cls()
-    try:
-        msg.ParseFromString(data)
-    except Exception:
-        raise ServeError(
-            "INVALID_ARGUMENT", f"{len(data)} bytes that are not a {cls.DESCRIPTOR.full_name}", "payload"
-        ) from None
-    return msg
-
-
 class _Servicer:
     """The PolicyService methods, registered on raw bytes (see :meth:`handler`).
 
@@ -116,8 +104,9 @@ class _Servicer:
     async def Infer(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.ActionChunk:
         arrival = time.perf_counter()
         await self._check(context)
+        self.service.received("grpc")
         try:
-            msg = _parse(request, pb.Observation)
+            msg = self.service.parse(request, "grpc")
             req = self.service.prepare(
                 msg, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
             )
@@ -137,8 +126,9 @@ class _Servicer:
 
         async def answer(data: bytes, arrival: float) -> None:
             msg: pb.Observation | None = None
+            self.service.received("grpc_stream")
             try:
-                msg = _parse(data, pb.Observation)
+                msg = self.service.parse(data, "grpc_stream")
                 req = self.service.prepare(
                     msg,
                     "grpc_stream",

@@ -163,6 +163,7 @@ class OpenpiTransport:
             self.service.engine.sessions.forget(session)
 
     async def _answer(self, frame: str | bytes, session: str, arrival: float) -> bytes | str:
+        self.service.received("openpi")
         try:
             if isinstance(frame, str):
                 raise ServeError("INVALID_ARGUMENT", "expected a binary msgpack frame, got text", "frame")

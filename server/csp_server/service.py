@@ -68,6 +68,24 @@ class PolicyService:
         return hmac.compare_digest(raw[len(prefix) :].strip(), self._token)
 
     # -- requests -------------------------------------------------------------------------------
+    def received(self, transport: str) -> None:
+        """Count one request as it arrives (after the token check), whatever becomes of it."""
+        self.metrics.requests.labels(transport).inc()
+
+    def parse(self, data: bytes | None, transport: str) -> pb.Observation:
+        """Wire bytes -> ``Observation``; a malformed message is INVALID_ARGUMENT naming the payload."""
+        msg = pb.Observation()
+        try:
+            if not data:
+                raise ValueError("empty")
+            msg.ParseFromString(data)
+        except Exception:
+            n = len(data or b"")
+            raise ServeError(
+                "INVALID_ARGUMENT", f"{n} bytes that are not a csp.v1.Observation", "payload"
+            ) from None
+        return msg
+
     @staticmethod
     def deadline(timeout_s: float | None, timeout_ms: int = 0) -> float | None:
         """Absolute ``time.monotonic()`` deadline from a call timeout and a per-message budget."""
@@ -88,7 +106,6 @@ class PolicyService:
         arrival: float | None = None,
     ) -> InferRequest:
         """Validate an ``Observation`` -> a request for the engine; raises ServeError (field named)."""
-        self.metrics.requests.labels(transport).inc()
         try:
             obs = self.schema.decode(msg, self.limits)
             _, lang = self.engine.sessions.touch(msg.session_id or default_session, msg.instruction, msg.tick)
@@ -114,7 +131,6 @@ class PolicyService:
         arrival: float | None = None,
     ) -> InferRequest:
         """Validate a plain ``{key: array}`` (openpi) -> a request; dtypes are cast when lossless enough."""
-        self.metrics.requests.labels(transport).inc()
         try:
             arrays = self.schema.check_mapping(obs, cast=True)
             _, lang = self.engine.sessions.touch(session_id, instruction, 0)

@@ -130,23 +130,14 @@ class ZenohTransport:
         if not self.service.authorized(_bytes(attachment)):
             raise ServeError("UNAUTHENTICATED", "missing or wrong token (attachment 'Bearer <token>')")
 
-    def _parse(self, payload: bytes | None) -> pb.Observation:
-        if not payload:
-            raise ServeError("INVALID_ARGUMENT", "empty payload (expected a csp.v1.Observation)", "payload")
-        msg = pb.Observation()
-        try:
-            msg.ParseFromString(payload)
-        except Exception:
-            raise ServeError("INVALID_ARGUMENT", "not a csp.v1.Observation", "payload") from None
-        return msg
-
     async def _answer_query(self, query: zenoh.Query, arrival: float) -> None:
         msg: pb.Observation | None = None
         try:
             with query:
                 try:
                     self._auth(query.attachment)
-                    msg = self._parse(_bytes(query.payload))
+                    self.service.received("zenoh")
+                    msg = self.service.parse(_bytes(query.payload), "zenoh")
                     if not self.service.engine.ready:
                         raise ServeError("UNAVAILABLE", "model is not loaded yet")
                     req = self.service.prepare(msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival)
@@ -198,12 +189,13 @@ class ZenohTransport:
             self.service.failed("zenoh_pubsub", exc)
             self._bad_sample_log.warning("auth", "zenoh: unauthenticated sample on %s ignored", robot)
             return
+        self.service.received("zenoh_pubsub")
         msg: pb.Observation | None = None
         key = self.keys.actions(robot)
         try:
             pub = self._publisher(robot)
             try:
-                msg = self._parse(_bytes(sample.payload))
+                msg = self.service.parse(_bytes(sample.payload), "zenoh_pubsub")
                 if not self.service.engine.ready:
                     raise ServeError("UNAVAILABLE", "model is not loaded yet")
                 if not msg.session_id:
