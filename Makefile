@@ -10,7 +10,7 @@ EXTRAS := sim,train,server,client,dev
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup test test-fast lint demo bench paper-table clean
+.PHONY: setup test test-fast lint demo bench paper-table mutation clean
 
 $(STAMP): pyproject.toml setup.py constraints/dev.txt protos/csp/v1/policy.proto
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)" >&2; exit 1; }
@@ -32,6 +32,10 @@ test: $(STAMP) lint
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -m "not slow"
+
+# Mutation testing of the critical modules (slow, not in CI; docs/testing.md): one mutant at a time.
+mutation: $(STAMP)
+	$(PY) tools/mutation.py
 
 # The main job, from demonstrations to a robot: record noisy expert demos of a precision task,
 # pick the frequency split, train a CSP policy (about a minute on 2 CPU cores), export it to
