@@ -1,9 +1,11 @@
 """Teleoperation noise: the appendix ranges, reproducibility, and the documented choices."""
 
+import json
+
 import numpy as np
 import pytest
 
-from csp_core.noise import REGIMES, TeleopNoise, noise_regime
+from csp_core.noise import REGIMES, EpisodeNoise, TeleopNoise, noise_regime
 from csp_core.spectral import dct
 
 SCALE = np.array([0.25, 0.25, 0.25, 1.0, 1.0, 1.0, 1.0])
@@ -100,3 +102,157 @@ def test_noise_power_sits_above_the_lowest_coefficients():
     _, d = run("low", 5, steps=256)
     c = dct(d[:64, :6][None])[0]
     assert np.sum(c[8:] ** 2) / np.sum(c**2) > 0.2
+
+
+def reference(regime, scale, seed, actions, progress, critical, lambda_floor=0.05):
+    """The module docstring's equation, written out tick by tick (same variates, same order)."""
+    rng = np.random.default_rng(seed)
+    dims = np.arange(len(scale) - 1)
+    p = EpisodeNoise.sample(REGIMES[regime], dims.size, rng)
+    j = p.burst_starts.size
+    n, left, fired = np.zeros(dims.size), np.zeros(j, dtype=int), np.zeros(j, dtype=bool)
+    out = []
+    for a, prog, crit in zip(actions, progress, critical, strict=True):
+        eps = rng.normal(0.0, p.sigma, size=dims.size)
+        burst = rng.normal(0.0, p.sigma_b, size=(j, dims.size))
+        n = p.rho * n + eps
+        for i in range(j):
+            if not fired[i] and prog >= p.burst_starts[i]:
+                left[i], fired[i] = p.burst_lens[i], True
+        in_burst = left > 0
+        left[in_burst] -= 1
+        lam = min(1.0, max(lambda_floor, (1.0 - prog) / p.decay_window))
+        u = a[dims] / scale[dims]
+        drift = (p.s0 + p.k * np.abs(u)) * n
+        delta = lam * (0.0 if crit else 1.0) * (drift + sum(burst[i] for i in range(j) if in_burst[i]))
+        executed = np.array(a, dtype=float)
+        executed[dims] += np.clip(delta, -p.clip, p.clip) * scale[dims]
+        out.append(executed)
+    return p, np.array(out)
+
+
+def seed_with_bursts(regime="high", at_least=3):
+    for seed in range(100):
+        if TeleopNoise(REGIMES[regime], SCALE, seed).params.burst_starts.size >= at_least:
+            return seed
+    raise AssertionError("no seed with enough bursts")
+
+
+@pytest.mark.parametrize("regime", ["low", "high"])
+def test_executed_actions_follow_the_documented_equation_exactly(regime):
+    seed = seed_with_bursts(regime)
+    steps = 120
+    rng = np.random.default_rng(99)
+    actions = rng.uniform(-1, 1, size=(steps, 7)) * SCALE  # moving, so the k|a| term matters
+    progress = np.arange(steps) / steps
+    critical = [30 <= t < 36 for t in range(steps)]
+    noise = TeleopNoise(REGIMES[regime], SCALE, seed)
+    got = []
+    for a, prog, crit in zip(actions, progress, critical, strict=True):
+        got.append(noise(a, prog, crit))
+        assert np.array_equal(noise.last_perturbation, got[-1] - a)
+    p, want = reference(regime, SCALE, seed, actions, progress, critical)
+    assert p.burst_starts.size >= 3 and p.to_json() == noise.params.to_json()
+    np.testing.assert_allclose(np.array(got), want, rtol=0, atol=1e-12)
+    assert noise.t == steps
+
+
+def test_mask_also_covers_burst_noise():
+    """A burst that falls on critical steps is masked too (not just the drift)."""
+    for seed in range(200):
+        noise = TeleopNoise(REGIMES["high"], SCALE, seed)
+        p = noise.params
+        if p.burst_starts.size and p.burst_lens[0] >= 3 and 0.2 < p.burst_starts[0] < 0.6:
+            break
+    steps = 200
+    first = int(np.ceil(p.burst_starts[0] * steps))  # the tick the first burst starts
+    window = range(first, first + int(p.burst_lens[0]))
+    _, masked = run("high", seed, steps=steps, critical=lambda t: t in window)
+    _, free = run("high", seed, steps=steps)
+    assert not masked[first : first + int(p.burst_lens[0])].any()
+    assert free[first : first + int(p.burst_lens[0]), :6].any()
+    np.testing.assert_array_equal(masked[: first - 1], free[: first - 1])  # same stream elsewhere
+
+
+def test_a_burst_starts_on_the_tick_progress_reaches_its_start_and_lasts_its_length():
+    noise = TeleopNoise(REGIMES["low"], SCALE, 0)
+    p = noise.params
+    noise.params = EpisodeNoise(
+        p.regime, rho=0.0, sigma=0.0, k=0.0, sigma_b=0.1, decay_window=1.0, s0=np.zeros(6),
+        clip=np.full(6, 10.0), burst_starts=np.array([0.5]), burst_lens=np.array([3]),
+    )  # fmt: skip
+    noise._burst_left = np.zeros(1, dtype=np.int64)
+    noise._burst_fired = np.zeros(1, dtype=bool)
+    prog = [0.4, 0.45, 0.5, 0.5, 0.55, 0.6, 0.65, 0.7]
+    moved = [bool(noise(np.zeros(7), x, False).any()) for x in prog]
+    assert moved == [False, False, True, True, True, False, False, False]  # once, 3 ticks, from 0.5
+
+
+def test_sampled_ranges_are_used_from_end_to_end():
+    for name in ("low", "high"):
+        r = REGIMES[name]
+        ps = [TeleopNoise(r, SCALE, s).params for s in range(60)]
+        counts = [p.burst_starts.size for p in ps]
+        assert (min(counts), max(counts)) == r.n_bursts
+        lens = np.concatenate([p.burst_lens for p in ps])
+        assert (lens.min(), lens.max()) == r.burst_len
+        starts = np.concatenate([p.burst_starts for p in ps])
+        assert starts.min() >= 0.05 and starts.max() <= 0.95 and starts.max() > 0.8 and starts.min() < 0.2
+        assert all(np.all(np.diff(p.burst_starts) >= 0) for p in ps)  # in task order
+        for attr in ("rho", "sigma", "k", "sigma_b", "decay_window"):
+            values = np.array([getattr(p, attr) for p in ps])
+            lo, hi = getattr(r, attr)
+            assert values.min() < lo + 0.25 * (hi - lo) and values.max() > hi - 0.25 * (hi - lo), attr
+        for attr in ("s0", "clip"):
+            values = np.stack([getattr(p, attr) for p in ps])
+            assert values.shape == (60, 6) and values.dtype == np.float64
+            lo, hi = getattr(r, attr)
+            assert values.min() < lo + 0.25 * (hi - lo) and values.max() > hi - 0.25 * (hi - lo), attr
+        assert all(p.regime == name for p in ps)
+
+
+def test_episode_parameters_serialize_to_plain_json():
+    p = TeleopNoise(REGIMES["high"], SCALE, seed_with_bursts()).params
+    d = p.to_json()
+    assert json.loads(json.dumps(d)) == d
+    assert set(d) == {"regime", "rho", "sigma", "k", "sigma_b", "decay_window", "s0", "clip",
+                      "burst_starts", "burst_lens"}  # fmt: skip
+    assert d["regime"] == "high" and d["rho"] == p.rho and d["sigma"] == p.sigma and d["k"] == p.k
+    assert d["sigma_b"] == p.sigma_b and d["decay_window"] == p.decay_window
+    assert d["s0"] == list(p.s0) and d["clip"] == list(p.clip) and d["burst_starts"] == list(p.burst_starts)
+    assert d["burst_lens"] == [int(x) for x in p.burst_lens] and all(type(x) is int for x in d["burst_lens"])
+
+
+def test_none_regime_is_identity_with_zero_phase_and_zero_perturbation():
+    noise = TeleopNoise(None, SCALE, 0)
+    noise.last_perturbation[:] = 1.0
+    a = np.full(7, 0.3)
+    out = noise(a, 0.5, False)
+    assert out is not a and np.array_equal(out, a) and not noise.last_perturbation.any()
+    assert noise.phase_scale(0.0) == 0.0 and noise.params is None and noise.t == 1
+
+
+def test_inputs_are_float64_and_custom_dims_are_honoured():
+    noise = TeleopNoise(REGIMES["high"], SCALE.astype(np.float32), 3, dims=[0, 1, 2])
+    assert noise.scale.dtype == np.float64 and noise.params.s0.shape == (3,)
+    outs = np.array([noise(np.zeros(7, dtype=np.int64), t / 100, False) for t in range(100)])
+    assert outs.dtype == np.float64 and outs[:, :3].any() and not outs[:, 3:].any()
+    ref = TeleopNoise(REGIMES["high"], SCALE, 3, dims=(0, 1, 2))
+    np.testing.assert_array_equal(outs, [ref(np.zeros(7), t / 100, False) for t in range(100)])
+    assert noise.t == 100
+
+
+@pytest.mark.parametrize(
+    ("scale", "dims", "match"),
+    [
+        (np.ones((2, 7)), None, r"^scale must be a 1-D array of positive action limits$"),
+        (np.array([1.0, -1.0, 1.0]), None, r"^scale must be a 1-D array of positive action limits$"),
+        (np.array([1.0, 0.0, 1.0]), None, r"^scale must be a 1-D array of positive action limits$"),
+        (np.ones(7), [-1], r"noise dims \[-1\] out of range for action dim 7"),
+        (np.ones(7), [7], r"noise dims \[7\] out of range for action dim 7"),
+        (np.ones(7), [0, 9], r"noise dims \[0, 9\] out of range"),
+    ],
+)
+def test_bad_scale_or_dims_are_refused(scale, dims, match):
+    with pytest.raises(ValueError, match=match):
+        TeleopNoise(REGIMES["low"], scale, 0, dims=dims)

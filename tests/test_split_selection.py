@@ -1,9 +1,11 @@
 """The paper's frequency-split heuristic on spectra with known answers."""
 
+import json
+
 import numpy as np
 import pytest
 
-from csp_core.split_selection import episode_chunks, mean_power_spectrum, select_split
+from csp_core.split_selection import DEFAULT_SNAP_VALUES, episode_chunks, mean_power_spectrum, select_split
 
 
 def test_energy_cutoff_counts_the_coefficients_needed_for_alpha():
@@ -52,3 +54,131 @@ def test_episode_chunks_uses_full_chunks_and_rejects_short_data():
     assert episode_chunks(eps, 16, dims=range(6)).shape == (2, 16, 6)
     with pytest.raises(ValueError, match="longer than every episode"):
         episode_chunks(eps, 64)
+
+
+def test_elbow_is_the_bend_from_steep_to_gentle_decay_not_the_deepest_point():
+    # steep (-2 per step) for 6 coefficients, then a gentle (-0.5 per step) tail: the bend is at 5
+    log_p = np.concatenate([-2.0 * np.arange(6), -10.0 - 0.5 * np.arange(1, 11)])
+    r = select_split(np.exp(log_p), alpha=0.5)
+    assert (r.elbow, r.split) == (6, 6)
+
+
+def test_elbow_range_is_inclusive_clamped_and_honoured():
+    # two steep-to-gentle bends: a sharp one at index 1, a milder one at index 6 (K=16)
+    log_p = np.array([0.0, -6.0, -6.2, -6.4, -8.4, -10.4, -12.4] + [-12.6 - 0.2 * i for i in range(9)])
+    p = np.exp(log_p)
+    assert select_split(p, alpha=0.5).elbow == 2  # the default range starts at index 1
+    assert select_split(p, alpha=0.5, elbow_range=(1, 14)).elbow == 2
+    assert select_split(p, alpha=0.5, elbow_range=(0, 100)).elbow == 2  # clamped to [1, K-2]
+    assert select_split(p, alpha=0.5, elbow_range=(3, 14)).elbow == 7  # index 1 excluded
+    assert select_split(p, alpha=0.5, elbow_range=(6, 6)).elbow == 7  # a single index is a range
+    assert select_split(p, alpha=0.5, elbow_range=(2, 6)).elbow == 7  # hi is included
+    with pytest.raises(ValueError, match=r"empty elbow range \[9, 8\] for K=16"):
+        select_split(p, elbow_range=(9, 8))
+
+
+def test_elbow_at_the_last_searchable_index():
+    # steep all the way, flat only between the last two coefficients: the bend is at K-2
+    log_p = np.concatenate([-1.0 * np.arange(15), [-14.0]])
+    r = select_split(np.exp(log_p), alpha=0.5)
+    assert r.elbow == 15 and r.split == 15
+
+
+def test_exact_zeros_in_the_spectrum_do_not_poison_the_elbow():
+    # a constant action dim gives exactly zero power above DC; eps keeps log finite
+    p = np.concatenate([np.exp(-2.0 * np.arange(6)), np.zeros(10)])
+    r = select_split(p, alpha=0.5)
+    assert r.elbow == 7  # the cliff into the zeros: log(0 + eps) is a steep fall at index 6
+    assert np.isfinite(r.cumulative_energy).all()
+
+
+def test_split_never_reaches_k_even_when_alpha_needs_every_coefficient():
+    p = np.ones(16)  # white: alpha = 1 needs all 16 coefficients
+    r = select_split(p, alpha=1.0)
+    assert r.energy_cutoff == 16 and r.split == 15
+
+
+def test_result_records_what_the_decision_was_made_on():
+    p = [50, 30, 10, 5, 3, 1, 0.5, 0.5]
+    r = select_split(p, alpha=0.9)
+    assert r.chunk == 8 and r.alpha == 0.9 and r.power.dtype == np.float64
+    np.testing.assert_array_equal(r.power, p)
+    np.testing.assert_allclose(r.cumulative_energy, np.cumsum(p) / 100.0)
+    d = r.to_json()
+    assert json.loads(json.dumps(d)) == d  # plain JSON: the CLI writes it as is
+    assert d["power"] == [float(x) for x in p] and d["cumulative_energy"][2] == pytest.approx(0.9)
+    assert d["smoothed"] == d["power"] and d["split"] == r.split and d["chunk"] == 8
+    assert isinstance(select_split([4, 2, 1, 1]).power[0], np.float64)
+
+
+def test_smoothing_is_an_edge_padded_moving_average():
+    p = np.array([6.0, 0.0, 6.0, 0.0, 6.0, 0.0])
+    np.testing.assert_allclose(select_split(p, smooth=3).smoothed, [4, 4, 2, 4, 2, 2])
+    np.testing.assert_allclose(select_split(p, smooth=5).smoothed, [4.8, 3.6, 3.6, 2.4, 2.4, 1.2])
+    for no_op in (0, 1):
+        np.testing.assert_array_equal(select_split(p, smooth=no_op).smoothed, p)
+    # the decisions are made on the smoothed spectrum: --smooth changes the split
+    rough = np.array([10.0, 0.1, 10.0, 0.1, 10.0, 0.1, 10.0, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
+    assert select_split(rough, smooth=1).elbow != select_split(rough, smooth=3).elbow
+
+
+def test_snap_takes_the_nearest_allowed_value_below_k_larger_on_a_tie():
+    p = np.concatenate([np.exp(-2.0 * np.arange(6)), np.full(10, np.exp(-10.4))])  # split 6, K=16
+    assert select_split(p, alpha=0.5).split == 6
+    assert select_split(p, alpha=0.5, snap=(4, 8)).split == 8  # tie: more coarse capacity
+    assert select_split(p, alpha=0.5, snap=(5, 8)).split == 5
+    assert select_split(p, alpha=0.5, snap=(0, 9)).split == 9  # 0 is not a split
+    assert select_split(p, alpha=0.5, snap=(1, 12)).split == 1  # 1 is
+    assert select_split(p, alpha=0.5, snap=(16, 32)).split == 6  # nothing below K: unsnapped
+    assert select_split(p, alpha=0.5, snap=DEFAULT_SNAP_VALUES).split == 8
+
+
+def test_bad_spectra_and_alphas_are_refused_with_the_reason():
+    ok = np.array([1.0, 0.5, 0.25])
+    assert select_split(ok).chunk == 3  # K = 3 is the smallest spectrum with a second difference
+    for bad in (np.ones(2), np.ones((3, 3))):
+        with pytest.raises(ValueError, match=r"power spectrum must be 1-D with K >= 3, got shape"):
+            select_split(bad)
+    for alpha in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match=r"alpha must be in \(0, 1\]"):
+            select_split(ok, alpha=alpha)
+    assert select_split(ok, alpha=1.0).energy_cutoff == 3
+    for bad in ([1.0, np.nan, 0.5], [1.0, -0.5, 0.5], [1.0, np.inf, 0.5]):
+        with pytest.raises(ValueError, match=r"^power spectrum must be finite and non-negative$"):
+            select_split(np.array(bad))
+    assert select_split(np.array([1.0, 0.0, 0.0])).energy_cutoff == 1  # zeros are fine
+    with pytest.raises(ValueError, match=r"^power spectrum is all zero: the actions are constant$"):
+        select_split(np.zeros(5))
+    assert select_split(np.array([0.08, 0.01, 0.01])).energy_cutoff == 2  # total < 1 is fine
+
+
+def test_mean_power_is_the_mean_squared_orthonormal_coefficient():
+    k = 16
+    t = np.arange(k)
+    unit = np.cos(np.pi / k * (t + 0.5) * 3)  # DCT coefficient 3 of this chunk is sqrt(K / 2)
+    chunks = np.stack([unit, 2 * unit])[:, :, None].astype(np.float32)
+    p = mean_power_spectrum(chunks)
+    assert p.dtype == np.float64
+    assert p[3] == pytest.approx((8.0 + 32.0) / 2, rel=1e-6)  # mean over chunks of |c_3|^2
+    assert mean_power_spectrum(np.ones((1, 4, 2), dtype=np.int64))[0] == pytest.approx(4.0)
+
+
+def test_episode_chunks_cuts_every_full_window_from_the_start():
+    ep = np.arange(40 * 2).reshape(40, 2)  # integer actions come back as float64
+    chunks = episode_chunks([ep], 16)
+    assert chunks.dtype == np.float64 and chunks.shape == (2, 16, 2)
+    np.testing.assert_array_equal(chunks[0], ep[:16])
+    np.testing.assert_array_equal(chunks[1], ep[16:32])
+    dense = episode_chunks([ep[:20]], 16, stride=1)
+    assert dense.shape == (5, 16, 2)  # starts 0..4: the window ending at the last step is used
+    np.testing.assert_array_equal(dense[-1], ep[4:20])
+    assert episode_chunks([ep], 2).shape == (20, 2, 2)  # K = 2 is the shortest chunk
+    np.testing.assert_array_equal(episode_chunks([ep], 4, dims=[1])[0, :, 0], ep[:4, 1])
+    with pytest.raises(ValueError, match="chunk length K must be >= 2, got 1"):
+        episode_chunks([ep], 1)
+    with pytest.raises(ValueError, match="stride must be >= 1, got 0"):
+        episode_chunks([ep], 4, stride=0)
+    with pytest.raises(ValueError, match=r"longer than every episode \(longest has 40 steps\)"):
+        episode_chunks([ep], 64)
+    with pytest.raises(ValueError, match=r"\(longest has 0 steps\)"):
+        episode_chunks([np.zeros((0, 2))], 4)

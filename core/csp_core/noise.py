@@ -172,7 +172,7 @@ class TeleopNoise:
         a = self.scale.shape[0]
         self._dims = np.arange(a - 1) if self.dims is None else np.asarray(self.dims, dtype=np.intp)
         if self._dims.size and (self._dims.min() < 0 or self._dims.max() >= a):
-            raise ValueError(f"noise dims {list(self._dims)} out of range for action dim {a}")
+            raise ValueError(f"noise dims {self._dims.tolist()} out of range for action dim {a}")
         self._rng = np.random.default_rng(self.seed)
         d = self._dims.size
         if self.regime is not None:
