@@ -88,6 +88,8 @@ class Limits:
 
 
 DEFAULT_LIMITS = Limits()
+#: Most dimensions a tensor may have (numpy's own limit is 64; no policy input needs more).
+MAX_DIMS = 8
 
 
 def dtype_to_proto(dtype: np.dtype | str | type) -> int:
@@ -123,9 +125,18 @@ def to_tensor(array: np.ndarray, out: pb.Tensor | None = None) -> pb.Tensor:
 def from_tensor(msg: pb.Tensor, field: str = "tensor", limits: Limits = DEFAULT_LIMITS) -> np.ndarray:
     """``Tensor`` -> read-only numpy view of its bytes (no copy), after checking its size."""
     dtype = dtype_from_proto(msg.dtype, field)
+    if len(msg.shape) > MAX_DIMS:
+        raise CodecError(field, f"{len(msg.shape)} dimensions exceeds the limit of {MAX_DIMS}")
     shape = tuple(int(s) for s in msg.shape)
     if any(s < 0 for s in shape):
         raise CodecError(field, f"negative dimension in shape {list(shape)}")
+    # Each dimension on its own, before the product: [0, 2**62, 2**62] holds no bytes but no
+    # array of that shape can exist (numpy refuses it, which used to surface as INTERNAL).
+    if any(s > limits.max_tensor_bytes for s in shape):
+        shown = list(shape) if len(shape) <= MAX_DIMS else f"{len(shape)} dims"
+        raise CodecError(
+            field, f"a dimension of shape {shown} exceeds the limit of {limits.max_tensor_bytes} bytes"
+        )
     n = math.prod(shape)
     expected = n * dtype.itemsize
     if expected > limits.max_tensor_bytes:
@@ -469,7 +480,8 @@ class ObservationSchema:
         given_set = set(given)
         unknown = sorted(given_set - set(expected))
         if unknown:
-            raise CodecError(f"{prefix}.{unknown[0]}", f"unknown key (expected {prefix} keys {expected})")
+            key = unknown[0] if len(unknown[0]) <= 80 else unknown[0][:80] + "..."
+            raise CodecError(f"{prefix}.{key}", f"unknown key (expected {prefix} keys {expected})")
         missing = [k for k in expected if k not in given_set]
         if missing:
             raise CodecError(f"{prefix}.{missing[0]}", "missing")
@@ -506,9 +518,29 @@ class ObservationSchema:
         return out
 
     def check_mapping(self, obs: Mapping[str, Any], *, cast: bool = True) -> dict[str, np.ndarray]:
-        """A plain ``{key: array}`` (openpi requests) -> checked arrays; same rules as decode."""
+        """A plain ``{key: array}`` (openpi requests) -> checked arrays; same rules as decode.
+
+        Keys must be text (a msgpack map may also carry binary keys) and values rectangular
+        numbers: anything else is refused naming the key, never an INTERNAL from numpy.
+        """
+        for k in obs:
+            if not isinstance(k, str):
+                raise CodecError("obs", f"keys must be strings, got {type(k).__name__} {_short(k)}")
         self._check_keys(obs.keys(), list(self.fields), "obs")
-        return {k: self.check_array(k, np.asarray(obs[k]), f"obs.{k}", cast=cast) for k in self.fields}
+        out = {}
+        for k in self.fields:
+            field = f"obs.{k}"
+            try:
+                a = np.asarray(obs[k])
+            except (ValueError, TypeError) as exc:
+                raise CodecError(field, f"not a rectangular array ({_short(exc)})") from None
+            out[k] = self.check_array(k, a, field, cast=cast)
+        return out
+
+
+def _short(x: object, limit: int = 80) -> str:
+    text = repr(x)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def make_observation(
