@@ -28,9 +28,29 @@ from typing import Any
 import h5py
 import numpy as np
 
-__all__ = ["IMAGE_SUFFIX", "DatasetError", "DatasetFile", "DatasetWriter", "Demo"]
+__all__ = [
+    "DEFAULT_IMAGE_FILTER",
+    "IMAGE_FILTERS",
+    "IMAGE_SUFFIX",
+    "DatasetError",
+    "DatasetFile",
+    "DatasetWriter",
+    "Demo",
+]
 
 IMAGE_SUFFIX = "_image"
+
+#: HDF5 filters for image datasets, all built into h5py (no plugin: any robomimic/LIBERO
+#: reader opens the file): name -> ``create_dataset`` keyword arguments.
+IMAGE_FILTERS: dict[str, dict[str, Any]] = {
+    "none": {},
+    "lzf": {"compression": "lzf"},
+    "gzip1": {"compression": "gzip", "compression_opts": 1},
+    "gzip4": {"compression": "gzip", "compression_opts": 4},
+    "gzip9": {"compression": "gzip", "compression_opts": 9},
+}
+#: Chosen by measurement (``bench/bench_vision_data.py filters``, README): see the table there.
+DEFAULT_IMAGE_FILTER = "gzip4"
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
 
 
@@ -205,8 +225,11 @@ class DatasetWriter:
         env_args: Mapping[str, Any],
         problem_info: Mapping[str, Any],
         attrs: Mapping[str, Any] | None = None,
-        image_compression: int = 4,
+        image_filter: str = DEFAULT_IMAGE_FILTER,
     ) -> None:
+        if image_filter not in IMAGE_FILTERS:
+            choices = ", ".join(IMAGE_FILTERS)
+            raise DatasetError(f"unknown image filter {image_filter!r} (choose from {choices})")
         self.out = Path(out)
         if self.out.parent and not self.out.parent.exists():
             raise DatasetError(f"{self.out}: directory {self.out.parent} does not exist")
@@ -217,7 +240,7 @@ class DatasetWriter:
         self._data.attrs["problem_info"] = json.dumps(dict(problem_info))
         for k, v in (attrs or {}).items():
             self._data.attrs[k] = v
-        self._compression = image_compression
+        self._image_filter = IMAGE_FILTERS[image_filter]
         self.count = 0
         self._total = 0
         self._closed = False
@@ -263,13 +286,9 @@ class DatasetWriter:
         for key, value in obs.items():
             arr = np.asarray(value)
             if arr.dtype == np.uint8 and arr.ndim == 4:
-                og.create_dataset(
-                    key,
-                    data=arr,
-                    chunks=(1, *arr.shape[1:]),
-                    compression="gzip",
-                    compression_opts=self._compression,
-                )
+                # one chunk per frame: a training batch reads random frames, and a frame is
+                # then exactly one chunk to read and decode, never a neighbour's too
+                og.create_dataset(key, data=arr, chunks=(1, *arr.shape[1:]), **self._image_filter)
             else:
                 og.create_dataset(key, data=arr)
         for group_name, arrays in (groups or {}).items():

@@ -10,6 +10,15 @@ cameras never touch OpenGL.  Headless Linux needs ``MUJOCO_GL=egl``, which must 
 imported; ``csp_sim.env``, ``csp_sim.robot`` and this module set it as a default when there is no
 display.  With software GL every effect costs, so shadows, reflections and the skybox are off and
 images are small (96x96 or 128x128).
+
+Policy images (the env's cameras) are anti-aliased by supersampling: rendered at ``supersample``
+times the side without multisampling, then area-averaged down. On Mesa's llvmpipe the 4x MSAA
+resolve inside ``glReadPixels`` was most of a frame's cost; measured here, both cameras at 64 px
+took 5.9 ms per step with MSAA (the default before) and 2.5 ms with 2x2 supersampling, which
+averages the same four samples per pixel (``bench/bench_vision_data.py``). Small frames also
+render faster with llvmpipe's rasteriser threads off (``LP_NUM_THREADS=0``, set as a default
+before the first small-frame context when the user has not chosen): the thread hand-off costs more
+than a 64 px frame.
 """
 
 from __future__ import annotations
@@ -60,22 +69,44 @@ def add_cameras(spec: mujoco.MjSpec, names: RobotNames) -> None:
     )
 
 
-class CameraRenderer:
-    """Lazily created offscreen renderer for square images of side ``size``."""
+#: Frames up to this side (after supersampling) render faster without llvmpipe threads.
+SMALL_FRAME = 256
 
-    def __init__(self, model: mujoco.MjModel, size: int) -> None:
+
+class CameraRenderer:
+    """Lazily created offscreen renderer for square images of side ``size``.
+
+    ``supersample=1`` keeps MuJoCo's multisampled offscreen buffer (what video frames use);
+    ``supersample=s > 1`` renders ``s*size`` pixels without multisampling and averages each
+    ``s x s`` block (what the env's policy cameras use, see the module docstring).
+    """
+
+    def __init__(self, model: mujoco.MjModel, size: int, supersample: int = 1) -> None:
         if size <= 0:
             raise ValueError(f"image_size must be positive, got {size}")
+        if supersample < 1:
+            raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.model = model
         self.size = int(size)
+        self.supersample = int(supersample)
         self._renderer: mujoco.Renderer | None = None
 
     def _get(self) -> mujoco.Renderer:
         if self._renderer is None:
+            side = self.size * self.supersample
+            if side <= SMALL_FRAME:
+                os.environ.setdefault("LP_NUM_THREADS", "0")
             vis = self.model.vis.global_
-            vis.offwidth = max(int(vis.offwidth), self.size)
-            vis.offheight = max(int(vis.offheight), self.size)
-            self._renderer = mujoco.Renderer(self.model, self.size, self.size)
+            vis.offwidth = max(int(vis.offwidth), side)
+            vis.offheight = max(int(vis.offheight), side)
+            quality = self.model.vis.quality
+            samples = int(quality.offsamples)
+            if self.supersample > 1:
+                quality.offsamples = 0  # read when the GL context is made; restored at once
+            try:
+                self._renderer = mujoco.Renderer(self.model, side, side)
+            finally:
+                quality.offsamples = samples
         return self._renderer
 
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
@@ -88,7 +119,13 @@ class CameraRenderer:
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
-        return np.ascontiguousarray(renderer.render(), dtype=np.uint8)
+        frame = renderer.render()
+        s = self.supersample
+        if s == 1:
+            return np.ascontiguousarray(frame, dtype=np.uint8)
+        n = self.size
+        blocks = frame.reshape(n, s, n, s, 3).sum(axis=(1, 3), dtype=np.uint32)
+        return ((blocks + (s * s) // 2) // (s * s)).astype(np.uint8)
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -59,6 +59,8 @@ class PandaEnv:
         physics_hz: MuJoCo rate (Hz); must be an integer multiple of ``control_hz``.
         cameras: subset of ("agentview", "eye_in_hand") whose images go into observations.
         image_size: side of the square camera images (pixels).
+        render_supersample: camera anti-aliasing, rendered at this multiple of ``image_size``
+            and area-averaged down (see ``csp_sim.cameras``); 1 = MuJoCo's multisampling.
     """
 
     action_dim: int = ACTION_DIM
@@ -72,6 +74,7 @@ class PandaEnv:
         physics_hz: float = 500.0,
         cameras: Sequence[str] = (),
         image_size: int = 96,
+        render_supersample: int = 2,
     ) -> None:
         self._task = make_task(task, variant)
         self.task_name: str = self._task.name
@@ -106,7 +109,8 @@ class PandaEnv:
         self.controller = CartesianController(self.model, robot.names, 1.0 / self.control_hz)
         self.sim = Sim(self.model, self.data, robot.names, self.controller)
         self._task.bind(self.sim)
-        self._renderer = CameraRenderer(self.model, self.image_size)
+        self.render_supersample = int(render_supersample)
+        self._renderer = CameraRenderer(self.model, self.image_size, self.render_supersample)
         self._mj_state_size = mujoco.mj_stateSize(self.model, _STATE_SIG)
         self._mj_state = np.zeros(self._mj_state_size)
         self.t = 0

@@ -103,6 +103,7 @@ def env_args_for(env: Any) -> dict[str, Any]:
             "physics_hz": getattr(env, "physics_hz", None),
             "cameras": list(getattr(env, "cameras", ())),
             "image_size": getattr(env, "image_size", None),
+            "render_supersample": getattr(env, "render_supersample", None),
         },
         "action_layout": {
             "dims": ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"],

@@ -130,7 +130,9 @@ def read_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
         )
     try:
         meta = PolicyMeta.from_json(doc["meta"])
-        cfg = TrainConfig.from_json(doc["config"], str(meta_path))
+        # written before the camera keys existed: those runs used the one-token "gap" encoder
+        config = {"image_encoder": "gap", **doc["config"]}
+        cfg = TrainConfig.from_json(config, str(meta_path))
         norm = Normalization.from_json(doc["normalization"])
         meta.validate()
     except KeyError as exc:

@@ -1,4 +1,7 @@
-"""Training configuration: named presets (``tiny``, ``small``, ``paper``) or a JSON file.
+"""Training configuration: named presets (``tiny``, ``small``, ``paper``, ...) or a JSON file.
+
+``table_cpu_vision`` and ``paper_vision`` are the camera configs (CPU-sized and paper-sized):
+spatial-softmax encoders, random-shift augmentation, loader workers.
 
 A config is a flat JSON object of model and optimisation hyperparameters. Presets live in
 ``configs/<name>.json`` next to this module so that a GPU host and this CPU read the same
@@ -15,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-PRESETS = ("tiny", "small", "paper", "table_cpu")
+PRESETS = ("tiny", "small", "paper", "table_cpu", "table_cpu_vision", "paper_vision")
 
 __all__ = ["CONFIG_DIR", "PRESETS", "ConfigError", "TrainConfig", "load_config"]
 
@@ -37,6 +40,18 @@ class TrainConfig:
     dropout: float = 0.0
     lang_dim: int = 32  # width of the learned per-instruction embedding (fallback encoder)
     cnn_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
+    # cameras (csp_training.model): encoder kind, its keypoints and tokens per camera; a
+    # checkpoint written before these keys existed used "gap" (csp_training.checkpoint)
+    image_encoder: str = "spatial_softmax"
+    keypoints: int = 32
+    image_tokens: int = 1
+    # training-time augmentation: DrQ random shift by up to this many pixels (0 = off); never
+    # in validation, evaluation or an exported graph
+    aug_shift: int = 0
+    # data loading (csp_training.data.step_loader): worker processes that gather and augment
+    # image batches (0 = in the training process), batches each worker prepares ahead
+    loader_workers: int = 1
+    prefetch: int = 4
     # optimisation
     batch_size: int = 128
     lr: float = 1e-3
@@ -67,6 +82,17 @@ class TrainConfig:
         for key in ("hidden", "layers", "heads", "block_size", "batch_size", "steps", "lang_dim"):
             if getattr(self, key) < 1:
                 raise ConfigError(f"config {self.name!r}: {key} must be >= 1")
+        if self.image_encoder not in ("spatial_softmax", "gap"):
+            raise ConfigError(
+                f"config {self.name!r}: image_encoder must be 'spatial_softmax' or 'gap',"
+                f" got {self.image_encoder!r}"
+            )
+        for key in ("keypoints", "image_tokens", "prefetch"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"config {self.name!r}: {key} must be >= 1")
+        for key in ("aug_shift", "loader_workers"):
+            if getattr(self, key) < 0:
+                raise ConfigError(f"config {self.name!r}: {key} must be >= 0")
         if self.coeff_norm not in ("dim", "coeff"):
             raise ConfigError(
                 f"config {self.name!r}: coeff_norm must be 'dim' or 'coeff', got {self.coeff_norm!r}"

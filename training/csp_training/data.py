@@ -22,45 +22,50 @@ from typing import Any
 
 import numpy as np
 
-from csp_core.dataset import IMAGE_SUFFIX, DatasetError, DatasetFile
+from csp_core.contract import IMAGE_SUFFIX, ObservationField
+from csp_core.dataset import DatasetError, DatasetFile
 from csp_core.spectral import chunk_actions
 
-DEFAULT_OBS_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+PROPRIO_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+CAMERA_KEYS: tuple[str, ...] = ("agentview_image", "robot0_eye_in_hand_image")
+DEFAULT_OBS_KEYS: tuple[str, ...] = (*PROPRIO_KEYS, "object")
+
+#: Named observation sets (``csp-train --obs NAME``). Only ``state`` reads the simulator's
+#: privileged ``object`` vector; every other set is what a real arm has: cameras and
+#: proprioception. ``agentview`` and ``wrist`` drop one camera (to measure what each adds),
+#: ``proprio`` drops both (the blind baseline: what the policy can do without seeing).
+OBS_PRESETS: dict[str, tuple[str, ...]] = {
+    "state": DEFAULT_OBS_KEYS,
+    "vision": (*CAMERA_KEYS, *PROPRIO_KEYS),
+    "agentview": (CAMERA_KEYS[0], *PROPRIO_KEYS),
+    "wrist": (CAMERA_KEYS[1], *PROPRIO_KEYS),
+    "proprio": PROPRIO_KEYS,
+}
 
 __all__ = [
+    "CAMERA_KEYS",
     "DEFAULT_OBS_KEYS",
+    "OBS_PRESETS",
+    "PROPRIO_KEYS",
     "DemoSet",
     "Episode",
-    "ObsKey",
     "SampleArrays",
+    "StepBatches",
     "build_samples",
     "load_demos",
+    "obs_preset",
+    "random_shift",
     "split_by_episode",
+    "step_loader",
 ]
 
 
-@dataclass(frozen=True)
-class ObsKey:
-    """One observation input: low-dim keys are flattened into the state vector."""
-
-    key: str
-    shape: tuple[int, ...]
-    dtype: str  # "float32" (low-dim) or "uint8" (image, (H, W, 3))
-
-    @property
-    def is_image(self) -> bool:
-        return self.dtype == "uint8"
-
-    @property
-    def size(self) -> int:
-        return int(np.prod(self.shape)) if self.shape else 1
-
-    def to_json(self) -> dict[str, Any]:
-        return {"key": self.key, "shape": list(self.shape), "dtype": self.dtype}
-
-    @staticmethod
-    def from_json(d: dict[str, Any]) -> ObsKey:
-        return ObsKey(str(d["key"]), tuple(int(x) for x in d["shape"]), str(d["dtype"]))
+def obs_preset(name: str) -> list[str]:
+    """The keys of a named observation set; ``ValueError`` names the choices."""
+    try:
+        return list(OBS_PRESETS[name])
+    except KeyError:
+        raise ValueError(f"unknown observation set {name!r} (choose from {', '.join(OBS_PRESETS)})") from None
 
 
 @dataclass
@@ -80,7 +85,7 @@ class DemoSet:
     """All episodes of all files, with the layout they share."""
 
     episodes: list[Episode]
-    obs_keys: list[ObsKey]
+    obs_keys: list[ObservationField]
     action_dim: int
     instructions: list[str]  # distinct, in first-seen order; the language table's rows
     control_hz: float
@@ -88,11 +93,11 @@ class DemoSet:
     files: list[str]
 
     @property
-    def state_keys(self) -> list[ObsKey]:
+    def state_keys(self) -> list[ObservationField]:
         return [o for o in self.obs_keys if not o.is_image]
 
     @property
-    def image_keys(self) -> list[ObsKey]:
+    def image_keys(self) -> list[ObservationField]:
         return [o for o in self.obs_keys if o.is_image]
 
     def instruction_id(self, text: str) -> int:
@@ -100,7 +105,24 @@ class DemoSet:
 
 
 def _is_image(key: str, arr: np.ndarray) -> bool:
-    return arr.dtype == np.uint8 and arr.ndim == 4 and (arr.shape[-1] == 3 or key.endswith(IMAGE_SUFFIX))
+    """Meant as a camera: named ``*_image`` or a ``(T, H, W, C)`` array.
+
+    Whether it *is* a valid image (uint8 ``(T, H, W, 3)``, the contract's rule) is checked
+    by :func:`_field`, so a float or single-channel camera is an error, never silently a
+    low-dim vector of 12288 floats.
+    """
+    return key.endswith(IMAGE_SUFFIX) or arr.ndim == 4
+
+
+def _field(where: str, name: str, key: str, arr: np.ndarray) -> ObservationField:
+    if _is_image(key, arr):
+        if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
+            raise DatasetError(
+                f"{where}: {name}/obs/{key} is a camera but has dtype {arr.dtype} and shape"
+                f" {tuple(arr.shape)}; images must be uint8 (T, H, W, 3) RGB"
+            )
+        return ObservationField(key, tuple(int(x) for x in arr.shape[1:]), "uint8")
+    return ObservationField(key, tuple(int(x) for x in arr.shape[1:]), "float32")
 
 
 def _instruction(f: DatasetFile, attrs: dict[str, Any]) -> str:
@@ -135,7 +157,7 @@ def load_demos(
     if len(set(keys)) != len(keys):
         raise DatasetError(f"observation keys repeat: {keys}")
     episodes: list[Episode] = []
-    specs: dict[str, tuple[ObsKey, str]] = {}
+    specs: dict[str, tuple[ObservationField, str]] = {}
     action_dim: tuple[int, str] | None = None
     control_hz: tuple[float, str] | None = None
     instructions: list[str] = []
@@ -166,8 +188,8 @@ def load_demos(
                 obs: dict[str, np.ndarray] = {}
                 for key in keys:
                     arr = demo.obs[key]
-                    image = _is_image(key, arr)
-                    if not image:
+                    spec = _field(where, name, key, arr)
+                    if not spec.is_image:
                         arr = np.asarray(arr, dtype=np.float32)
                         if arr.ndim == 1:
                             arr = arr[:, None]
@@ -176,7 +198,7 @@ def load_demos(
                             raise DatasetError(
                                 f"{where}: {name}/obs/{key} has NaN or inf (first at step {step})"
                             )
-                    spec = ObsKey(key, tuple(int(x) for x in arr.shape[1:]), "uint8" if image else "float32")
+                        spec = _field(where, name, key, arr)
                     if key not in specs:
                         specs[key] = (spec, f"{where}:{name}")
                     elif specs[key][0] != spec:
@@ -265,4 +287,97 @@ def build_samples(demos: DemoSet, episode_ids: Sequence[int], chunk: int) -> Sam
         images={k: np.concatenate(v) for k, v in images.items()},
         lang_id=np.concatenate(langs) if langs else np.zeros(0, np.int64),
         chunks=np.concatenate(chunks) if chunks else np.zeros((0, chunk, demos.action_dim), np.float32),
+    )
+
+
+# -- batches for training: gathered and augmented in loader workers -------------------------
+def random_shift(images: np.ndarray, pad: int, rng: np.random.Generator) -> np.ndarray:
+    """DrQ's random shift: edge-pad each image by ``pad`` and crop it back at a random offset.
+
+    ``(B, H, W, 3)`` uint8 in and out, the same size (so the exported graph's input size is
+    the trained size); every sample draws its own offset in ``[-pad, pad]`` on both axes.
+    """
+    if pad <= 0:
+        return images
+    b, h, w, _ = images.shape
+    padded = np.pad(images, ((0, 0), (pad, pad), (pad, pad), (0, 0)), mode="edge")
+    dy = rng.integers(0, 2 * pad + 1, b)
+    dx = rng.integers(0, 2 * pad + 1, b)
+    out = np.empty_like(images)
+    for i in range(b):  # 64 slice copies beat one fancy index over (B, H, W) index arrays
+        out[i] = padded[i, dy[i] : dy[i] + h, dx[i] : dx[i] + w]
+    return out
+
+
+class StepBatches:
+    """Item ``step`` is the (rank's part of the) batch of that step, augmented.
+
+    A pure function of ``(seed, step, rank)``: the indices come from ``order(step)`` (the
+    trainer's seeded epoch permutation) and the random shift from a generator seeded with
+    ``(seed, step, rank)``, so a resumed run and a run with a different number of loader
+    workers see exactly the same batches. Given to a ``torch.utils.data.DataLoader`` with
+    ``batch_size=None`` so that gathering, augmentation and the uint8 -> tensor hand-off run
+    in its worker processes while the main process trains.
+    """
+
+    def __init__(
+        self,
+        samples: SampleArrays,
+        targets: dict[str, np.ndarray],
+        order: Any,
+        *,
+        seed: int,
+        rank: int = 0,
+        world: int = 1,
+        shift: int = 0,
+    ) -> None:
+        self.samples, self.targets, self.order = samples, targets, order
+        self.seed, self.rank, self.world, self.shift = seed, rank, world, shift
+
+    def batch(self, idx: np.ndarray, rng: np.random.Generator | None) -> dict[str, Any]:
+        import torch
+
+        s = self.samples
+        images = []
+        for arr in s.images.values():
+            x = arr[idx]
+            if rng is not None:
+                x = random_shift(x, self.shift, rng)
+            images.append(torch.from_numpy(x))
+        return {
+            "state": torch.from_numpy(s.state[idx]),
+            "images": images,
+            "lang_id": torch.from_numpy(s.lang_id[idx]),
+            "targets": {k: torch.from_numpy(v[idx]) for k, v in self.targets.items()},
+        }
+
+    def __getitem__(self, step: int) -> dict[str, Any]:
+        idx = np.asarray(self.order(int(step)))[self.rank :: self.world]
+        rng = np.random.default_rng([self.seed, int(step), self.rank, 0xA06]) if self.shift > 0 else None
+        return self.batch(idx, rng)
+
+
+def _worker_init(_: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # a loader worker gathers and shifts; torch threads would fight the trainer
+
+
+def step_loader(batches: StepBatches, steps: range, *, workers: int, prefetch: int, pin: bool) -> Any:
+    """Iterate the batches of ``steps`` in order; ``workers=0`` builds them in-process."""
+    from torch.utils.data import DataLoader
+
+    if workers <= 0:
+        return (batches[s] for s in steps)
+    return iter(
+        DataLoader(
+            batches,  # type: ignore[arg-type]
+            batch_size=None,
+            sampler=steps,  # type: ignore[arg-type]
+            num_workers=workers,
+            prefetch_factor=max(1, prefetch),
+            pin_memory=pin,
+            worker_init_fn=_worker_init,
+            multiprocessing_context="fork",
+        )
     )

@@ -35,7 +35,6 @@ import torch
 from torch import nn
 
 from csp_core.bundle import LANGUAGE_FILE, Manifest, write_manifest
-from csp_core.contract import ObservationField
 from csp_core.runtime import BundleRuntime
 from csp_training.checkpoint import Checkpoint, load_policy
 from csp_training.policy import Policy
@@ -208,6 +207,19 @@ def _manifest(
         "action_layout": layout,
         "env_action_index": env_action_index(meta.action_dim, layout if isinstance(layout, list) else None),
         "env_args": env_args,
+        # every camera input: feed uint8 RGB frames of exactly this size (the trained size);
+        # scaling to [0, 1] and centring happen inside the graphs, augmentation never does
+        "images": {
+            o.key: {
+                "height": o.shape[0],
+                "width": o.shape[1],
+                "channels": 3,
+                "layout": "HWC",
+                "dtype": "uint8",
+            }
+            for o in meta.image_keys
+        },
+        "image_normalization": "in_graph" if meta.image_keys else None,
         "exporter": {"torch": torch.__version__, "onnx_opset": opset, "dynamo": True},
     }
     return Manifest(
@@ -217,7 +229,7 @@ def _manifest(
         action_dim=meta.action_dim,
         spectral_dims=list(meta.spectral_dims),
         control_hz=meta.control_hz,
-        observation=[ObservationField(o.key, o.shape, o.dtype) for o in meta.obs_keys],
+        observation=list(meta.obs_keys),
         normalization=normalization,
         language={
             "encoder": meta.lang_encoder,

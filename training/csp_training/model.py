@@ -24,7 +24,20 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["CNNEncoder", "CausalSelfAttention", "Stage", "Trunk", "sequence_length"]
+__all__ = [
+    "IMAGE_ENCODERS",
+    "CNNEncoder",
+    "CausalSelfAttention",
+    "SpatialSoftmaxEncoder",
+    "Stage",
+    "Trunk",
+    "image_encoder",
+    "sequence_length",
+]
+
+#: ``gap``: the first encoder (global average pooling, one token; kept so its checkpoints
+#: load). ``spatial_softmax``: keypoints, what a policy that must find a hole needs.
+IMAGE_ENCODERS = ("spatial_softmax", "gap")
 
 
 class CausalSelfAttention(nn.Module):
@@ -87,7 +100,7 @@ class Trunk(nn.Module):
 
 
 class CNNEncoder(nn.Module):
-    """A small conv net: uint8 ``(B, H, W, 3)`` image -> one ``hidden`` token.
+    """A small conv net: uint8 ``(B, H, W, 3)`` image -> one ``(B, 1, hidden)`` token.
 
     Strided convs and global average pooling keep it resolution-agnostic and cheap on a
     CPU; the uint8 -> float conversion is inside so the exported graph takes raw images.
@@ -108,7 +121,78 @@ class CNNEncoder(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0 - 0.5
-        return self.out(self.convs(x).mean(dim=(2, 3)))
+        return self.out(self.convs(x).mean(dim=(2, 3)))[:, None]  # (B, 1, hidden): one token
+
+
+class SpatialSoftmaxEncoder(nn.Module):
+    """uint8 ``(B, H, W, 3)`` image -> ``tokens`` trunk tokens through spatial-softmax keypoints.
+
+    The perception encoder of robomimic and Diffusion Policy, sized for a CPU: a conv stack
+    (5x5 then 3x3 convs, GroupNorm + ReLU; the first two halve the resolution), a 1x1 conv
+    to ``keypoints`` heat maps, a spatial softmax per map, and its expected ``(x, y)`` in
+    [-1, 1]. Global average pooling (the ``gap`` encoder) keeps *what* is in the image and
+    throws away *where*; a peg-in-hole policy needs where, to a fraction of a pixel, and the
+    soft argmax gives exactly that. The keypoints then go through an MLP to ``tokens``
+    tokens of width ``hidden``.
+
+    Normalization is inside (uint8 in, ``x / 255`` centred), so the exported graph takes raw
+    camera frames. Resolution-agnostic: the coordinate grid is built for the input's size.
+    """
+
+    def __init__(self, channels: list[int], hidden: int, *, keypoints: int, tokens: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i, c in enumerate(channels):
+            k, stride = (5, 2) if i == 0 else (3, 2 if i == 1 else 1)
+            layers += [nn.Conv2d(c_in, c, k, stride=stride, padding=k // 2), nn.GroupNorm(_groups(c), c)]
+            layers.append(nn.ReLU())
+            c_in = c
+        self.convs = nn.Sequential(*layers)
+        self.heat = nn.Conv2d(c_in, keypoints, 1)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.keypoints, self.tokens, self.hidden = keypoints, tokens, hidden
+        self.out = nn.Sequential(
+            nn.Linear(2 * keypoints, hidden), nn.GELU(), nn.Linear(hidden, tokens * hidden)
+        )
+
+    def keypoint_xy(self, image: torch.Tensor) -> torch.Tensor:
+        """``(B, keypoints, 2)`` expected coordinates in [-1, 1] (x right, y down)."""
+        x = image.permute(0, 3, 1, 2).to(torch.float32) * (1.0 / 255.0) - 0.5
+        h = self.heat(self.convs(x))
+        b, k, hh, ww = h.shape
+        attn = torch.softmax(h.reshape(b, k, hh * ww) / self.log_temperature.exp(), dim=-1)
+        ys = torch.linspace(-1.0, 1.0, hh, device=h.device, dtype=h.dtype)
+        xs = torch.linspace(-1.0, 1.0, ww, device=h.device, dtype=h.dtype)
+        grid = torch.stack(
+            [xs.repeat(hh), ys.repeat_interleave(ww)], dim=-1
+        )  # (hh * ww, 2), row-major like the flattened maps
+        return attn @ grid
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """``(B, tokens, hidden)``."""
+        kp = self.keypoint_xy(image)
+        return self.out(kp.flatten(1)).view(kp.shape[0], self.tokens, self.hidden)
+
+
+def _groups(c: int) -> int:
+    for g in (8, 4, 2):
+        if c % g == 0:
+            return g
+    return 1
+
+
+def image_encoder(
+    kind: str, channels: list[int], hidden: int, *, keypoints: int = 32, tokens: int = 1
+) -> nn.Module:
+    """One camera's encoder: module returning ``(B, tokens, hidden)``."""
+    if kind == "gap":
+        if tokens != 1:
+            raise ValueError("the gap image encoder gives one token per camera (image_tokens 1)")
+        return CNNEncoder(channels, hidden)
+    if kind == "spatial_softmax":
+        return SpatialSoftmaxEncoder(channels, hidden, keypoints=keypoints, tokens=tokens)
+    raise ValueError(f"unknown image encoder {kind!r} (choose from {', '.join(IMAGE_ENCODERS)})")
 
 
 def sequence_length(n_ctx: int, n_cond: int, n_rows: int) -> int:
@@ -133,6 +217,9 @@ class Stage(nn.Module):
         state_dim: int,
         n_images: int,
         cnn_channels: list[int],
+        image_encoder_kind: str = "gap",
+        keypoints: int = 32,
+        image_tokens: int = 1,
         lang_dim: int | None,
         n_cond: int,
         cond_dim: int,
@@ -150,10 +237,15 @@ class Stage(nn.Module):
             else None
         )
         self.lang_proj = nn.Linear(lang_dim, hidden) if lang_dim else None
-        self.cnns = nn.ModuleList(CNNEncoder(cnn_channels, hidden) for _ in range(n_images))
+        self.cnns = nn.ModuleList(
+            image_encoder(image_encoder_kind, cnn_channels, hidden, keypoints=keypoints, tokens=image_tokens)
+            for _ in range(n_images)
+        )
         self.cond_proj = nn.Linear(cond_dim, hidden) if n_cond else None
         self.cond_index = nn.Parameter(torch.zeros(1, n_cond, hidden)) if n_cond else None
-        self.n_ctx = int(self.state_proj is not None) + int(self.lang_proj is not None) + n_images
+        self.n_ctx = (
+            int(self.state_proj is not None) + int(self.lang_proj is not None) + n_images * image_tokens
+        )
         if self.n_ctx == 0:
             raise ValueError(f"stage {name!r} has no inputs (no state, image or language)")
         self.queries = nn.Parameter(torch.zeros(1, rows - 1, hidden)) if rows > 1 else None
@@ -186,7 +278,7 @@ class Stage(nn.Module):
         if self.state_proj is not None:
             tokens.append(self.state_proj(state)[:, None])
         for cnn, img in zip(self.cnns, images, strict=True):
-            tokens.append(cnn(img)[:, None])
+            tokens.append(cnn(img))
         b = tokens[0].shape[0]
         if self.cond_proj is not None:
             assert cond is not None and self.cond_index is not None

@@ -16,9 +16,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from csp_core.contract import ObservationField
 from csp_core.spectral import dct_basis
 from csp_training.config import TrainConfig
-from csp_training.data import ObsKey
 from csp_training.language import LEARNED
 from csp_training.methods import MethodSpec, get_method
 from csp_training.model import Stage
@@ -41,7 +41,7 @@ class PolicyMeta:
     split: int | None
     action_dim: int
     spectral_dims: list[int]
-    obs_keys: list[ObsKey]
+    obs_keys: list[ObservationField]
     instructions: list[str]
     lang_encoder: str
     lang_dim: int
@@ -53,11 +53,11 @@ class PolicyMeta:
         return [d for d in range(self.action_dim) if d not in set(self.spectral_dims)]
 
     @property
-    def state_keys(self) -> list[ObsKey]:
+    def state_keys(self) -> list[ObservationField]:
         return [o for o in self.obs_keys if not o.is_image]
 
     @property
-    def image_keys(self) -> list[ObsKey]:
+    def image_keys(self) -> list[ObservationField]:
         return [o for o in self.obs_keys if o.is_image]
 
     @property
@@ -91,7 +91,7 @@ class PolicyMeta:
             split=None if d["split"] is None else int(d["split"]),
             action_dim=int(d["action_dim"]),
             spectral_dims=[int(x) for x in d["spectral_dims"]],
-            obs_keys=[ObsKey.from_json(o) for o in d["obs_keys"]],
+            obs_keys=[ObservationField.from_json(o) for o in d["obs_keys"]],
             instructions=[str(x) for x in d["instructions"]],
             lang_encoder=str(d["lang_encoder"]),
             lang_dim=int(d["lang_dim"]),
@@ -170,6 +170,9 @@ class Policy(nn.Module):
             state_dim=meta.state_dim,
             n_images=len(meta.image_keys),
             cnn_channels=cfg.cnn_channels,
+            image_encoder_kind=cfg.image_encoder,
+            keypoints=cfg.keypoints,
+            image_tokens=cfg.image_tokens,
         )
         ld = meta.lang_dim
         grip = (k, g) if g else None

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parse_int_list, parser, run
 from csp_core.dataset import DatasetError
 from csp_training.config import PRESETS, ConfigError
+from csp_training.data import OBS_PRESETS, obs_preset
 from csp_training.language import CHOICES
 from csp_training.methods import METHODS
 
@@ -31,10 +32,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="checkpoint directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
-    p.add_argument(
+    obs = p.add_mutually_exclusive_group()
+    obs.add_argument(
         "--obs-keys",
         default=None,
         help="comma-separated observation keys (default: eef pos/quat, gripper, object)",
+    )
+    obs.add_argument(
+        "--obs",
+        choices=list(OBS_PRESETS),
+        default=None,
+        help="a named observation set: state (privileged object pose), vision (both cameras +"
+        " proprioception, no object), agentview, wrist (one camera + proprioception), proprio",
     )
     p.add_argument(
         "--spectral-dims", default=None, help="action dims through the DCT (default: all but the last)"
@@ -50,6 +59,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="language in the second trunk (default: the method's)",
     )
     p.add_argument("--batch-size", type=int, default=None, help="global batch size (default: the config's)")
+    p.add_argument(
+        "--loader-workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes that gather and augment image batches (default: the config's; 0 = in-process)",
+    )
+    p.add_argument(
+        "--aug-shift",
+        type=int,
+        default=None,
+        metavar="PX",
+        help="random-shift augmentation of images by up to PX pixels (default: the config's; 0 = off)",
+    )
     p.add_argument(
         "--stop-after",
         type=int,
@@ -85,7 +108,21 @@ def _handler(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(max(1, args.threads))
-    overrides = {"second_stage_lang": args.high_lang, "batch_size": args.batch_size}
+    for flag, value in (("--loader-workers", args.loader_workers), ("--aug-shift", args.aug_shift)):
+        if value is not None and value < 0:
+            raise UsageError(f"{flag} must be >= 0")
+    overrides = {
+        "second_stage_lang": args.high_lang,
+        "batch_size": args.batch_size,
+        "loader_workers": args.loader_workers,
+        "aug_shift": args.aug_shift,
+    }
+    if args.obs:
+        obs_keys: list[str] | None = obs_preset(args.obs)
+    elif args.obs_keys:
+        obs_keys = [k.strip() for k in args.obs_keys.split(",") if k.strip()]
+    else:
+        obs_keys = None
     req = TrainRequest(
         datasets=list(args.dataset),
         method=args.method,
@@ -96,7 +133,7 @@ def _handler(args: argparse.Namespace) -> int:
         steps=args.steps,
         seed=args.seed,
         resume=args.resume,
-        obs_keys=[k.strip() for k in args.obs_keys.split(",") if k.strip()] if args.obs_keys else None,
+        obs_keys=obs_keys,
         spectral_dims=parse_int_list(args.spectral_dims, "--spectral-dims") if args.spectral_dims else None,
         language=args.language,
         device=args.device,

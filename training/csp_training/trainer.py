@@ -34,7 +34,15 @@ from csp_training.checkpoint import (
     save_checkpoint,
 )
 from csp_training.config import TrainConfig, load_config
-from csp_training.data import DemoSet, SampleArrays, build_samples, load_demos, split_by_episode
+from csp_training.data import (
+    DemoSet,
+    SampleArrays,
+    StepBatches,
+    build_samples,
+    load_demos,
+    split_by_episode,
+    step_loader,
+)
 from csp_training.language import build_language
 from csp_training.methods import get_method
 from csp_training.model import cosine_lr
@@ -84,6 +92,8 @@ class TrainResult:
     world_size: int
     seconds: float
     split_info: dict[str, Any] | None = None
+    data_wait_share: float | None = None  # fraction of step time spent waiting for a batch
+    obs_keys: list[str] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -172,6 +182,9 @@ def prepare(req: TrainRequest, cfg: TrainConfig | None = None, resume_from: Any 
         norm = None
     train = build_samples(demos, train_ids, req.chunk)
     val = build_samples(demos, val_ids, req.chunk)
+    for ep in demos.episodes:  # the samples hold their own copies; keep one copy of every frame
+        for o in demos.image_keys:
+            ep.obs.pop(o.key, None)
     if norm is None:
         norm = compute_normalization(train.state, train.chunks, dims, cfg.coeff_norm)
     second_lang = spec.second_lang_default if cfg.second_stage_lang is None else bool(cfg.second_stage_lang)
@@ -358,7 +371,10 @@ def train(req: TrainRequest) -> TrainResult:
     batches = _Batches(n, cfg.batch_size, req.seed)
     if batches.batch % world:
         raise TrainError(f"batch size {batches.batch} is not divisible by {world} processes")
-    train_t = _tensors(prep.train, prep.train_targets, device)
+    # Low-dim runs keep every sample on the device and index it there; camera runs stream
+    # batches from loader workers, which gather, random-shift and hand over uint8 frames.
+    streamed = bool(prep.train.images)
+    train_t = None if streamed else _tensors(prep.train, prep.train_targets, device)
     val_t = _tensors(prep.val, prep.val_targets, device)
     is_main = rank == 0
     if is_main:
@@ -394,16 +410,44 @@ def train(req: TrainRequest) -> TrainResult:
     window: list[float] = []
     val_loss: float | None = None
     train_seconds = 0.0
+    wait_seconds = 0.0
     samples = 0
     end = cfg.steps if req.stop_after is None else min(cfg.steps, start + req.stop_after)
+    stream = None
+    if streamed:
+        source = StepBatches(
+            prep.train,
+            prep.train_targets,
+            batches,
+            seed=req.seed,
+            rank=rank,
+            world=world,
+            shift=cfg.aug_shift,
+        )
+        stream = step_loader(
+            source,
+            range(start, end),
+            workers=cfg.loader_workers,
+            prefetch=cfg.prefetch,
+            pin=device.type == "cuda",
+        )
     bar = progress(
         range(start, end), total=end - start, desc=f"train {req.method}", enable=is_main and req.show_progress
     )
     try:
         for step in bar:
             t0 = time.perf_counter()
-            idx = batches(step)[rank::world]
-            state, images, lang_id, tgt = _take(train_t, idx.to(device))
+            if stream is not None:
+                b = next(stream)
+                state, lang_id = b["state"].to(device, non_blocking=True), b["lang_id"].to(device)
+                images = [x.to(device, non_blocking=True) for x in b["images"]]
+                tgt = {k: v.to(device, non_blocking=True) for k, v in b["targets"].items()}
+                idx = b["lang_id"]  # only its length is used below
+            else:
+                assert train_t is not None
+                idx = batches(step)[rank::world]
+                state, images, lang_id, tgt = _take(train_t, idx.to(device))
+            wait_seconds += time.perf_counter() - t0
             lr = cosine_lr(step, cfg.lr, cfg.warmup_steps, cfg.steps)
             for g in opt.param_groups:
                 g["lr"] = lr
@@ -428,7 +472,11 @@ def train(req: TrainRequest) -> TrainResult:
                     dist.all_reduce(t)
                     mean = float(t) / world
                 rec = {"step": done, "loss": mean, **{f"loss_{k}": float(v) for k, v in parts.items()}}
-                rec.update(lr=lr, samples_per_s=samples / max(train_seconds, 1e-9))
+                rec.update(
+                    lr=lr,
+                    samples_per_s=samples / max(train_seconds, 1e-9),
+                    data_wait_share=wait_seconds / max(train_seconds, 1e-9),
+                )
                 write(rec)
                 if hasattr(bar, "set_postfix"):
                     bar.set_postfix(loss=f"{mean:.4f}")
@@ -445,10 +493,16 @@ def train(req: TrainRequest) -> TrainResult:
             dist.all_reduce(t)
             final = float(t) / world
         rate = samples / max(train_seconds, 1e-9)
-        checkpoint(end, {"final_loss": final, "val_loss": val_loss, "samples_per_s": rate})
+        wait_share = wait_seconds / max(train_seconds, 1e-9)
+        checkpoint(
+            end,
+            {"final_loss": final, "val_loss": val_loss, "samples_per_s": rate, "data_wait_share": wait_share},
+        )
         if world > 1:
             dist.barrier()
     finally:
+        if stream is not None and hasattr(stream, "_shutdown_workers"):
+            stream._shutdown_workers()
         if log is not None:
             log.close()
         if hasattr(bar, "close"):
@@ -456,7 +510,11 @@ def train(req: TrainRequest) -> TrainResult:
     if world > 1:
         dist.destroy_process_group()
     if is_main and req.show_progress:
-        print(f"trained {req.method} for {end - start} steps ({rate:.0f} samples/s)", file=sys.stderr)
+        print(
+            f"trained {req.method} for {end - start} steps ({rate:.0f} samples/s,"
+            f" {100 * wait_share:.1f}% of the time waiting for data)",
+            file=sys.stderr,
+        )
     return TrainResult(
         checkpoint=str(out),
         method=req.method,
@@ -470,4 +528,6 @@ def train(req: TrainRequest) -> TrainResult:
         world_size=world,
         seconds=time.perf_counter() - t_start,
         split_info=prep.split_info,
+        data_wait_share=wait_share,
+        obs_keys=[o.key for o in prep.meta.obs_keys],
     )
