@@ -9,7 +9,6 @@ import pytest
 from csp_training.eval import evaluate, wilson_interval
 from csp_training.eval_cli import main
 from csp_training.export import export_bundle
-from csp_training.paper_table import markdown_table
 from csp_training.synthetic import record_synthetic
 from csp_training.trainer import TrainRequest, train
 
@@ -95,21 +94,6 @@ def test_cli_runs_in_the_mujoco_sim(bundles, capsys):
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["task"] == "reach" and summary["episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
     assert summary["mean_steps"] > 0
-
-
-def test_paper_table_pools_seeds_into_one_wilson_interval_per_cell():
-    rec = {"task": "peg_insert", "noise": "low", "chunk": 16, "episodes": 50}
-    rows = [
-        {**rec, "method": "csp", "seed": 0, "successes": 45},
-        {**rec, "method": "csp", "seed": 1, "successes": 40},
-        {**rec, "method": "time_chunk", "seed": 0, "successes": 10},
-        {**rec, "noise": "none", "method": "csp", "seed": 0, "successes": 50},
-    ]
-    md = markdown_table(rows)
-    lo, hi = wilson_interval(85, 100)
-    assert "| method | peg_insert / none | peg_insert / low |" in md
-    assert f"| csp | 100 [93–100] | 85 [{100 * lo:.0f}–{100 * hi:.0f}] |" in md
-    assert "| time_chunk | – | 20 [" in md
 
 
 SPELLINGS = [

@@ -28,7 +28,7 @@ from typing import Any
 
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, run
 from csp_training.config import CONFIG_DIR
-from csp_training.eval import evaluate, wilson_interval
+from csp_training.eval import evaluate
 
 SCALES: dict[str, dict[str, Any]] = {
     "cpu": {"config": str(CONFIG_DIR / "table_cpu.json"), "demos": 100, "steps": None},
@@ -84,32 +84,77 @@ def _cell(r: dict[str, Any]) -> str:
     return f"{100 * r['success_rate']:.0f} [{100 * lo:.0f}–{100 * hi:.0f}]"
 
 
+def _outcomes(r: dict[str, Any]) -> list[int]:
+    """Per-episode outcomes of one cell and seed, in evaluation-seed order.
+
+    Results written before outcomes were recorded have counts only; they are expanded to a
+    list with the successes first, which keeps the mean but gives up the episode pairing
+    (the interval of a difference is then wider than it needs to be, never narrower).
+    """
+    if "outcomes" in r:
+        return [int(x) for x in r["outcomes"]]
+    return [1] * int(r["successes"]) + [0] * (int(r["episodes"]) - int(r["successes"]))
+
+
+REFERENCE = "csp"
+
+
 def markdown_table(results: Sequence[dict[str, Any]]) -> str:
-    """One table per chunk length: rows = methods, columns = task x noise."""
-    lines = ["# CSP vs baselines (success %, 95% Wilson interval)", ""]
+    """Per chunk length: success (mean over training seeds, bootstrap 95% interval) per method
+    and task x noise, then each baseline's paired difference from csp; ``*`` marks differences
+    whose interval excludes zero."""
+    from csp_training.paired_stats import cell_stats, paired_difference
+
+    lines = [
+        "# CSP vs baselines",
+        "",
+        "Success % (mean over training seeds, 95% bootstrap interval over seeds and episodes);",
+        "below, each baseline minus csp in points, paired by evaluation episode; * = interval excludes 0.",
+        "",
+    ]
     for k in sorted({r["chunk"] for r in results}):
         rows = [r for r in results if r["chunk"] == k]
         cols = sorted(
             {(r["task"], r["noise"]) for r in rows}, key=lambda c: (c[0], ["none", "low", "high"].index(c[1]))
         )
         methods = list(dict.fromkeys(r["method"] for r in rows))
-        lines += [f"## Chunk K = {k}", "", "| method | " + " | ".join(f"{t} / {n}" for t, n in cols) + " |"]
-        lines.append("|---|" + "---|" * len(cols))
+        head = "| " + " | ".join(f"{t} / {n}" for t, n in cols) + " |"
+        lines += [f"## Chunk K = {k}", "", "| method " + head, "|---|" + "---|" * len(cols)]
+        per: dict[tuple[str, str, str], list[list[int]]] = {}
+        for r in sorted(rows, key=lambda r: r["seed"]):
+            per.setdefault((r["method"], r["task"], r["noise"]), []).append(_outcomes(r))
         for m in methods:
             cells = []
             for t, n in cols:
-                rs = [r for r in rows if (r["method"], r["task"], r["noise"]) == (m, t, n)]
-                if not rs:
+                outs = per.get((m, t, n))
+                if not outs:
                     cells.append("–")
                     continue
-                ok, eps = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
-                lo, hi = wilson_interval(ok, eps)
-                cells.append(_cell({"success_rate": ok / eps, "ci95": (lo, hi)}))
+                c = cell_stats(outs)
+                seeds = f" (n={c.seeds})" if c.seeds < 3 else ""
+                cells.append(f"{100 * c.mean:.0f} [{100 * c.lo:.0f}–{100 * c.hi:.0f}]{seeds}")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        baselines = [m for m in methods if m != REFERENCE]
+        if REFERENCE in methods and baselines:
+            lines += ["", f"| baseline − {REFERENCE} " + head, "|---|" + "---|" * len(cols)]
+            for m in baselines:
+                cells = []
+                for t, n in cols:
+                    ref, base = per.get((REFERENCE, t, n)), per.get((m, t, n))
+                    if not ref or not base:
+                        cells.append("–")
+                        continue
+                    d = paired_difference(base, ref)
+                    mark = "*" if d.significant else ""
+                    cells.append(f"{100 * d.mean:+.0f}{mark} [{100 * d.lo:+.0f}, {100 * d.hi:+.0f}]")
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
     eps = sorted({r["episodes"] for r in results})
     seeds = sorted({r["seed"] for r in results})
-    lines.append(f"Evaluation episodes per cell and seed: {eps}; training seeds pooled: {seeds}.")
+    lines.append(
+        f"Evaluation episodes per cell and seed: {eps} (the same evaluation seeds for every method);"
+        f" training seeds: {seeds}."
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -180,6 +225,8 @@ def _handler(args: argparse.Namespace) -> int:
                             "parity_max_abs_err": ex.parity_max_abs_err,
                             "episodes": ev.episodes,
                             "successes": ev.successes,
+                            "outcomes": [int(e.success) for e in ev.per_episode],
+                            "eval_seed": args.eval_seed,
                             "success_rate": ev.success_rate,
                             "ci95": list(ev.ci95),
                             "horizon": ev.horizon,
@@ -213,7 +260,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="csp,no_hierarchy,time_chunk")
     p.add_argument("--noise", default="none,low,high")
     p.add_argument("--chunks", default="16", help="comma-separated chunk lengths, e.g. 16,64")
-    p.add_argument("--seeds", default="0", help="training seeds (pooled in the table)")
+    p.add_argument(
+        "--seeds",
+        default="0,1,2",
+        help="training seeds; each cell is their mean with a bootstrap interval (at least 3 for an interval)",
+    )
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell and seed")
     p.add_argument("--horizon", type=int, default=8, help="actions executed per chunk")
     p.add_argument("--demos", type=int, default=None, help="demos per task and noise (default: by scale)")

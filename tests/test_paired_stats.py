@@ -1,0 +1,86 @@
+"""Seeds and paired statistics of the method comparison: intervals that mean what they say."""
+
+import numpy as np
+import pytest
+
+from csp_training.paired_stats import cell_stats, paired_difference
+from csp_training.paper_table import markdown_table
+
+
+def outcomes(rate, seeds=3, episodes=50, rng_seed=0, hard=None):
+    """Per-seed outcomes; ``hard`` marks episodes (initial states) every method fails."""
+    rng = np.random.default_rng(rng_seed)
+    out = (rng.random((seeds, episodes)) < rate).astype(int)
+    if hard is not None:
+        out[:, hard] = 0
+    return out.tolist()
+
+
+def test_cell_interval_covers_the_mean_and_narrows_with_more_seeds():
+    few = cell_stats(outcomes(0.6, seeds=3))
+    many = cell_stats(outcomes(0.6, seeds=12))
+    assert few.lo <= few.mean <= few.hi and many.lo <= many.mean <= many.hi
+    assert (many.hi - many.lo) < (few.hi - few.lo)
+    assert few.seeds == 3 and few.episodes == 50
+    assert cell_stats([[1] * 20] * 3) == cell_stats([[1] * 20] * 3)  # fixed resampling seed: reproducible
+    with pytest.raises(ValueError, match="all of one length"):
+        cell_stats([[1, 0], [1]])
+
+
+def test_paired_difference_sees_real_gaps_and_not_luck():
+    same = paired_difference(outcomes(0.7, rng_seed=1), outcomes(0.7, rng_seed=2))
+    assert same.lo <= 0.0 <= same.hi and not same.significant
+    better = paired_difference(outcomes(0.9, rng_seed=3), outcomes(0.4, rng_seed=4))
+    assert better.significant and better.lo > 0.2
+    worse = paired_difference(outcomes(0.2, rng_seed=5), outcomes(0.8, rng_seed=6))
+    assert worse.significant and worse.hi < 0
+    with pytest.raises(ValueError, match="different episodes"):
+        paired_difference([[1] * 10], [[1] * 12])
+
+
+def test_pairing_by_episode_removes_the_variance_of_hard_initial_states():
+    hard = np.arange(0, 50, 2)  # half the initial states defeat every method
+    a, b = outcomes(0.8, rng_seed=7, hard=hard), outcomes(0.6, rng_seed=8, hard=hard)
+    paired = paired_difference(a, b)
+    rng = np.random.default_rng(0)
+    shuffled = [list(rng.permutation(row)) for row in a]  # the same successes, pairing destroyed
+    unpaired = paired_difference(shuffled, b)
+    assert paired.mean == pytest.approx(unpaired.mean)
+    assert (paired.hi - paired.lo) < (unpaired.hi - unpaired.lo)
+
+
+def test_markdown_table_reports_seed_means_and_marks_significant_differences():
+    rec = {"task": "press_key", "noise": "high", "chunk": 16, "episodes": 40}
+    rows = []
+    for seed in range(3):
+        rows.append(
+            {**rec, "method": "csp", "seed": seed, "outcomes": outcomes(0.9, 1, 40, seed)[0], "successes": 0}
+        )
+        rows.append(
+            {
+                **rec,
+                "method": "time_chunk",
+                "seed": seed,
+                "outcomes": outcomes(0.2, 1, 40, 10 + seed)[0],
+                "successes": 0,
+            }
+        )
+        rows.append(
+            {
+                **rec,
+                "method": "no_hierarchy",
+                "seed": seed,
+                "outcomes": outcomes(0.9, 1, 40, 20 + seed)[0],
+                "successes": 0,
+            }
+        )
+    rows.append({**rec, "noise": "low", "method": "csp", "seed": 0, "successes": 30})  # counts only, one seed
+    md = markdown_table(rows)
+    assert "| method | press_key / low | press_key / high |" in md
+    assert "| baseline − csp | press_key / low | press_key / high |" in md
+    time_chunk = next(line for line in md.splitlines() if line.startswith("| time_chunk |") and "[-" in line)
+    no_hier = next(line for line in md.splitlines() if line.startswith("| no_hierarchy |") and "," in line)
+    assert "*" in time_chunk.split("|")[3]  # a 70-point gap over 3 seeds x 40 episodes is significant
+    assert "*" not in no_hier.split("|")[3]  # the same success rate is not
+    low = next(line for line in md.splitlines() if line.startswith("| csp |")).split("|")[2]
+    assert low.strip().startswith("75 [") and low.strip().endswith("(n=1)")  # one seed: said so
