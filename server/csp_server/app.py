@@ -62,9 +62,16 @@ class ServerApp:
             max_batch=cfg.max_batch,
             max_wait_ms=cfg.max_wait_ms,
             warmup_iters=cfg.warmup_iters,
+            require_gpu=cfg.require_gpu,
         )
+        backend = None
+        if cfg.engine.strip().lower() != "local":
+            # a gateway: the bundle's graphs run on Triton (its per-host metrics on our /metrics)
+            from csp_server.triton.backend import triton_backend_factory
+
+            backend = triton_backend_factory(cfg.engine, registry=self.metrics.registry)
         try:
-            self.engine = PolicyEngine(cfg.bundle, engine_cfg, self.metrics)
+            self.engine = PolicyEngine(cfg.bundle, engine_cfg, self.metrics, backend=backend)
         except (BundleError, ServeError, OSError) as exc:
             raise CliError(str(exc)) from None
         limits = Limits(
@@ -79,12 +86,33 @@ class ServerApp:
         self.endpoints: dict[str, Any] = {}
         self.started_at = 0.0
         self._stopping = False
+        self._health_task: asyncio.Task[None] | None = None
 
     def is_ready(self) -> bool:
-        return self.engine.ready and not self._stopping
+        """Loaded and warmed up, the backend able to compute (a gateway: one Triton host up), not stopping."""
+        return self.engine.healthy() and not self._stopping
+
+    async def _mirror_health(self, serving: bool) -> None:
+        """gRPC health follows readiness as it changes (all Triton hosts down: NOT_SERVING)."""
+        while not self._stopping:
+            await asyncio.sleep(0.5)
+            now = self.is_ready()
+            if now != serving and self.grpc is not None and not self._stopping:
+                await self.grpc.set_serving(now)
+                serving = now
 
     def _info(self) -> dict[str, Any]:
-        return {"model_version": self.engine.manifest.model_version, "bundle": str(self.cfg.bundle)}
+        info = {
+            "model_version": self.engine.manifest.model_version,
+            "bundle": str(self.cfg.bundle),
+            "providers": self.engine.providers,
+        }
+        if not self.engine.ready:
+            info["reason"] = self.engine.not_ready_reason
+        status = getattr(self.engine.runtime.backend, "status", None)
+        if callable(status):  # a gateway: each Triton host, up or not and why
+            info["triton"] = status()
+        return info
 
     def _warn_exposed(self, name: str, host: str) -> None:
         if not is_loopback(host) and self.token is None:
@@ -147,7 +175,9 @@ class ServerApp:
                     "keys": [self.zenoh.key_infer, self.zenoh.key_spec, self.zenoh.key_obs],
                 }
             if self.grpc is not None:
-                await self.grpc.set_serving(True)
+                serving = self.is_ready()  # False with --require-gpu and no GPU provider
+                await self.grpc.set_serving(serving)
+                self._health_task = asyncio.create_task(self._mirror_health(serving), name="csp-health")
         except OSError as exc:
             await self.stop()
             raise CliError(f"cannot start: {exc.strerror or exc}") from None
@@ -173,7 +203,9 @@ class ServerApp:
             )
         return (
             f"csp-server ready: bundle {self.cfg.bundle} ({m.method}, K={m.chunk}, split={m.split}, "
-            f"model {m.model_version}, graphs {sorted(m.graphs)}, providers {self.engine.providers}); "
+            f"model {m.model_version}, graphs {sorted(m.graphs)}, providers {self.engine.providers}"
+            f"{'' if self.cfg.engine == 'local' else f', engine {self.cfg.engine}'}"
+            f"{'' if self.engine.ready else f', NOT READY: {self.engine.not_ready_reason}'}); "
             f"{'; '.join(parts)}; batching max {self.cfg.max_batch} / {self.cfg.max_wait_ms:g} ms; "
             f"auth {'token' if self.token else 'none'}"
         )
@@ -184,6 +216,10 @@ class ServerApp:
             return
         self._stopping = True
         grace = self.cfg.grace_s
+        if self._health_task is not None:
+            self._health_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._health_task
         if self.grpc is not None:
             with contextlib.suppress(Exception):
                 await self.grpc.set_serving(False)

@@ -84,6 +84,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="onnxruntime providers: auto or a comma list of cpu,cuda,tensorrt (default auto)",
     )
     a(
+        "--engine",
+        metavar="URL",
+        help="where the graphs run: local (onnxruntime here, the default) or "
+        "triton://HOST:PORT[,triton://HOST:PORT...] (Triton's gRPC ports; the server is then a gateway "
+        "with failover across them; models written by csp-triton repo; triton://HOST:PORT/NAME for "
+        "csp-triton repo --name NAME)",
+    )
+    a(
+        "--require-gpu",
+        action="store_true",
+        default=None,
+        help="stay not ready (/readyz 503, requests UNAVAILABLE) unless the graphs actually run on a GPU"
+        " provider (CUDA/TensorRT, or Triton GPU instances)",
+    )
+    a(
         "--intra-threads",
         type=int,
         metavar="N",

@@ -43,6 +43,10 @@ class ServerConfig:
     tls_key: str | None = None
     tls_client_ca: str | None = None
     providers: str = "auto"
+    # "local" (onnxruntime in this process) or triton://HOST:PORT[,triton://HOST:PORT...]:
+    # the server becomes a gateway and Triton computes (csp_server.triton.backend)
+    engine: str = "local"
+    require_gpu: bool = False  # not ready unless the graphs run on a GPU provider
     intra_threads: int = 0
     inter_threads: int = 1
     global_threadpool: bool = True  # all sessions share onnxruntime's process-wide pools
@@ -76,6 +80,10 @@ class ServerConfig:
             raise UsageError("--tls-client-ca (mutual TLS) needs --tls-cert and --tls-key")
         if self.zenoh_mode not in ("peer", "client", "router"):
             raise UsageError(f"--zenoh-mode must be peer, client or router, got {self.zenoh_mode!r}")
+        if self.engine.strip().lower() != "local":
+            from csp_server.triton.backend import parse_engine_url
+
+            parse_engine_url(self.engine)  # raises a UsageError naming --engine
 
 
 def parse_hostport(text: str, name: str = "address") -> tuple[str, int]:

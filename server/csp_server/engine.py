@@ -22,6 +22,16 @@ instruction lookup, feeds and decoding. This module adds only what a server need
   deadline) or whose deadline passed is removed before its batch runs.
 * **One global thread pool.** In the server process all sessions (low, high, fused) share
   onnxruntime's global intra/inter-op pools instead of each creating its own threads.
+* **Several batches in flight only for a remote backend.** A backend that computes
+  elsewhere (Triton, :mod:`csp_server.triton.backend`) says ``max_inflight > 1``: then the
+  batching thread hands each batch to one of that many workers and goes on gathering, so
+  network round trips overlap and several hosts compute at once. It may also offer
+  ``batch_context(first, last)`` (the batch's earliest and latest deadlines, for its call
+  timeouts and to keep one chunk's stages on one model version) and ``healthy()``.
+* **Real providers.** The log line, ``/v1/spec`` and ``csp_execution_provider`` report the
+  providers the sessions actually loaded (``session.get_providers()``), never the requested
+  list: an image that cannot load CUDA runs on CPU and says so, and with ``require_gpu``
+  it stays not ready.
 """
 
 from __future__ import annotations
@@ -38,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from prometheus_client import Gauge
 
 from csp_core.bundle import Manifest
 from csp_core.runtime import BundleRuntime, ComputeBackend
@@ -66,6 +77,7 @@ class EngineConfig:
     warmup_iters: int = 3
     session_window_s: float = 2.0  # a session counts as active this long after its last request
     max_sessions: int = 10000
+    require_gpu: bool = False  # stay not ready unless every graph runs on a GPU provider
 
 
 def onnxruntime_backend(config: EngineConfig) -> Callable[[Path, Manifest, Sequence[str]], ComputeBackend]:
@@ -99,6 +111,7 @@ class ChunkResult:
     infer_ms: float
     total_ms: float
     batch_size: int
+    model_version: str | None = None  # the computing model's version when it is not the bundle's (Triton)
 
 
 @dataclass(eq=False)
@@ -165,12 +178,46 @@ class PolicyEngine:
         self._inflight = 0
         self._idle: asyncio.Event | None = None
         self._latency_ema = 0.005  # seconds, arrival -> final chunk, smoothed
+        self._providers: dict[str, list[str]] = {}  # graph role -> providers its session loaded
+        self._slots: threading.Semaphore | None = None  # batches in flight (remote backends)
+        self._workers: Any = None
+        self.not_ready_reason = "model is not loaded yet"
         self.ready = False
         self.closing = False
 
     @property
     def providers(self) -> list[str]:
-        return list(getattr(self.runtime.backend, "providers", []))
+        """Execution providers the sessions actually loaded (``session.get_providers()``), in order."""
+        out: list[str] = []
+        for provs in self._providers.values():
+            out += [p for p in provs if p not in out]
+        return out
+
+    def _read_providers(self) -> None:
+        backend = self.runtime.backend
+        loaded = getattr(backend, "loaded_providers", None)
+        if callable(loaded):  # a remote backend says what it runs on
+            self._providers = {"remote": list(loaded())}
+            return
+        sessions = getattr(backend, "_sessions", None) or {}  # csp_core.onnx_backend.OnnxRuntimeBackend
+        self._providers = {role: list(s.get_providers()) for role, s in sessions.items()}
+        if not self._providers:
+            self._providers = {"backend": list(getattr(backend, "providers", []))}
+
+    def gpu_loaded(self) -> bool:
+        """True when every graph runs on a GPU provider (CUDA or TensorRT; or Triton GPU instances)."""
+        check = getattr(self.runtime.backend, "gpu_loaded", None)
+        if callable(check):
+            return bool(check())
+        gpu = {"CUDAExecutionProvider", "TensorrtExecutionProvider"}
+        return bool(self._providers) and all(gpu & set(p) for p in self._providers.values())
+
+    def healthy(self) -> bool:
+        """Ready, and the backend can compute now (a remote one: at least one host is up)."""
+        if not self.ready:
+            return False
+        check = getattr(self.runtime.backend, "healthy", None)
+        return bool(check()) if callable(check) else True
 
     @property
     def spec(self) -> Any:
@@ -184,10 +231,41 @@ class PolicyEngine:
             self.runtime.open()
         except Exception as exc:
             raise ServeError("INTERNAL", str(exc)) from None
+        self._read_providers()
+        gauge = Gauge(
+            "csp_execution_provider",
+            "1 for each execution provider the model's sessions actually loaded",
+            ["provider"],
+            registry=self.metrics.registry,
+        )
+        for p in self.providers:
+            gauge.labels(p).set(1)
+        cap = getattr(self.runtime.backend, "max_batch", None)
+        if cap and cap < self.config.max_batch:
+            log.warning("max batch %d -> %d: the backend's models take no more", self.config.max_batch, cap)
+            self.config.max_batch = int(cap)
+        n = max(1, int(getattr(self.runtime.backend, "max_inflight", 1) or 1))
+        if n > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._slots = threading.Semaphore(n)
+            self._workers = ThreadPoolExecutor(n, thread_name_prefix="csp-batch")
         self._warmup()
+        log.info(
+            "loaded %s with providers %s (sessions: %s; graphs %s)",
+            self.bundle_dir,
+            self.providers,
+            self._providers,
+            sorted(self.runtime.roles),
+        )
+        if self.config.require_gpu and not self.gpu_loaded():
+            self.not_ready_reason = (
+                f"--require-gpu: no GPU provider loaded (the graphs run on {self.providers})"
+            )
+            log.error("%s; the server stays not ready", self.not_ready_reason)
+            return
         self.ready = True
         self.metrics.ready.set(1)
-        log.info("loaded %s with %s (graphs %s)", self.bundle_dir, self.providers, sorted(self.runtime.roles))
 
     def _warmup(self) -> None:
         """Run every graph at the batch sizes it will see, so the first real request is not slow."""
@@ -218,7 +296,10 @@ class PolicyEngine:
         if self.closing:
             raise ServeError("UNAVAILABLE", "server is shutting down")
         if not self.ready or self._loop is None:
-            raise ServeError("UNAVAILABLE", "model is not loaded yet")
+            raise ServeError("UNAVAILABLE", self.not_ready_reason)
+        if not self.healthy():
+            reason = getattr(self.runtime.backend, "unhealthy_reason", None)
+            raise ServeError("UNAVAILABLE", reason() if callable(reason) else "the compute backend is down")
         req.final = self._loop.create_future()
         if req.want_coarse and self.has_stages:
             req.coarse = self._loop.create_future()
@@ -305,13 +386,32 @@ class PolicyEngine:
                 loop.call_soon_threadsafe(self._fail, dead, None)
             if not live:
                 continue
-            try:
-                self._run_batch(live)
-            except Exception as exc:  # a model failure must not kill the batcher
-                log.exception("batch of %d failed", len(live))
-                loop.call_soon_threadsafe(
-                    self._fail, live, ServeError("INTERNAL", f"inference failed ({type(exc).__name__})")
-                )
+            if self._slots is None:
+                self._run_guarded(live)
+            else:  # a remote backend: up to max_inflight batches at once; gathering goes on
+                self._slots.acquire()
+                self._workers.submit(self._run_slot, live)
+
+    def _run_slot(self, batch: list[InferRequest]) -> None:
+        try:
+            self._run_guarded(batch)
+        finally:
+            assert self._slots is not None
+            self._slots.release()
+
+    def _run_guarded(self, batch: list[InferRequest]) -> None:
+        loop = self._loop
+        assert loop is not None
+        try:
+            self._run_batch(batch)
+        except ServeError as exc:  # the backend's own verdict (e.g. every Triton host down)
+            log.warning("batch of %d failed: %s", len(batch), exc)
+            loop.call_soon_threadsafe(self._fail, batch, exc)
+        except Exception as exc:  # a model failure must not kill the batcher
+            log.exception("batch of %d failed", len(batch))
+            loop.call_soon_threadsafe(
+                self._fail, batch, ServeError("INTERNAL", f"inference failed ({type(exc).__name__})")
+            )
 
     @staticmethod
     def _fail(batch: list[InferRequest], err: ServeError | None) -> None:
@@ -363,26 +463,36 @@ class PolicyEngine:
         use_fused = self.runtime.has_fused
 
         def on_coarse(actions: np.ndarray, coeff_low: np.ndarray, infer_ms: float) -> None:
-            results = self._results("COARSE", batch, t_start, infer_ms, actions, coeff_low, None)
+            version = getattr(chunk, "model_version", None)
+            results = self._results("COARSE", batch, t_start, infer_ms, actions, coeff_low, None, version)
             loop.call_soon_threadsafe(self._deliver, batch, results, True)
 
         def still_wanted() -> bool:
             now = time.monotonic()
             return any(r.dead(now) is None for r in batch)
 
-        out = self._compute_arrays(
-            feeds,
-            coarse=want_coarse or not use_fused,
-            fused=use_fused,
-            on_coarse=on_coarse if want_coarse else None,
-            still_wanted=still_wanted if want_coarse else None,
-        )
+        # A remote backend times its calls by the batch's deadlines (None: no deadline) and
+        # keeps the batch's stages on one model version; the chunk reports that version.
+        deadlines = [r.deadline for r in batch if r.deadline is not None]
+        first = min(deadlines) if deadlines else None
+        last = max(deadlines) if len(deadlines) == n else None
+        context = getattr(self.runtime.backend, "batch_context", None)
+        scope: Any = context(first, last) if callable(context) else contextlib.nullcontext()
+        with scope as chunk:
+            out = self._compute_arrays(
+                feeds,
+                coarse=want_coarse or not use_fused,
+                fused=use_fused,
+                on_coarse=on_coarse if want_coarse else None,
+                still_wanted=still_wanted if want_coarse else None,
+            )
         if out is None:
             self.metrics.dropped.labels("after_coarse").inc()
             loop.call_soon_threadsafe(self._deliver, batch, None, False)
             return
         actions, coeff_low, coeff_high, infer_ms = out
-        results = self._results("FINAL", batch, t_start, infer_ms, actions, coeff_low, coeff_high)
+        version = getattr(chunk, "model_version", None)
+        results = self._results("FINAL", batch, t_start, infer_ms, actions, coeff_low, coeff_high, version)
         loop.call_soon_threadsafe(self._deliver, batch, results, False)
 
     def _results(
@@ -394,6 +504,7 @@ class PolicyEngine:
         actions: np.ndarray,
         coeff_low: np.ndarray | None,
         coeff_high: np.ndarray | None,
+        model_version: str | None = None,
     ) -> list[ChunkResult | ServeError | None]:
         """Per-request results of one batch; a request whose chunk is not finite gets an error.
 
@@ -428,6 +539,7 @@ class PolicyEngine:
                         infer_ms,
                         (done - r.arrival) * 1000.0,
                         n,
+                        model_version,
                     )
                 )
         return out
@@ -462,5 +574,10 @@ class PolicyEngine:
             self._queue.put(None)
             await asyncio.get_running_loop().run_in_executor(None, self._thread.join, grace_s)
             self._thread = None
+        if self._workers is not None:
+            await asyncio.get_running_loop().run_in_executor(None, self._workers.shutdown, True)
+            self._workers = None
+        with contextlib.suppress(Exception):
+            self.runtime.close()  # a remote backend stops its health thread and channels
         self.ready = False
         self.metrics.ready.set(0)

@@ -2,9 +2,12 @@
 
 ``/livez`` says the process runs; ``/readyz`` (and ``/healthz``) say 200 only after the model
 is loaded and warmed up and until shutdown starts, which is what a load balancer or the
-compose healthcheck needs. ``/readyz`` reveals nothing else; ``/healthz`` adds the model
-version and bundle. With a token, everything except ``/livez`` and ``/readyz`` requires
-``Authorization: Bearer <token>`` (docs/interfaces.md §5, §7).
+compose healthcheck needs; a gateway (``--engine triton://...``) is ready only while at least
+one Triton host is, and with ``--require-gpu`` only when the GPU provider loaded.
+``/readyz`` reveals nothing else; ``/healthz`` adds the model version, bundle, providers and
+(a gateway) each Triton host's state; ``/v1/spec`` the spec plus the providers. With a
+token, everything except ``/livez`` and ``/readyz`` requires ``Authorization: Bearer <token>``
+(docs/interfaces.md §5, §7).
 """
 
 from __future__ import annotations
@@ -76,7 +79,8 @@ def create_app(
 
     @app.get("/v1/spec")
     async def spec(request: Request) -> Response:
-        return denied(request) or JSONResponse(service.spec_dict)
+        # plus the execution providers the sessions actually loaded (not the requested ones)
+        return denied(request) or JSONResponse({**service.spec_dict, "providers": service.engine.providers})
 
     return app
 
