@@ -204,3 +204,211 @@ def test_no_pickle_and_no_top_level_csp_package():
         assert not re.search(r"^\s*(import|from)\s+(pickle|cPickle|dill|cloudpickle)\b", text, re.M), path
         assert "allow_pickle=True" not in text, path
     assert not (ROOT / "protos" / "csp" / "__init__.py").exists()
+
+
+def raw_tensor(dtype, shape, nbytes):
+    return pb.Tensor(dtype=dtype, shape=shape, data=b"\0" * nbytes)
+
+
+def test_tensor_size_checks_are_exact_at_their_limits():
+    lim = Limits(max_tensor_bytes=64)
+    assert from_tensor(raw_tensor(pb.UINT8, [64], 64), "f", lim).shape == (64,)  # at the limit: fine
+    assert from_tensor(raw_tensor(pb.FLOAT32, [4, 4], 64), "f", lim).shape == (4, 4)
+    with pytest.raises(CodecError, match=r"^f: 68 bytes exceeds the limit of 64$"):
+        from_tensor(raw_tensor(pb.FLOAT32, [17], 68), "f", lim)
+    with pytest.raises(CodecError, match=r"^f: a dimension of shape \[65\] exceeds the limit of 64 bytes$"):
+        from_tensor(raw_tensor(pb.UINT8, [65], 65), "f", lim)
+    with pytest.raises(CodecError, match=r"^f: a dimension of shape \[0, 4611686018427387904\] exceeds"):
+        from_tensor(raw_tensor(pb.UINT8, [0, 2**62], 0), "f", lim)  # no bytes, but no such array
+    assert from_tensor(raw_tensor(pb.FLOAT32, [0, 3], 0), "f").shape == (0, 3)  # empty is fine
+    assert from_tensor(raw_tensor(pb.FLOAT32, [], 4), "f").shape == ()  # a scalar
+    ok = from_tensor(raw_tensor(pb.UINT8, [1] * 8, 1), "f")
+    assert ok.ndim == 8
+    with pytest.raises(CodecError, match=r"^f: 9 dimensions exceeds the limit of 8$"):
+        from_tensor(raw_tensor(pb.UINT8, [1] * 9, 1), "f")
+    with pytest.raises(CodecError, match=r"^f: negative dimension in shape \[2, -3\]$"):
+        from_tensor(raw_tensor(pb.UINT8, [2, -3], 0), "f")
+
+
+def test_a_tensor_with_extra_or_missing_bytes_is_refused_either_way():
+    t = to_tensor(np.zeros((2, 3), np.float32))
+    for data in (t.data + b"\0", t.data[:-4], b""):
+        bad = pb.Tensor(dtype=t.dtype, shape=t.shape, data=data)
+        with pytest.raises(
+            CodecError, match=rf"^x: has {len(data)} bytes but shape \[2, 3\] of float32 needs 24$"
+        ):
+            from_tensor(bad, "x")
+    assert from_tensor(t, "x").shape == (2, 3)
+    with pytest.raises(CodecError, match=r"^tensor: unknown or unspecified dtype 99$"):
+        from_tensor(pb.Tensor(dtype=99, shape=[1], data=b"\0"))
+
+
+def test_schema_splits_state_and_image_keys_in_field_order():
+    s = ObservationSchema(
+        [
+            ObservationField("b", (1,)),
+            ObservationField("cam", (8, 8, 3), "uint8"),
+            ObservationField("a", (2,)),
+        ]
+    )
+    assert s.state_keys == ["b", "a"] and s.image_keys == ["cam"] and list(s.fields) == ["b", "cam", "a"]
+
+
+def test_schema_key_errors_name_one_key_shortly():
+    m = good_obs()
+    to_tensor(np.ones(1, np.float32), m.state["zz"])
+    to_tensor(np.ones(1, np.float32), m.state["aa"])
+    with pytest.raises(
+        CodecError, match=r"^state\.aa: unknown key \(expected state keys \['pos'\]\)$"
+    ) as info:
+        SCHEMA.decode(m)
+    assert info.value.field == "state.aa"
+    m = good_obs()
+    to_tensor(np.ones(1, np.float32), m.state["k" * 100])
+    with pytest.raises(CodecError) as info:
+        SCHEMA.decode(m)
+    assert info.value.field == "state." + "k" * 80 + "..."
+    m = good_obs()
+    to_tensor(np.ones(1, np.float32), m.state["k" * 80])
+    with pytest.raises(CodecError) as info:
+        SCHEMA.decode(m)
+    assert info.value.field == "state." + "k" * 80  # 80 characters are shown whole
+    two = ObservationSchema([ObservationField("p", (1,)), ObservationField("q", (1,))])
+    with pytest.raises(CodecError, match=r"^state\.p: missing$"):
+        two.decode(make_observation({}))
+    with pytest.raises(CodecError, match=r"^state\.q: missing$"):
+        two.decode(make_observation({"p": np.ones(1, np.float32)}))
+    with pytest.raises(CodecError, match=r"^images\.x: unknown key \(expected images keys \['cam'\]\)$"):
+        SCHEMA.decode(_with_image(good_obs(), "x"))
+
+
+def _with_image(m, key):
+    m.images[key].CopyFrom(encode_image(np.zeros((8, 8, 3), np.uint8), "png"))
+    return m
+
+
+def test_schema_decode_uses_the_limits_and_checks_images():
+    with pytest.raises(CodecError, match=r"^state\.pos: 12 bytes exceeds the limit of 8$"):
+        SCHEMA.decode(good_obs(), Limits(max_tensor_bytes=8))
+    m = good_obs()
+    m.images["cam"].CopyFrom(encode_image(np.zeros((8, 8, 3), np.uint8), "raw"))
+    out = SCHEMA.decode(m)
+    assert out["cam"].dtype == np.uint8 and out["cam"].shape == (8, 8, 3)
+    m.images["cam"].CopyFrom(encode_image(np.zeros((4, 8, 3), np.uint8), "png"))
+    with pytest.raises(CodecError) as info:
+        SCHEMA.decode(m)
+    assert info.value.field == "images.cam"
+
+
+def test_check_array_casts_only_when_asked_and_only_real_numbers():
+    assert SCHEMA.check_array("pos", np.ones(3, np.float32), "f").dtype == np.float32
+    with pytest.raises(CodecError, match=r"^f: dtype float64, expected float32$"):
+        SCHEMA.check_array("pos", np.ones(3), "f")
+    for arr in (np.ones(3), np.ones(3, np.int64), np.ones(3, bool), np.ones(3, np.uint16)):
+        out = SCHEMA.check_array("pos", arr, "f", cast=True)
+        assert out.dtype == np.float32 and out.tolist() == [1, 1, 1]
+    assert SCHEMA.check_array("cam", np.ones((8, 8, 3), np.int64), "f", cast=True).dtype == np.uint8
+    for arr, name in ((np.ones((8, 8, 3)), "float64"), (np.ones((8, 8, 3), np.complex64), "complex64")):
+        with pytest.raises(CodecError, match=rf"^f: dtype {name}, expected uint8$"):
+            SCHEMA.check_array("cam", arr, "f", cast=True)  # no silent rounding of float pixels
+    with pytest.raises(CodecError, match=r"^f: dtype complex128, expected float32$"):
+        SCHEMA.check_array("pos", np.ones(3, complex), "f", cast=True)
+    with pytest.raises(CodecError, match=r"^f: shape \[1, 3\], expected \[3\]$"):
+        SCHEMA.check_array("pos", np.ones((1, 3)), "f", cast=True)
+    for bad in (np.inf, -np.inf, np.nan):
+        with pytest.raises(CodecError, match=r"^f: contains NaN or inf$"):
+            SCHEMA.check_array("pos", np.array([0, bad, 0]), "f", cast=True)
+    big = np.array([0, 1e39, 0])  # finite in float64, inf once cast: refused after the cast
+    with np.errstate(over="ignore"), pytest.raises(CodecError, match="contains NaN or inf"):
+        SCHEMA.check_array("pos", big, "f", cast=True)
+
+
+def test_check_mapping_names_keys_and_refuses_non_text_keys_and_ragged_values():
+    good = {"pos": [1.0, 2.0, 3.0], "cam": np.zeros((8, 8, 3), np.uint8)}
+    assert set(SCHEMA.check_mapping(good)) == {"pos", "cam"}
+    with pytest.raises(CodecError, match=r"^obs: keys must be strings, got bytes b'pos'$"):
+        SCHEMA.check_mapping({**good, b"pos": [1.0]})
+    with pytest.raises(CodecError) as info:
+        SCHEMA.check_mapping({**good, b"k" * 200: 1})
+    assert str(info.value).endswith("...") and len(str(info.value)) < 140
+    with pytest.raises(CodecError, match=r"^obs\.cam: missing$"):
+        SCHEMA.check_mapping({"pos": [1.0, 2.0, 3.0]})
+    with pytest.raises(CodecError, match=r"^obs\.x: unknown key \(expected obs keys \['pos', 'cam'\]\)$"):
+        SCHEMA.check_mapping({**good, "x": 1})
+    with pytest.raises(CodecError, match=r"^obs\.pos: not a rectangular array \("):
+        SCHEMA.check_mapping({**good, "pos": [[1.0], [2.0, 3.0]]})
+    with pytest.raises(CodecError, match=r"^obs\.pos: dtype float64, expected float32$"):
+        SCHEMA.check_mapping({**good, "pos": np.ones(3)}, cast=False)
+
+
+def test_decode_chunk_keeps_every_field_and_refuses_bad_actions():
+    msg = pb.ActionChunk(
+        start_tick=3, stage=pb.FINAL, model_version="m", session_id="s", request_id=11,
+        timings=pb.Timings(queue_ms=1.5, infer_ms=2.5, total_ms=4.0, batch_size=3),
+    )  # fmt: skip
+    to_tensor(np.arange(8, dtype=np.float32).reshape(4, 2), msg.actions)
+    to_tensor(np.ones((2, 2), np.float32), msg.coeff_high)
+    d = decode_chunk(msg)
+    assert (d.start_tick, d.stage, d.model_version, d.session_id, d.request_id) == (
+        3,
+        Stage.FINAL,
+        "m",
+        "s",
+        11,
+    )
+    assert (d.timings.queue_ms, d.timings.infer_ms, d.timings.total_ms, d.timings.batch_size) == (
+        1.5,
+        2.5,
+        4.0,
+        3,
+    )
+    assert d.actions.tolist()[3] == [6, 7] and d.coeff_low is None and d.coeff_high.shape == (2, 2)
+    msg.stage = 9  # a stage this build does not know
+    assert decode_chunk(msg).stage is Stage.UNSPECIFIED
+    for bad, pattern in [
+        (np.ones((4, 2), np.int32), r"^actions: expected a \(K, A\) float tensor, got \[4, 2\] int32$"),
+        (
+            np.ones((1, 4, 2), np.float32),
+            r"^actions: expected a \(K, A\) float tensor, got \[1, 4, 2\] float32$",
+        ),
+        (np.array([[np.nan, 0.0]]), r"^actions: contains NaN or inf$"),
+    ]:
+        to_tensor(bad, msg.actions)
+        with pytest.raises(CodecError, match=pattern):
+            decode_chunk(msg)
+    to_tensor(np.ones((4, 2), np.float64), msg.actions)
+    assert decode_chunk(msg).actions.dtype == np.float64
+    with pytest.raises(CodecError, match=r"^actions: 64 bytes exceeds the limit of 16$"):
+        decode_chunk(msg, Limits(max_tensor_bytes=16))
+    msg.coeff_high.data = b"\0"
+    with pytest.raises(CodecError, match=r"^coeff_high: has 1 bytes"):
+        decode_chunk(msg)
+
+
+def test_spec_from_proto_names_the_part_that_breaks_the_contract():
+    spec = PolicySpec(chunk=8, control_hz=10.0, action_dim=3, observation=(ObservationField("p", (2,)),))
+    msg = spec_to_proto(spec)
+    assert spec_from_proto(msg) == spec
+    msg.observation[0].dtype = 0
+    with pytest.raises(CodecError, match=r"^spec\.observation\[0\]: unknown or unspecified dtype 0$") as info:
+        spec_from_proto(msg)
+    assert info.value.field == "spec.observation[0]"
+    msg = spec_to_proto(spec)
+    msg.observation[0].dtype = pb.FLOAT64
+    with pytest.raises(
+        CodecError, match=r"^spec\.observation\[0\]: observation 'p': dtype 'float64' is not one of"
+    ):
+        spec_from_proto(msg)
+    msg = spec_to_proto(spec)
+    msg.observation[0].is_image = True
+    with pytest.raises(CodecError, match=r"is_image=True contradicts dtype float32 of 'p'$"):
+        spec_from_proto(msg)
+    msg = spec_to_proto(spec)
+    msg.control_hz = 0.0
+    with pytest.raises(CodecError, match=r"^spec: spec control_hz must be a positive number") as info:
+        spec_from_proto(msg)
+    assert info.value.field == "spec" and info.value.code == "INVALID_ARGUMENT"
+    msg = spec_to_proto(spec)
+    msg.observation.add().CopyFrom(msg.observation[0])
+    with pytest.raises(CodecError, match=r"^spec: spec observation keys repeat"):
+        spec_from_proto(msg)
