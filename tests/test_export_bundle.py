@@ -115,7 +115,11 @@ def test_int8_graph_runs_close_to_fp32(bundle):
     obs = {k: v for k, v in env.reset(0).items() if k in KEYS}
     q, f = BundleRuntime(bundle, "fused_int8"), BundleRuntime(bundle, "fused")
     assert (bundle / "policy.int8.onnx").stat().st_size < (bundle / "policy.onnx").stat().st_size
-    assert np.max(np.abs(q(obs, "other") - f(obs, "other"))) < 0.5  # quantised, not identical
+    exact, quant = f(obs, "other"), q(obs, "other")
+    scale = float(np.max(np.abs(exact)))  # the largest command in this chunk
+    err = float(np.max(np.abs(quant - exact)))
+    # measured 0.5% of the largest command on this fixture: 5% leaves 10x for other CPUs/kernels
+    assert scale > 0 and 0 < err < 0.05 * scale  # quantised (not identical), yet close
 
 
 def test_time_chunk_bundle_has_only_the_fused_graph(runs, tmp_path, capsys):
