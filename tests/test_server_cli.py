@@ -122,14 +122,17 @@ def test_serves_then_stops_gracefully_on_sigterm(bundle):
 
 
 def test_new_calls_are_refused_while_shutting_down(bundle):
-    """In-process: after stop() starts, health is NOT_SERVING and Infer is UNAVAILABLE."""
+    """In-process, through the real stop(): while it drains an in-flight request, health is
+    NOT_SERVING, new calls are refused with UNAVAILABLE, and the in-flight one still finishes."""
     import asyncio
+
+    from grpc_health.v1 import health_pb2
 
     from csp_server.app import ServerApp
 
     async def main():
         cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True)
-        cfg.warmup_iters, cfg.global_threadpool = 1, False
+        cfg.warmup_iters, cfg.global_threadpool, cfg.grace_s = 1, False, 10
         app = ServerApp(cfg)
         await app.start()
         ch = grpc.aio.insecure_channel(app.endpoints["grpc"].removeprefix("grpc://"))
@@ -137,12 +140,23 @@ def test_new_calls_are_refused_while_shutting_down(bundle):
         state, _ = sample_inputs(read_manifest(bundle))
         msg = make_observation(state, instruction="press the C key")
         assert (await stub.Infer(msg, timeout=5)).stage == pb.FINAL
-        app.engine.closing = True  # what stop() sets before draining
+        gate = threading.Event()
+        original = app.engine._run_batch
+        app.engine._run_batch = lambda batch: (gate.wait(10), original(batch))
+        inflight = asyncio.ensure_future(stub.Infer(msg, timeout=20))
+        await asyncio.sleep(0.2)
+        stopping = asyncio.create_task(app.stop())
+        await asyncio.sleep(0.2)
+        assert not stopping.done()  # draining
         with pytest.raises(grpc.aio.AioRpcError) as info:
             await stub.Infer(msg, timeout=5)
         assert info.value.code() == grpc.StatusCode.UNAVAILABLE
-        app.engine.closing = False
+        status = await app.grpc.health.Check(health_pb2.HealthCheckRequest(service=""), None)
+        assert status.status == health_pb2.HealthCheckResponse.NOT_SERVING
+        gate.set()
+        assert (await inflight).stage == pb.FINAL
+        await stopping
+        assert app.engine.closing  # set by stop(), not by the test
         await ch.close()
-        await app.stop()
 
     asyncio.run(main())

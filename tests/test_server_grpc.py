@@ -298,3 +298,98 @@ def test_a_non_finite_chunk_is_never_sent(server, stub, bundle):
     assert info.value.code() == grpc.StatusCode.OUT_OF_RANGE and "not finite" in info.value.details()
     assert "csp_nonfinite_chunks_total 1.0" in engine.metrics.render().decode()
     assert stub.Infer(obs_msg(bundle), timeout=5).stage == pb.FINAL
+
+
+def test_health_is_not_serving_while_loading_and_once_stop_begins(bundle):
+    """Over the wire: NOT_SERVING (and UNAVAILABLE calls) while the model loads, SERVING when
+    ready, and never SERVING again once the real stop() has begun."""
+    import asyncio
+
+    from csp_server.app import ServerApp
+
+    not_serving = health_pb2.HealthCheckResponse.NOT_SERVING
+
+    async def main():
+        app = ServerApp(config(bundle))
+        original_load = app.engine.load
+        loop = asyncio.get_running_loop()
+        loaded, release = asyncio.Event(), asyncio.Event()
+
+        def slow_load():
+            loop.call_soon_threadsafe(loaded.set)
+            asyncio.run_coroutine_threadsafe(release.wait(), loop).result(10)
+            original_load()
+
+        app.engine.load = slow_load
+        start = asyncio.create_task(app.start())
+        await asyncio.wait_for(loaded.wait(), 10)
+        ch = grpc.aio.insecure_channel(app.endpoints["grpc"].removeprefix("grpc://"))
+        health = health_pb2_grpc.HealthStub(ch)
+        for name in ("", "csp.v1.PolicyService"):
+            resp = await health.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
+            assert resp.status == not_serving, name
+        with pytest.raises(grpc.aio.AioRpcError) as info:
+            await pb_grpc.PolicyServiceStub(ch).GetSpec(pb.GetSpecRequest(), timeout=5)
+        assert info.value.code() == grpc.StatusCode.UNAVAILABLE and "not loaded yet" in info.value.details()
+        release.set()
+        await start
+        resp = await health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+        assert resp.status == health_pb2.HealthCheckResponse.SERVING
+
+        # hold one request in flight so stop() is still draining while we look
+        gate = threading.Event()
+        original_run = app.engine._run_batch
+        app.engine._run_batch = lambda batch: (gate.wait(10), original_run(batch))
+        stub = pb_grpc.PolicyServiceStub(ch)
+        inflight = asyncio.ensure_future(stub.Infer(obs_msg(bundle), timeout=20))
+        await asyncio.sleep(0.2)
+        stopping = asyncio.create_task(app.stop())
+        await asyncio.sleep(0.2)
+        assert app._stopping and not stopping.done()
+        try:
+            resp = await health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+            assert resp.status == not_serving
+        except grpc.aio.AioRpcError as exc:  # the listener may already refuse new calls
+            assert exc.code() == grpc.StatusCode.UNAVAILABLE
+        for name in ("", "csp.v1.PolicyService"):  # what the health servicer holds now
+            resp = await app.grpc.health.Check(health_pb2.HealthCheckRequest(service=name), None)
+            assert resp.status == not_serving, name
+        gate.set()
+        assert (await inflight).stage == pb.FINAL  # in-flight work still finishes
+        await stopping
+        await ch.close()
+
+    asyncio.run(main())
+
+
+def test_max_message_mb_bounds_messages_and_tensors(bundle, stub):
+    """--max-message-mb: a message over it is RESOURCE_EXHAUSTED at the gRPC layer, a tensor
+    that claims more bytes than it is INVALID_ARGUMENT from the codec; the server goes on."""
+    default_stub = stub
+    with (
+        ServerThread(config(bundle, max_message_mb=0.02)) as srv,  # 20 KiB
+        grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch,
+    ):
+        small = pb_grpc.PolicyServiceStub(ch)
+        assert small.Infer(obs_msg(bundle), timeout=5).stage == pb.FINAL
+        big = obs_msg(bundle)
+        big.instruction = "x" * 30_000  # over-long: more than the whole message may be
+        with pytest.raises(grpc.RpcError) as info:
+            small.Infer(big, timeout=5)
+        assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        claim = obs_msg(bundle)
+        t = claim.state["robot0_eef_pos"]
+        del t.shape[:]
+        t.shape.extend([8000])  # 32 000 bytes of float32 claimed in a small message
+        with pytest.raises(grpc.RpcError) as info:
+            small.Infer(claim, timeout=5)
+        assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert (
+            "state.robot0_eef_pos" in info.value.details()
+            and "exceeds the limit of 20971" in info.value.details()
+        )
+        assert small.Infer(obs_msg(bundle), timeout=5).stage == pb.FINAL  # still serving
+    # the default (32 MiB) server: the same tensor is within the limit, refused for its bytes only
+    with pytest.raises(grpc.RpcError) as info:
+        default_stub.Infer(claim, timeout=5)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "needs 32000" in info.value.details()

@@ -1,6 +1,7 @@
 """HTTP transport: liveness, readiness (only after load + warm-up), metrics, spec, token."""
 
 import asyncio
+import threading
 
 import grpc
 import httpx
@@ -12,6 +13,7 @@ from csp_protos.codec import make_observation
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.app import ServerApp
 from csp_server.config import ServerConfig
+from csp_server.engine import InferRequest
 
 
 @pytest.fixture(scope="module")
@@ -77,10 +79,22 @@ def test_readyz_is_503_until_the_model_is_warm_and_after_shutdown_starts(bundle)
             release.set()
             await start
             assert (await http.get("/readyz")).status_code == 200
-            app._stopping = True  # what stop() does first
+            # the real stop(), held open by one request in flight: HTTP stops last, so the
+            # probe can see readiness go false while the engine drains
+            gate = threading.Event()
+            run_batch = app.engine._run_batch
+            app.engine._run_batch = lambda batch: (gate.wait(10), run_batch(batch))
+            state, _ = sample_inputs(app.engine.manifest)
+            req = app.engine.submit(InferRequest(state, app.engine.language.embed("press the C key")))
+            await asyncio.sleep(0.1)
+            stopping = asyncio.create_task(app.stop())
+            await asyncio.sleep(0.1)
+            assert not stopping.done()
             assert (await http.get("/readyz")).status_code == 503
-        app._stopping = False
-        await app.stop()
+            assert (await http.get("/livez")).status_code == 200  # alive while draining
+            gate.set()
+            await req.final
+            await stopping
 
     asyncio.run(main())
 
