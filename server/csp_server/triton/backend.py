@@ -30,7 +30,7 @@ Per call:
 * **Circuit breaker per host.** A connection failure opens it at once, repeated deadline
   failures after ``breaker_failures``; open, the host gets no traffic for ``breaker_open_s``
   (doubling up to ``breaker_max_open_s`` while it keeps failing); then the health thread
-  probes it (``is_server_ready`` and the repository index) and, when ready, lets one real
+  probes it (``is_server_live`` and the repository index) and, when ready, lets one real
   request through (half-open); its success closes the breaker.
 * **One version per chunk.** The high stage runs on the model version the low stage answered
   with (same host when it can; another host only with that version), never "latest", so a
@@ -40,7 +40,8 @@ Per call:
   :func:`csp_server.triton.repository.decode_fingerprint`); a mismatch takes the host out
   with a logged reason, since the gateway decodes with its own bundle.
 
-Health: a thread probes every host every ``probe_interval_s``; :meth:`healthy` is true while
+Health: a thread probes every host every ``probe_interval_s`` (live, and every model READY in
+the repository index); :meth:`healthy` is true while
 at least one host is routable, and the server's ``/readyz`` follows it.
 
 Metrics (the server's registry, so they appear on its ``/metrics``): ``csp_triton_up``,
@@ -56,7 +57,7 @@ import itertools
 import logging
 import threading
 import time
-from collections.abc import Collection, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,7 +195,8 @@ class _Host:
     open_s: float = 1.0
     in_flight: int = 0
     reason: str = "not probed yet"
-    versions: dict[str, str] = field(default_factory=dict)  # model -> READY version
+    versions: dict[str, str] = field(default_factory=dict)  # model -> newest READY version
+    ready: dict[str, set[str]] = field(default_factory=dict)  # model -> every READY version
     # (model, version) -> None when built from this bundle, else the reason it was not
     verdicts: dict[tuple[str, str], str | None] = field(default_factory=dict)
     # (model, version) -> the csp_model_version parameter of that model
@@ -347,6 +349,10 @@ class TritonBackend:
         pinned = role == "high" and chunk.host is not None
         version = chunk.version if pinned else ""
         prefer = chunk.host if pinned else None
+        # The low stage of a chunk goes to a version its high stage has too: while a host
+        # reloads, its models switch versions one by one (low may still be at 1, high at 2).
+        pair = (model, self.models["high"]) if role == "low" and "high" in self.models else None
+        accept = (lambda h: _common_version(h, pair) is not None) if pair else None
         names = self._io[role][0]
         arrays = [np.ascontiguousarray(feeds[n]) for n in names]
         tried: list[_Host] = []
@@ -356,17 +362,18 @@ class TritonBackend:
             if budget <= 0:
                 errors.append("deadline passed")
                 break
-            host = self._acquire(exclude=tried, prefer=prefer)
+            host = self._acquire(exclude=tried, prefer=prefer, accept=accept)
             if host is None:
                 break
+            ask = (_common_version(host, pair) or "") if pair else version
             if tried:
                 self.metrics.failovers.labels(tried[-1].addr).inc()
                 chunk.failovers += 1
                 log.warning("triton: %s failed, %s retried on %s", tried[-1].addr, model, host.addr)
             try:
-                outs, got = self._call(host, model, names, arrays, outputs, version, budget)
+                outs, got = self._call(host, model, names, arrays, outputs, ask, budget)
             except CallError as exc:
-                self._failed(host, exc)
+                self._failed(host, exc, pinned=bool(ask))
                 tried.append(host)
                 errors.append(f"{host.addr}: {exc}")
                 if not exc.retryable:
@@ -439,9 +446,13 @@ class TritonBackend:
             ]
 
     # -- routing and the breaker -------------------------------------------------------------------
-    def _acquire(self, exclude: Sequence[_Host], prefer: _Host | None) -> _Host | None:
+    def _acquire(
+        self, exclude: Sequence[_Host], prefer: _Host | None, accept: Callable[[_Host], bool] | None = None
+    ) -> _Host | None:
         with self._lock:
-            cands = [h for h in self.hosts if h not in exclude and h.routable()]
+            cands = [
+                h for h in self.hosts if h not in exclude and h.routable() and (accept is None or accept(h))
+            ]
             if not cands:
                 return None
             if prefer is not None and prefer in cands:
@@ -467,8 +478,10 @@ class TritonBackend:
                 host.open_s = self.options.breaker_open_s
         self._publish(host)
 
-    def _failed(self, host: _Host, exc: CallError) -> None:
+    def _failed(self, host: _Host, exc: CallError, pinned: bool = False) -> None:
         self.metrics.errors.labels(host.addr, exc.code).inc()
+        if exc.model_level and pinned:
+            return  # the host is fine; it no longer (or not yet) has the chunk's pinned version
         with self._lock:
             host.reason = str(exc)[:300]
             if exc.model_level:
@@ -574,24 +587,32 @@ class TritonBackend:
 
     # -- health -------------------------------------------------------------------------------------
     def _probe(self, host: _Host) -> None:
-        """Ready server and every model ready (the repository index, one call); new versions checked."""
+        """Live server and every model this gateway uses ready (the repository index: one call
+        for all models and versions); each newly served version checked against the bundle.
+
+        Not ``is_server_ready``: with Triton's default strict readiness a server reloading a
+        model (a new version, or any other model in its repository) is "not ready" while our
+        models are still READY and serving; that must not take the host out.
+        """
         timeout = self.options.probe_timeout_s
         try:
-            ready = host.client.is_server_ready(client_timeout=timeout)
+            ready = host.client.is_server_live(client_timeout=timeout)
             index = host.client.get_model_repository_index(as_json=True, client_timeout=timeout)
         except Exception as exc:
             ok, why = False, _short(exc)
         else:
-            loaded = {}
+            loaded: dict[str, str] = {}
+            ready_sets: dict[str, set[str]] = {}
             for m in index.get("models", []):
                 if m.get("state") == "READY":
                     v = m.get("version", "")
+                    ready_sets.setdefault(m["name"], set()).add(v)
                     if m["name"] not in loaded or int(v or 0) > int(loaded[m["name"]] or 0):
                         loaded[m["name"]] = v
             missing = [m for m in self.models.values() if m not in loaded]
             ok = bool(ready) and not missing
             why = (
-                "server not ready"
+                "server not live"
                 if not ready
                 else f"models not ready: {', '.join(missing)}"
                 if missing
@@ -605,6 +626,7 @@ class TritonBackend:
                         break
                     self.metrics.version.labels(host.addr, m).set(int(loaded[m] or 0))
                 host.versions = loaded
+                host.ready = ready_sets
         with self._lock:
             was = (host.up, host.state)
             if ok:
@@ -665,6 +687,13 @@ class TritonBackend:
         log.info(
             "triton: %d host(s), ready: %s; models %s", len(self.hosts), [h.addr for h in ready], self.models
         )
+
+
+def _common_version(host: _Host, models: tuple[str, str]) -> str | None:
+    """The newest version READY for both models on the host (as of its last probe)."""
+    a, b = (host.ready.get(m, set()) for m in models)
+    common = a & b
+    return max(common, key=lambda v: int(v or 0)) if common else None
 
 
 def _short(exc: BaseException) -> str:

@@ -152,7 +152,7 @@ def graph_io(
     """
     from csp_core.onnx_sessions import open_session
 
-    sess = open_session(path, shared_pool=False, intra_op_threads=1)
+    sess = open_session(path, intra_op_threads=1)  # shared pool: also fine inside a server process
 
     def conv(args: Any) -> list[tuple[str, str, list[int]]]:
         out = []
@@ -357,10 +357,15 @@ def write_repository(
             names["stages"], names["low"], names["high"], ios["low"], ios["high"], version, opts, params
         )
     files: list[str] = []
-    for r, cfg in configs.items():
+    # A Triton polling the repository must never see half a version: each version directory
+    # is filled under a name Triton ignores (not an integer), then renamed; configs last.
+    for r in configs:
         mdir = repo / names[r]
-        vdir = mdir / str(version)
-        vdir.mkdir(parents=True, exist_ok=False)
+        final = mdir / str(version)
+        vdir = mdir / f".{version}.tmp"
+        if vdir.exists():
+            shutil.rmtree(vdir)
+        vdir.mkdir(parents=True)
         if r != "stages":
             graph = manifest.graphs[r]
             if opts.kind == "onnxruntime":
@@ -368,6 +373,9 @@ def write_repository(
             else:
                 _copy_graph(bundle, graph, vdir, Path(graph).name)
                 shutil.copyfile(_PYTHON_MODEL, vdir / "model.py")
+        os.replace(vdir, final)
+    for r, cfg in configs.items():
+        mdir = repo / names[r]
         text = config_text(cfg)
         parse_config(text)  # what Triton will parse: fail here, not on the GPU host
         tmp = mdir / ".config.pbtxt.tmp"

@@ -1,0 +1,301 @@
+"""The gateway's Triton backend against fake Triton clients: routing, retry, breaker, versions.
+
+Fast and deterministic: each fake host computes with the bundle's real graphs in onnxruntime
+(so the runtime's I/O checks and decoding run for real) and can be told to fail. The same
+behaviour against real ``tritonserver`` processes is in ``test_triton_gateway.py``.
+"""
+
+import time
+from types import SimpleNamespace
+from typing import ClassVar
+
+import numpy as np
+import pytest
+from support import FixtureConfig, build_bundle, sample_inputs
+
+grpcclient = pytest.importorskip(
+    "tritonclient.grpc",
+    reason="needs tritonclient (pip install --no-deps -c constraints/dev.txt tritonclient)",
+)
+
+from csp_core.bundle import load_language_table, read_manifest  # noqa: E402
+from csp_core.cli import UsageError  # noqa: E402
+from csp_core.onnx_backend import OnnxRuntimeBackend  # noqa: E402
+from csp_core.runtime import BundleRuntime  # noqa: E402
+from csp_server.errors import ServeError  # noqa: E402
+from csp_server.triton.backend import CLOSED, HALF_OPEN, OPEN, parse_engine_url  # noqa: E402
+from csp_server.triton.backend import triton_backend_factory as factory  # noqa: E402
+from csp_server.triton.repository import decode_fingerprint  # noqa: E402
+
+ROLES = {"csp_low": "low", "csp_high": "high", "csp_fused": "fused"}
+
+
+class FakeHost:
+    """What one Triton server would answer; ``fail`` holds gRPC codes for the next infer calls."""
+
+    def __init__(self, bundle, fingerprint, version="1", model_version="fixture-1"):
+        m = read_manifest(bundle)
+        self.ort = OnnxRuntimeBackend(bundle, m, ["low", "high", "fused"], intra_op_threads=1)
+        self.fingerprint = fingerprint
+        self.version = version
+        self.model_version = model_version
+        self.up = True
+        self.fail: list[str] = []
+        self.calls: list[tuple[str, str]] = []  # (model, requested version)
+
+
+def _err(code, msg):
+    return grpcclient.InferenceServerException(msg, status=f"StatusCode.{code}")
+
+
+class FakeClient:
+    hosts: ClassVar[dict] = {}
+
+    def __init__(self, url, channel_args=None):
+        self.h = self.hosts[url]
+
+    def close(self):
+        pass
+
+    def _reach(self):
+        if not self.h.up:
+            raise _err("UNAVAILABLE", "failed to connect to all addresses")
+
+    def is_server_live(self, client_timeout=None):
+        self._reach()
+        return True
+
+    def get_model_repository_index(self, as_json=False, client_timeout=None):
+        self._reach()
+        return {"models": [{"name": n, "version": self.h.version, "state": "READY"} for n in ROLES]}
+
+    def get_model_config(self, model, model_version="", as_json=False, client_timeout=None):
+        self._reach()
+        params = {"csp_fingerprint": self.h.fingerprint, "csp_model_version": self.h.model_version}
+        return {
+            "config": {
+                "max_batch_size": 16,
+                "instance_group": [{"kind": "KIND_CPU", "count": 1}],
+                "parameters": {k: {"string_value": v} for k, v in params.items()},
+            }
+        }
+
+    def get_model_metadata(self, model, model_version="", as_json=False, client_timeout=None):
+        self._reach()
+        ins, outs = self.h.ort.io(ROLES[model])
+        return {"inputs": [{"name": n} for n in ins], "outputs": [{"name": n} for n in outs]}
+
+    def infer(self, model, inputs, model_version="", outputs=None, client_timeout=None, timeout=None, **kw):
+        self._reach()
+        self.h.calls.append((model, model_version))
+        if self.h.fail:
+            raise _err(self.h.fail.pop(0), "injected")
+        if model_version and model_version != self.h.version:
+            raise _err(
+                "UNAVAILABLE", f"Request for unknown model: '{model}' version {model_version} is not found"
+            )
+        from tritonclient.utils import triton_to_np_dtype
+
+        feeds = {
+            i.name(): np.frombuffer(i._get_content(), dtype=triton_to_np_dtype(i.datatype())).reshape(
+                i.shape()
+            )
+            for i in inputs
+        }
+        names = [o.name() for o in outputs]
+        arrays = dict(zip(names, self.h.ort.run(ROLES[model], names, feeds), strict=True))
+        response = SimpleNamespace(model_version=self.h.version)
+        return SimpleNamespace(as_numpy=arrays.__getitem__, get_response=lambda: response)
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bundle")
+    build_bundle(d, FixtureConfig(hidden=32))
+    return d
+
+
+@pytest.fixture
+def fleet(bundle, monkeypatch):
+    """Two fake hosts a and b built from the bundle; returns (hosts, make_runtime)."""
+    m = read_manifest(bundle)
+    fp = decode_fingerprint(m, load_language_table(bundle, m))
+    hosts = {"a:8001": FakeHost(bundle, fp), "b:8001": FakeHost(bundle, fp)}
+    monkeypatch.setattr(FakeClient, "hosts", hosts)
+    monkeypatch.setattr(grpcclient, "InferenceServerClient", FakeClient)
+    made = []
+
+    def runtime(url="triton://a:8001,triton://b:8001?probe_interval_s=0.05&breaker_open_s=0.2", graph=None):
+        rt = BundleRuntime(bundle, graph=graph, backend=factory(url))
+        made.append(rt)
+        return rt
+
+    yield hosts, runtime
+    for rt in made:
+        rt.close()
+
+
+def feeds_of(rt, seed=0):
+    state, _ = sample_inputs(rt.manifest, seed)
+    return rt.feeds(state, "press the C key")[0]
+
+
+def test_engine_url_parsing():
+    o = parse_engine_url("triton://gpu-a:8001,triton://10.0.0.2:8001/peg?timeout_s=2&inflight=4")
+    assert o.hosts == ["gpu-a:8001", "10.0.0.2:8001"] and o.name == "peg"
+    assert o.timeout_s == 2.0 and o.inflight == 4
+    assert parse_engine_url("triton://[::1]:8001").hosts == ["[::1]:8001"]
+    for bad in ("http://a:8001", "triton://a", "triton://a:8001,triton://a:8001", "triton://a:1?nope=1", ""):
+        with pytest.raises(UsageError):
+            parse_engine_url(bad)
+    with pytest.raises(UsageError, match="different models"):
+        parse_engine_url("triton://a:1/x,triton://b:1/y")
+
+
+def test_results_match_local_onnxruntime_and_carry_the_triton_version(bundle, fleet):
+    _, runtime = fleet
+    rt = runtime()
+    local = BundleRuntime(bundle, threads=1)
+    feeds = feeds_of(rt)
+    for path in ("fused", "stages"):
+        np.testing.assert_allclose(
+            rt.infer(*sample_inputs(rt.manifest)[:1], "press the C key", graph=path).actions,
+            local.infer(*sample_inputs(rt.manifest)[:1], "press the C key", graph=path).actions,
+            atol=1e-6,
+        )
+    with rt.backend.batch_context() as chunk:
+        rt.run_fused(feeds)
+    assert chunk.model_version == "fixture-1@1"
+    assert rt.backend.loaded_providers() == ["Triton KIND_CPU"] and not rt.backend.gpu_loaded()
+    assert rt.backend.max_inflight == 4 and rt.backend.max_batch == 16
+
+
+def test_least_outstanding_routing_alternates_and_avoids_the_busy_host(fleet):
+    hosts, runtime = fleet
+    rt = runtime()
+    feeds = feeds_of(rt)
+    for _ in range(4):
+        rt.run_fused(feeds)
+    assert len(hosts["a:8001"].calls) == 2 and len(hosts["b:8001"].calls) == 2  # ties rotate
+    busy = rt.backend._acquire(exclude=[], prefer=None)  # one call outstanding on some host
+    other = next(h for h in rt.backend.hosts if h is not busy)
+    before = len(hosts[other.addr].calls)
+    rt.run_fused(feeds)
+    assert len(hosts[other.addr].calls) == before + 1
+    rt.backend._release(busy)
+
+
+def test_unavailable_host_fails_over_once_and_its_breaker_opens(fleet):
+    hosts, runtime = fleet
+    rt = runtime()
+    feeds = feeds_of(rt)
+    b = rt.backend
+    first = next(h for h in b.hosts if h.addr == "a:8001")
+    hosts["a:8001"].fail = ["UNAVAILABLE"]
+    rt.run_fused(feeds)  # ties rotate: one of these two calls lands on a first, and fails over
+    out = rt.run_fused(feeds)
+    assert np.isfinite(out.actions).all()
+    assert b.metrics.failovers.labels(first.addr)._value.get() == 1
+    assert first.state == OPEN and b.healthy()
+    calls = len(hosts[first.addr].calls)
+    for _ in range(5):  # open: no traffic, no more failovers
+        rt.run_fused(feeds)
+    assert len(hosts[first.addr].calls) == calls
+    assert sum(b.metrics.failovers.labels(h.addr)._value.get() for h in b.hosts) == 1
+    # the host comes back: the health thread half-opens it, one trial request closes it
+    deadline = time.monotonic() + 5
+    while first.state == OPEN and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert first.state == HALF_OPEN
+    for _ in range(3):
+        rt.run_fused(feeds)
+    assert first.state == CLOSED and len(hosts[first.addr].calls) > calls
+
+
+def test_every_host_down_is_a_clear_unavailable_and_not_healthy(fleet):
+    hosts, runtime = fleet
+    rt = runtime()
+    feeds = feeds_of(rt)
+    for h in hosts.values():
+        h.up = False
+    with pytest.raises(ServeError) as err:
+        rt.run_fused(feeds)
+    assert err.value.code == "UNAVAILABLE"
+    assert "a:8001" in str(err.value) and "b:8001" in str(err.value)
+    assert not rt.backend.healthy()
+    assert "breaker open" in rt.backend.unhealthy_reason()
+    for h in hosts.values():
+        h.up = True
+    deadline = time.monotonic() + 5
+    while not rt.backend.healthy() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert rt.backend.healthy()
+    assert np.isfinite(rt.run_fused(feeds).actions).all()
+
+
+def test_high_stage_stays_on_the_low_stage_version(fleet):
+    hosts, runtime = fleet
+    rt = runtime(graph="stages")
+    feeds = feeds_of(rt)
+    with rt.backend.batch_context() as chunk:
+        coeff_low, _ = rt.run_low(feeds)
+        low_host = chunk.host
+        # between the stages: the low stage's host dies, the other one hot-reloaded to version 2
+        hosts[low_host.addr].fail = ["UNAVAILABLE"]
+        other = next(h for h in rt.backend.hosts if h is not low_host)
+        hosts[other.addr].version = "2"
+        with pytest.raises(ServeError, match="version 1"):
+            rt.run_high(dict(feeds), coeff_low)
+    assert hosts[other.addr].calls[-1] == ("csp_high", "1")  # asked for version 1, never latest
+    hosts[other.addr].version = "1"
+    with rt.backend.batch_context() as chunk:
+        coeff_low, _ = rt.run_low(feeds)
+        rt.run_high(dict(feeds), coeff_low)
+    assert chunk.model_version == "fixture-1@1"
+
+
+def test_a_host_serving_another_bundle_is_taken_out(bundle, fleet):
+    hosts, runtime = fleet
+    hosts["b:8001"].fingerprint = "0123456789abcdef"  # written from a different bundle
+    rt = runtime()
+    b = rt.backend
+    host_b = next(h for h in b.hosts if h.addr == "b:8001")
+    assert not host_b.compatible and "not written from this bundle" in host_b.reason
+    feeds = feeds_of(rt)
+    for _ in range(4):
+        rt.run_fused(feeds)
+    assert not hosts["b:8001"].calls and len(hosts["a:8001"].calls) == 4
+
+
+def test_deadlines_bound_the_attempts_and_invalid_argument_is_not_retried(fleet):
+    hosts, runtime = fleet
+    rt = runtime()
+    feeds = feeds_of(rt)
+    with (
+        rt.backend.batch_context(time.monotonic() - 0.01, time.monotonic() - 0.01),
+        pytest.raises(ServeError) as err,
+    ):
+        rt.run_fused(feeds)
+    assert err.value.code == "DEADLINE_EXCEEDED"
+    assert not any(h.calls for h in hosts.values())
+    for h in hosts.values():
+        h.fail = ["INVALID_ARGUMENT"]
+    with pytest.raises(ServeError) as err:
+        rt.run_fused(feeds)
+    assert err.value.code == "INTERNAL"
+    assert sum(len(h.calls) for h in hosts.values()) == 1  # not retried on the other host
+
+
+def test_deadline_failures_open_the_breaker_after_the_threshold(fleet):
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001?breaker_failures=2&probe_interval_s=10")
+    feeds = feeds_of(rt)
+    host = rt.backend.hosts[0]
+    hosts["a:8001"].fail = ["DEADLINE_EXCEEDED"]
+    with pytest.raises(ServeError) as err:
+        rt.run_fused(feeds)
+    assert err.value.code == "DEADLINE_EXCEEDED" and host.state == CLOSED and host.failures == 1
+    hosts["a:8001"].fail = ["DEADLINE_EXCEEDED"]
+    with pytest.raises(ServeError):
+        rt.run_fused(feeds)
+    assert host.state == OPEN and not rt.backend.healthy()
