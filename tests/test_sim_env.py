@@ -229,6 +229,14 @@ def test_render_shapes() -> None:
             assert img.shape == (64, 64, 3) and img.dtype.name == "uint8", (key, img.shape, img.dtype)
             assert img.std() > 1.0, key
         assert env.render("agentview").shape == (64, 64, 3)
+        assert env.render_supersample == 2
+        # supersampling: the frame is the 2x2 block mean of a 128 px render without MSAA
+        import numpy as np
+        from csp_sim.cameras import CameraRenderer
+        env.model.vis.quality.offsamples = 0
+        big = CameraRenderer(env.model, 128).render(env.data, "agentview").astype(int)
+        want = (big.reshape(64, 2, 64, 2, 3).sum(axis=(1, 3)) + 2) // 4
+        assert np.abs(want - env.render("agentview").astype(int)).max() <= 1
         env.close()
         print("RENDER_OK")
         """

@@ -132,3 +132,22 @@ def test_export_takes_uint8_frames_at_the_trained_size_and_matches_torch(vision_
     with torch.no_grad():
         ref = policy.to_actions(policy(state, images, policy.language(torch.zeros(2, dtype=torch.long))))
     assert np.max(np.abs(a1 - ref.numpy())) <= 1e-4
+
+
+def test_resume_from_pixels_continues_exactly(tmp_path):
+    cams = write_camera_demos(tmp_path)
+
+    def req(out, **kw):
+        return TrainRequest(
+            [str(cams)], "time_chunk", 8, tmp_path / out, config="tiny", steps=6,
+            obs_keys=obs_preset("vision"), language="learned", show_progress=False,
+            overrides={"aug_shift": 2, "loader_workers": 1, "checkpoint_every": 3}, **kw,
+        )  # fmt: skip
+
+    train(req("straight"))
+    train(req("resumed", stop_after=3))
+    train(req("resumed", resume=True))
+    a, _ = load_policy(tmp_path / "straight")
+    b, _ = load_policy(tmp_path / "resumed")
+    for (k, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
+        assert torch.equal(x, y), k
