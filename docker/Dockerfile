@@ -1,5 +1,6 @@
 # syntax=docker/dockerfile:1
-# csp-server on CPU: onnxruntime, gRPC, Zenoh, HTTP; no torch, no mujoco.
+# csp-server on CPU: onnxruntime, gRPC, Zenoh, HTTP; no torch, no mujoco. With the Triton client
+# (extra "triton") the same image is the fleet's gateway: CSP_SERVER_ENGINE=triton://HOST:8001.
 # Build from the repository root:  docker build -f docker/Dockerfile -t csp-server .
 # (or `docker compose up server`, see docker/compose.yaml).
 
@@ -12,20 +13,25 @@ COPY pyproject.toml setup.py README.md ./
 COPY constraints/ constraints/
 COPY core/ core/
 COPY protos/csp/ protos/csp/
-COPY protos/csp_protos/__init__.py protos/csp_protos/_generate.py protos/csp_protos/codec.py protos/csp_protos/
-COPY protos/csp_protos/v1/__init__.py protos/csp_protos/v1/
+# the whole package (keys, reply_auth, zenoh_config, ...); generated *_pb2* files are kept out
+# by the .dockerignore and built in the image
+COPY protos/csp_protos/ protos/csp_protos/
 COPY server/ server/
 COPY client/ client/
 COPY sim_robot/ sim_robot/
 COPY training/ training/
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --upgrade pip \
- && /opt/venv/bin/pip install -c constraints/dev.txt ".[server]" \
- && /opt/venv/bin/python -c "import csp_protos.v1.policy_pb2_grpc, csp_server.cli, onnxruntime" \
+ && /opt/venv/bin/pip install -c constraints/dev.txt ".[server,triton]" \
+ && /opt/venv/bin/python -c "import csp_protos.v1.policy_pb2_grpc, csp_server.app, csp_server.triton.backend, onnxruntime, tritonclient.grpc" \
  && ! /opt/venv/bin/python -c "import torch" 2>/dev/null
 
 FROM python:3.11-slim
-RUN useradd --uid 10001 --create-home csp
+# A numeric user (Kubernetes' runAsNonRoot needs one); /data is the working directory, writable
+# for --record/--video by this user and by any other uid compose's `user:` sets (sticky, like /tmp)
+RUN groupadd --gid 10001 csp \
+ && useradd --uid 10001 --gid 10001 --create-home csp \
+ && mkdir -p /data && chown 10001:10001 /data && chmod 1777 /data
 COPY --from=build /opt/venv /opt/venv
 # Inside the container the server must listen on all interfaces; compose publishes the
 # ports on the host's loopback only. Every setting can be overridden with CSP_SERVER_*.
@@ -36,9 +42,10 @@ ENV PATH=/opt/venv/bin:$PATH \
     CSP_SERVER_HTTP=0.0.0.0:8000 \
     CSP_SERVER_OPENPI=0.0.0.0:8001 \
     CSP_SERVER_ZENOH_LISTEN=tcp/0.0.0.0:7447
-USER csp
+WORKDIR /data
+USER 10001:10001
 EXPOSE 50051 8000 8001 7447
 STOPSIGNAL SIGTERM
 HEALTHCHECK --interval=5s --timeout=3s --start-period=60s --retries=5 \
-  CMD ["python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status == 200 else 1)"]
+  CMD ["python", "-c", "import os, sys, urllib.request as u; port = os.environ.get('CSP_SERVER_HTTP', '0.0.0.0:8000').rpartition(':')[2]; no_proxy = u.build_opener(u.ProxyHandler({})); sys.exit(0 if no_proxy.open(f'http://127.0.0.1:{port}/readyz', timeout=2).status == 200 else 1)"]
 ENTRYPOINT ["csp-server"]
