@@ -151,3 +151,24 @@ def test_resume_from_pixels_continues_exactly(tmp_path):
     b, _ = load_policy(tmp_path / "resumed")
     for (k, x), y in zip(a.state_dict().items(), b.state_dict().values(), strict=True):
         assert torch.equal(x, y), k
+
+
+@pytest.mark.parametrize("k", [16, 64])
+def test_paper_vision_config_builds_at_the_paper_chunks(k):
+    from csp_core.contract import ObservationField
+    from csp_training.normalization import compute_normalization
+    from csp_training.policy import Policy, PolicyMeta
+
+    cfg = load_config("paper_vision")
+    fields = [
+        ObservationField(c, (128, 128, 3), "uint8") for c in ("agentview_image", "robot0_eye_in_hand_image")
+    ]
+    fields += [ObservationField("robot0_eef_pos", (3,)), ObservationField("robot0_gripper_qpos", (2,))]
+    rng = np.random.default_rng(0)
+    norm = compute_normalization(rng.normal(size=(50, 5)), rng.normal(size=(50, k, 7)), list(range(6)))
+    meta = PolicyMeta("csp", k, k // 4, 7, list(range(6)), fields, ["go"], "learned", 64, True)
+    policy = Policy(meta, cfg, norm).eval()
+    x = [torch.zeros((1, 128, 128, 3), dtype=torch.uint8)] * 2
+    with torch.no_grad():
+        out = policy(torch.zeros(1, 5), x, policy.language(torch.zeros(1, dtype=torch.long)))
+    assert policy.to_actions(out).shape == (1, k, 7)

@@ -442,7 +442,6 @@ def train(req: TrainRequest) -> TrainResult:
                 state, lang_id = b["state"].to(device, non_blocking=True), b["lang_id"].to(device)
                 images = [x.to(device, non_blocking=True) for x in b["images"]]
                 tgt = {k: v.to(device, non_blocking=True) for k, v in b["targets"].items()}
-                idx = b["lang_id"]  # only its length is used below
             else:
                 assert train_t is not None
                 idx = batches(step)[rank::world]
@@ -462,7 +461,7 @@ def train(req: TrainRequest) -> TrainResult:
             if not np.isfinite(value):
                 raise TrainError(f"loss became {value} at step {step} (lower the learning rate?)")
             train_seconds += time.perf_counter() - t0
-            samples += len(idx) * world
+            samples += int(lang_id.shape[0]) * world
             window = ([*window, value])[-cfg.log_every :]
             done = step + 1
             if done % cfg.log_every == 0 or done == end:
