@@ -23,7 +23,7 @@ from csp_core.formats.convert import (
 )
 from csp_core.formats.lerobot import LeRobotDataset, LeRobotFormatError, LeRobotWriter
 from csp_core.formats.video import VideoReader
-from tests.support.demo_data import ENV_ARGS, write_hdf5
+from support.demo_data import ENV_ARGS, write_hdf5
 
 # lerobot.datasets.utils.DatasetInfo: every field of meta/info.json (v3.0)
 INFO_KEYS = {

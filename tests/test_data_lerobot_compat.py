@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from csp_core.formats.convert import hdf5_to_lerobot
-from tests.support.demo_data import write_hdf5
+from support.demo_data import write_hdf5
 
 lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
 torch = pytest.importorskip("torch")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from csp_core.formats.video import VideoError, VideoReader, VideoWriter, probe_video, read_video, write_video
-from tests.support.demo_data import smooth_frames
+from support.demo_data import smooth_frames
 
 
 def test_h264_yuv420p_faststart_browser_playable(tmp_path):

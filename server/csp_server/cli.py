@@ -142,6 +142,24 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"how long in-flight requests get at shutdown (default {d.grace_s})",
     )
     a("--log-level", choices=["debug", "info", "warning", "error"], help="log level (default info)")
+    a(
+        "--record",
+        metavar="DIR",
+        help="record every observation and reply as MCAP (csp.v1 protobuf; Foxglove, Rerun and"
+        " csp-data replay read it) into rotating files in DIR, off the request path",
+    )
+    a(
+        "--record-max-file-mb",
+        type=float,
+        metavar="MB",
+        help=f"size of one recording file (default {d.record_max_file_mb:g})",
+    )
+    a(
+        "--record-max-total-mb",
+        type=float,
+        metavar="MB",
+        help=f"disk budget of the recordings; the oldest files go (default {d.record_max_total_mb:g})",
+    )
     return p
 
 
@@ -154,19 +172,41 @@ async def _serve(cfg: ServerConfig, as_json: bool) -> int:
     if cfg.gil_switch_ms > 0:
         sys.setswitchinterval(cfg.gil_switch_ms / 1000.0)
     app = ServerApp(cfg)
+    recorder = None
+    if cfg.record:
+        from csp_server.recorder import Recorder
+
+        svc = app.service
+        recorder = Recorder(
+            cfg.record,
+            spec=svc.spec,
+            info={"bundle": str(cfg.bundle), "model_version": app.engine.manifest.model_version},
+            image_keys={f.key for f in svc.policy.observation if f.is_image},
+            max_file_mb=cfg.record_max_file_mb,
+            max_total_mb=cfg.record_max_total_mb,
+        )
+        svc.recorder = recorder
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
-    await app.start()
+    try:
+        await app.start()
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
     logging.getLogger("csp_server").info("%s", app.startup_line())
     if as_json:
         print(json.dumps({"event": "ready", **app.endpoints}), flush=True)
     await stop.wait()
     logging.getLogger("csp_server").info("csp-server: shutting down (in-flight requests finish first)")
     await app.stop()
+    if recorder is not None:
+        recorder.close()
     if as_json:
-        print(json.dumps({"event": "stopped", **app.summary()}), flush=True)
+        extra = {"record": recorder.summary()} if recorder is not None else {}
+        print(json.dumps({"event": "stopped", **app.summary(), **extra}), flush=True)
     return 0
 
 

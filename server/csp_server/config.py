@@ -58,6 +58,9 @@ class ServerConfig:
     grace_s: float = 10.0
     gil_switch_ms: float = 0.5
     log_level: str = "info"
+    record: str | None = None  # directory for MCAP recordings of every observation and reply
+    record_max_file_mb: float = 256.0  # a recording file is closed at this size, the next started
+    record_max_total_mb: float = 4096.0  # the oldest recording files go past this total
 
     def enabled(self, transport: str) -> bool:
         if transport == "zenoh":
@@ -78,6 +81,10 @@ class ServerConfig:
             raise UsageError("--tls-cert and --tls-key go together")
         if self.tls_client_ca and not self.tls_cert:
             raise UsageError("--tls-client-ca (mutual TLS) needs --tls-cert and --tls-key")
+        if self.record and not Path(self.record).is_dir():
+            raise UsageError(f"--record {self.record}: no such directory")
+        if self.record and not 0 < self.record_max_file_mb <= self.record_max_total_mb:
+            raise UsageError("--record-max-file-mb must be > 0 and at most --record-max-total-mb")
         if self.zenoh_mode not in ("peer", "client", "router"):
             raise UsageError(f"--zenoh-mode must be peer, client or router, got {self.zenoh_mode!r}")
         if self.engine.strip().lower() != "local":

@@ -46,6 +46,7 @@ class PolicyService:
         # Zenoh replies are tagged with a key derived from the token (csp_protos.reply_auth).
         self.reply_key = reply_key(token) if token else None
         self._bad_input_log = RateLimitedLog(log)
+        self.recorder: Any = None  # csp_server.recorder.Recorder under --record DIR (set by the CLI)
 
     # -- auth -----------------------------------------------------------------------------------
     @property
@@ -110,17 +111,23 @@ class PolicyService:
             obs = self.schema.decode(msg, self.limits)
             _, lang = self.engine.sessions.touch(msg.session_id or default_session, msg.instruction, msg.tick)
         except Exception as exc:
-            raise as_serve_error(exc) from None
+            err = as_serve_error(exc)
+            if self.recorder is not None:
+                self.recorder.refused(msg, err, default_session)
+            raise err from None
         if msg.timeout_ms:
             budget = time.monotonic() + msg.timeout_ms / 1000.0
             deadline = budget if deadline is None else min(deadline, budget)
-        return InferRequest(
+        req = InferRequest(
             obs,
             lang,
             want_coarse=msg.coarse_first,
             deadline=deadline,
             arrival=time.perf_counter() if arrival is None else arrival,
         )
+        if self.recorder is not None:
+            self.recorder.observed(req, msg, transport, default_session)
+        return req
 
     def prepare_mapping(
         self,
@@ -135,15 +142,25 @@ class PolicyService:
             arrays = self.schema.check_mapping(obs, cast=True)
             _, lang = self.engine.sessions.touch(session_id, instruction, 0)
         except Exception as exc:
-            raise as_serve_error(exc) from None
-        return InferRequest(arrays, lang, arrival=time.perf_counter() if arrival is None else arrival)
+            err = as_serve_error(exc)
+            if self.recorder is not None:
+                self.recorder.refused(None, err, session_id)
+            raise err from None
+        req = InferRequest(arrays, lang, arrival=time.perf_counter() if arrival is None else arrival)
+        if self.recorder is not None:
+            self.recorder.observed_mapping(req, obs, session_id, instruction, transport)
+        return req
 
     async def results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
         """Submit, then yield the coarse chunk (when asked and available) and the final one."""
+        rec = self.recorder
         try:
             self.engine.submit(req)
         except Exception as exc:
-            raise as_serve_error(exc) from None
+            err = as_serve_error(exc)
+            if rec is not None:
+                rec.failed(req, err)
+            raise err from None
         assert req.final is not None
         try:
             if req.coarse is not None:
@@ -153,14 +170,21 @@ class PolicyService:
                     coarse = None  # the final future carries the same error
                 if coarse is not None:
                     self.metrics.latency.labels(transport, "COARSE").observe(coarse.total_ms / 1000.0)
+                    if rec is not None:
+                        rec.replied(req, coarse, self.engine.manifest.model_version)
                     yield coarse
             final = await req.final
         except BaseException as exc:
             req.final.cancel()  # the client is gone or the call was cancelled: drop the work
             if isinstance(exc, Exception):
-                raise as_serve_error(exc) from None
+                err = as_serve_error(exc)
+                if rec is not None:
+                    rec.failed(req, err)
+                raise err from None
             raise
         self.metrics.latency.labels(transport, "FINAL").observe(final.total_ms / 1000.0)
+        if rec is not None:
+            rec.replied(req, final, self.engine.manifest.model_version)
         yield final
 
     async def final(self, req: InferRequest, transport: str) -> ChunkResult:
