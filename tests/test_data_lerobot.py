@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from support.demo_data import ENV_ARGS, write_hdf5
 
 from csp_core.dataset import DatasetError, DatasetFile
 from csp_core.formats.convert import (
@@ -23,7 +24,6 @@ from csp_core.formats.convert import (
 )
 from csp_core.formats.lerobot import LeRobotDataset, LeRobotFormatError, LeRobotWriter
 from csp_core.formats.video import VideoReader
-from support.demo_data import ENV_ARGS, write_hdf5
 
 # lerobot.datasets.utils.DatasetInfo: every field of meta/info.json (v3.0)
 INFO_KEYS = {

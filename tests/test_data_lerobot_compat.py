@@ -15,9 +15,9 @@ import os
 import h5py
 import numpy as np
 import pytest
+from support.demo_data import write_hdf5
 
 from csp_core.formats.convert import hdf5_to_lerobot
-from support.demo_data import write_hdf5
 
 lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
 torch = pytest.importorskip("torch")

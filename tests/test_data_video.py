@@ -6,9 +6,9 @@ from __future__ import annotations
 import av
 import numpy as np
 import pytest
+from support.demo_data import smooth_frames
 
 from csp_core.formats.video import VideoError, VideoReader, VideoWriter, probe_video, read_video, write_video
-from support.demo_data import smooth_frames
 
 
 def test_h264_yuv420p_faststart_browser_playable(tmp_path):

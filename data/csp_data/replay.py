@@ -49,16 +49,22 @@ class Record:
 
 
 def _messages(path: Path) -> Iterator[tuple[str, int, int, Any]]:
+    from google.protobuf.message import DecodeError
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
 
+    from csp_protos.codec import pb
+
+    # parsed with our own csp.v1 classes (the embedded schemas are the same .proto)
+    classes = {f"csp.v1.{n}": getattr(pb, n) for n in ("Observation", "ActionChunk", "Error", "PolicySpec")}
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _schema, channel, message, decoded in reader.iter_decoded_messages():
-                yield channel.topic, message.sequence, message.log_time, decoded
-    except (McapError, OSError, ValueError, EOFError) as exc:
+            for schema, channel, message in make_reader(f).iter_messages():
+                cls = classes.get(schema.name if schema is not None else "")
+                if cls is None:
+                    continue
+                yield channel.topic, message.sequence, message.log_time, cls.FromString(message.data)
+    except (McapError, DecodeError, OSError, ValueError, EOFError) as exc:
         raise CliError(f"{path}: not a readable MCAP recording ({exc})") from None
 
 

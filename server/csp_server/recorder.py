@@ -148,7 +148,8 @@ class Recorder:
         path = self.dir / f"csp-{self._stamp}-{self._file_no:04d}.mcap"
         self._file_no += 1
         self._fh = open(path, "wb")  # noqa: SIM115 - closed in _close
-        self._writer = Writer(self._fh)
+        # chunks are flushed as they fill: small enough that the file size tracks what was written
+        self._writer = Writer(self._fh, chunk_size=max(4096, min(1 << 20, self.max_file // 8)))
         self._files.append(path)
         self._writer.add_metadata("csp", {**self.info, "file_index": str(self._file_no - 1)})
         if self.spec is not None:
