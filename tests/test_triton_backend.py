@@ -40,6 +40,7 @@ class FakeHost:
         self.version = version
         self.model_version = model_version
         self.up = True
+        self.hung = False  # a stopped process: calls get no answer until their deadline
         self.fail: list[str] = []
         self.calls: list[tuple[str, str]] = []  # (model, requested version)
 
@@ -88,6 +89,9 @@ class FakeClient:
     def infer(self, model, inputs, model_version="", outputs=None, client_timeout=None, timeout=None, **kw):
         self._reach()
         self.h.calls.append((model, model_version))
+        if self.h.hung:
+            time.sleep(client_timeout)
+            raise _err("DEADLINE_EXCEEDED", "Deadline Exceeded")
         if self.h.fail:
             raise _err(self.h.fail.pop(0), "injected")
         if model_version and model_version != self.h.version:
@@ -299,3 +303,28 @@ def test_deadline_failures_open_the_breaker_after_the_threshold(fleet):
     with pytest.raises(ServeError):
         rt.run_fused(feeds)
     assert host.state == OPEN and not rt.backend.healthy()
+
+
+def test_a_hung_host_costs_the_hedge_cap_not_the_deadline(fleet):
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001,triton://b:8001?probe_interval_s=10&attempt_floor_s=0.05")
+    feeds = feeds_of(rt)
+    for _ in range(4):  # both hosts have a typical call time now
+        rt.run_fused(feeds)
+    hosts["a:8001"].hung = True
+    worst = 0.0
+    for _ in range(4):
+        with rt.backend.batch_context(time.monotonic() + 2.0, time.monotonic() + 2.0):
+            t0 = time.perf_counter()
+            assert np.isfinite(rt.run_fused(feeds).actions).all()
+            worst = max(worst, time.perf_counter() - t0)
+    assert worst < 0.5  # 50 ms on a, then b; never the 2 s deadline
+    b = rt.backend
+    assert b.metrics.failovers.labels("a:8001")._value.get() >= 1
+    # only one other host: no cap, the call may use its whole deadline
+    hosts["b:8001"].up = False
+    host_b = next(h for h in b.hosts if h.addr == "b:8001")
+    with b._lock:
+        b._open(host_b)
+    host_a = next(h for h in b.hosts if h.addr == "a:8001")
+    assert b._hedged(host_a, 2.0, exclude=[host_a], accept=None) == 2.0

@@ -57,8 +57,7 @@ def test_onnxruntime_repository_parses_and_wires_the_ensemble(bundle, tmp_path, 
         )
         assert (repo / name / "1" / "model.onnx").is_file()
         assert c.max_batch_size == 32 and c.dynamic_batching.max_queue_delay_microseconds == 250
-        assert c.dynamic_batching.default_queue_policy.allow_timeout_override
-        assert c.dynamic_batching.default_queue_policy.timeout_action == mc.ModelQueuePolicy.REJECT
+        assert not c.dynamic_batching.HasField("default_queue_policy")  # opt-in: --queue-timeouts
         (group,) = c.instance_group
         assert (
             group.kind == mc.ModelInstanceGroup.KIND_GPU and list(group.gpus) == [0, 1] and group.count == 2
@@ -103,10 +102,13 @@ def test_python_repository_and_versions(bundle, tmp_path):
     assert main(args) == 0
     assert all((repo / m / "2").is_dir() for m in MODELS)
     assert all(s.model_version == 2 for s in configs(repo)["csp_stages"].ensemble_scheduling.step)
-    # default instance kind: KIND_AUTO (GPU when the host has one)
+    # default instance kind: KIND_AUTO (GPU when the host has one); the queue policy on request
     auto = tmp_path / "auto"
-    assert main(["repo", "--bundle", str(bundle), "--out", str(auto)]) == 0
-    assert configs(auto)["csp_fused"].instance_group[0].kind == mc.ModelInstanceGroup.KIND_AUTO
+    assert main(["repo", "--bundle", str(bundle), "--out", str(auto), "--queue-timeouts"]) == 0
+    fused = configs(auto)["csp_fused"]
+    assert fused.instance_group[0].kind == mc.ModelInstanceGroup.KIND_AUTO
+    policy = fused.dynamic_batching.default_queue_policy
+    assert policy.allow_timeout_override and policy.timeout_action == mc.ModelQueuePolicy.REJECT
 
 
 def test_cli_errors_are_one_line(bundle, tmp_path, capsys):

@@ -20,8 +20,12 @@ Per call:
 * **Deadlines.** The engine opens :meth:`batch_context` with the batch's earliest and latest
   request deadlines. The first attempt may take until the earliest one (every live request is
   worth serving until then); that remaining time is both the gRPC deadline and Triton's own
-  request ``timeout`` (its queue policy rejects work still queued past it). Without deadlines,
-  ``timeout_s``.
+  request ``timeout`` (honoured when the repository has a queue policy, ``csp-triton repo
+  --queue-timeouts``: then Triton rejects work still queued past it). Without deadlines,
+  ``timeout_s``. While another host could take the retry, the first attempt is also capped at
+  ``hedge_factor`` times the host's typical call time (never below ``attempt_floor_s``): a
+  hung host (a stopped process, a dead network path, no RST) costs that cap, not the whole
+  deadline, before the retry elsewhere.
 * **Routing.** Least outstanding requests over the hosts that are up, compatible and whose
   breaker lets traffic through (ties rotate).
 * **Retry once.** On UNAVAILABLE or DEADLINE_EXCEEDED the call goes to another host, once,
@@ -105,6 +109,8 @@ class TritonOptions:
     breaker_max_open_s: float = 30.0
     inflight: int = 2  # batches in flight per host (the engine runs hosts x inflight at once)
     reconnect_ms: int = 500  # gRPC reconnect backoff cap: a returning host is seen within this
+    hedge_factor: float = 8.0  # first attempt <= this x the host's typical call time (0: off)
+    attempt_floor_s: float = 0.05  # ... and never below this
 
 
 _QUERY = {
@@ -117,6 +123,8 @@ _QUERY = {
     "breaker_max_open_s": float,
     "inflight": int,
     "reconnect_ms": int,
+    "hedge_factor": float,
+    "attempt_floor_s": float,
 }
 
 
@@ -194,6 +202,7 @@ class _Host:
     open_until: float = 0.0
     open_s: float = 1.0
     in_flight: int = 0
+    typical_s: float = 0.0  # smoothed time of a successful call (0: none yet)
     reason: str = "not probed yet"
     versions: dict[str, str] = field(default_factory=dict)  # model -> newest READY version
     ready: dict[str, set[str]] = field(default_factory=dict)  # model -> every READY version
@@ -366,6 +375,8 @@ class TritonBackend:
             if host is None:
                 break
             ask = (_common_version(host, pair) or "") if pair else version
+            if attempt == 0:
+                budget = self._hedged(host, budget, exclude=[host], accept=accept)
             if tried:
                 self.metrics.failovers.labels(tried[-1].addr).inc()
                 chunk.failovers += 1
@@ -464,6 +475,21 @@ class TritonBackend:
         self.metrics.in_flight.labels(host.addr).set(host.in_flight)
         return host
 
+    def _hedged(
+        self, host: _Host, budget: float, exclude: Sequence[_Host], accept: Callable[[_Host], bool] | None
+    ) -> float:
+        """The first attempt's limit: capped while another host could take the retry."""
+        o = self.options
+        if o.hedge_factor <= 0 or host.typical_s == 0.0:
+            return budget
+        with self._lock:
+            spare = any(
+                h not in exclude and h.routable() and (accept is None or accept(h)) for h in self.hosts
+            )
+        if not spare:
+            return budget
+        return min(budget, max(o.attempt_floor_s, o.hedge_factor * host.typical_s))
+
     def _release(self, host: _Host) -> None:
         with self._lock:
             host.in_flight -= 1
@@ -551,7 +577,9 @@ class TritonBackend:
         except g.InferenceServerException as exc:
             status = str(exc.status() or "StatusCode.UNKNOWN").rsplit(".", 1)[-1]
             raise CallError(status, exc.message() or str(exc)) from None
-        self.metrics.latency.labels(host.addr, model).observe(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        self.metrics.latency.labels(host.addr, model).observe(dt)
+        host.typical_s = dt if host.typical_s == 0.0 else host.typical_s + 0.05 * (dt - host.typical_s)
         return [res.as_numpy(o) for o in outputs], res.get_response().model_version
 
     def _verdict(self, host: _Host, model: str, version: str) -> str | None:

@@ -53,6 +53,7 @@ def _repo(args: argparse.Namespace) -> int:
         threads=args.threads,
         execution_env=args.execution_env,
         providers=args.providers,
+        queue_timeouts=args.queue_timeouts,
     )
     summary = write_repository(args.bundle, args.out, opts)
     models = ", ".join(f"{r}={n}" for r, n in summary["models"].items())
@@ -181,6 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="dynamic batching: longest wait to fill a batch, microseconds (default 100)",
     )
     r.add_argument("--tensorrt", action="store_true", help="TensorRT as the GPU execution accelerator")
+    r.add_argument(
+        "--queue-timeouts",
+        action="store_true",
+        help="a dynamic-batching queue policy that drops requests past their timeout (off: it made"
+        " Triton 2.51 stall requests for 500 ms here; measure first)",
+    )
     r.add_argument(
         "--tensorrt-precision",
         choices=["fp16", "fp32"],

@@ -20,11 +20,16 @@ Two kinds:
   (``csp-triton stub-env`` makes one): with numpy 2 that stub fails every response ("output
   tensor shape does not match size").
 
-Every model gets dynamic batching (with a queue policy that honours each request's timeout,
-so Triton drops work whose deadline passed), instance groups (``--instances``, ``--gpus``),
+Every model gets dynamic batching, instance groups (``--instances``, ``--gpus``),
 version policy "latest 1", and the bundle's manifest in its ``parameters``: ``csp_manifest``
 (JSON), ``csp_model_version``, ``csp_role`` and ``csp_fingerprint``, a hash of what the gateway
-relies on (observation spec, language table, chunk layout, normalization). The gateway
+relies on (observation spec, language table, chunk layout, normalization).
+``--queue-timeouts`` adds a queue policy that honours each request's timeout (the gateway
+sends its remaining deadline), so Triton drops queued work nobody waits for any more. It is
+off by default: with it, the ``tritonserver`` 2.51 of the nvidia-pytriton wheel stalled
+about one request in 40 for exactly 500 ms (measured, python backend, CPU: ~100 stalls in
+4000 sequential calls, none without the policy); compare triton-inference-server/server
+issue 8870 on queue policies in the dynamic batcher. Measure before turning it on. The gateway
 refuses a host whose models have another fingerprint than its own bundle: it decodes and
 embeds with its bundle, so mixing would give wrong actions, not an error.
 
@@ -95,6 +100,7 @@ class RepoOptions:
     threads: int = 0  # intra-op threads per instance (0: the backend's default)
     execution_env: str | None = None  # python kind: EXECUTION_ENV_PATH (a virtualenv or conda-pack)
     providers: str = "auto"  # python kind: auto (CUDA on GPU instances), cpu, cuda, tensorrt
+    queue_timeouts: bool = False  # a queue policy honouring the requests' timeouts (see above)
 
     def validate(self) -> None:
         if self.kind not in KINDS:
@@ -210,10 +216,11 @@ def _scheduling(cfg: Any, opts: RepoOptions) -> None:
     pb = _pb()
     db = cfg.dynamic_batching
     db.max_queue_delay_microseconds = opts.max_queue_delay_us
-    # Each request carries the gateway's remaining deadline as Triton's timeout: a request
-    # still queued past it is rejected instead of computed for nobody.
-    db.default_queue_policy.timeout_action = pb.ModelQueuePolicy.REJECT
-    db.default_queue_policy.allow_timeout_override = True
+    if opts.queue_timeouts:
+        # Each request carries the gateway's remaining deadline as Triton's timeout: a request
+        # still queued past it is rejected instead of computed for nobody.
+        db.default_queue_policy.timeout_action = pb.ModelQueuePolicy.REJECT
+        db.default_queue_policy.allow_timeout_override = True
     group = cfg.instance_group.add()
     group.count = opts.instances
     if opts.gpus is None:
