@@ -35,9 +35,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from csp_core.contract import InstructionTable
+from csp_core.settings import option
 
 from .mailbox import Mailbox
-from .merges import Merge, make_merge
+from .merges import MERGES, Merge, make_merge
 from .messages import PolicySpec, Ticket
 from .recorder import EpisodeRecorder
 from .results import EpisodeResult
@@ -46,30 +47,70 @@ from .safety import SafetyConfig, SafetyFilter
 from .scheduler import ChunkScheduler
 from .subscribers import EpisodeCounters, EpisodeStart, Recording, Subscriber, Tick
 
-__all__ = ["ControlLoop", "LoopConfig", "LoopError"]
+__all__ = ["ControlLoop", "LoopConfig", "LoopError", "parse_threshold"]
 
 
 class LoopError(RuntimeError):
     """The episode could not run (no first chunk, a robot error)."""
 
 
+def parse_threshold(text: str) -> int | None:
+    """``--threshold``: ``auto`` (None: follow the measured latency) or ticks >= 0."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise ValueError(f"must be an integer or 'auto', got {text!r}") from None
+    if value < 0:
+        raise ValueError(f"must be >= 0, got {value}")
+    return value
+
+
 @dataclass
 class LoopConfig:
-    """Knobs of the loop; defaults are what ``csp-client`` uses."""
+    """Knobs of the loop; defaults are what ``csp-client`` uses (its flags are built from these)."""
 
-    merge: str = "spectral"
-    threshold: int | None = None  # ticks; None = from measured latency
-    margin_ticks: int = 1
-    coarse_first: bool = False
-    first_chunk_timeout_s: float = 15.0
-    link_timeout_s: float = 1.0
-    max_steps: int | None = None
-    instruction: str = ""
+    merge: str = option("spectral", choices=MERGES, help="overlap merge", group="chunks")
+    threshold: int | None = option(
+        None,
+        parse=parse_threshold,
+        metavar="N|auto",
+        default_text="auto",
+        help="ask for the next chunk when this many ticks are left",
+        group="chunks",
+    )
+    margin_ticks: int = option(1, minimum=0, help="extra ticks in the automatic threshold", group="chunks")
+    coarse_first: bool = option(False, help="start on the coarse chunk before the final one", group="chunks")
+    #: How long the server may stay silent: for the first chunk of an episode, and while the
+    #: plan is empty mid-episode; then the episode ends failed and the run goes on.
+    first_chunk_timeout_s: float = option(
+        15.0,
+        flag="--first-chunk-timeout",
+        metavar="S",
+        above=0,
+        help="seconds to wait for the first chunk, or for the server to come back mid-episode",
+        group="network",
+    )
+    link_timeout_s: float = option(
+        1.0,
+        flag="--link-timeout-ms",
+        scale=1e-3,
+        minimum=0,
+        help="unanswered requests or a silent server -> link down",
+        group="safety",
+    )
+    max_steps: int | None = option(
+        None, minimum=1, help="episode length limit in ticks (default: the task's)", group="run"
+    )
+    instruction: str = ""  # csp-client sets it from --instruction
     #: Sleep until this long before each deadline, then spin (0 = plain sleep).
     spin_s: float = 0.0
-    crossfade_width: int | None = None
-    ensemble_m: float = 0.01
-    spectral_high_gain: float = 0.0
+    crossfade_width: int | None = option(
+        None, minimum=1, help="crossfade ramp length in ticks (default: the overlap)", group="chunks"
+    )
+    ensemble_m: float = option(0.01, help="ACT ensemble decay m", group="chunks")
+    spectral_high_gain: float = option(0.0, help="spectral merge high-band weight of new", group="chunks")
     initial_latency_s: float = 0.05
 
 

@@ -7,8 +7,6 @@ through :func:`run_client`, so there is one place that decides how a ``--server`
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,9 +14,10 @@ from pathlib import Path
 
 from .faults import FaultyLink
 from .link import Link, LinkError
-from .loop import ControlLoop, LoopConfig
+from .loop import ControlLoop
 from .mailbox import Mailbox
 from .messages import PolicySpec
+from .options import ClientOptions, default_session_id
 from .recorder import EpisodeRecorder, RolloutWriter
 from .results import EpisodeResult, RunSummary, summarize
 from .robots.base import Robot
@@ -26,42 +25,9 @@ from .safety import SafetyConfig
 from .transports.factory import open_link
 from .transports.urls import parse_server_url
 
-__all__ = ["ClientOptions", "RunOutcome", "build_robot", "run_client"]
+__all__ = ["ClientOptions", "RunOutcome", "build_robot", "default_session_id", "run_client"]
 
 ACTION_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"]
-
-
-@dataclass
-class ClientOptions:
-    robot: str = "mock"
-    server: str = "grpc://127.0.0.1:50051"
-    task: str | None = None
-    variant: str | None = None
-    instruction: str | None = None
-    episodes: int = 1
-    seed: int = 0
-    loop: LoopConfig = field(default_factory=LoopConfig)
-    safety: SafetyConfig | None = None
-    #: Use the robot's default workspace box when ``safety`` has none.
-    robot_workspace: bool = True
-    session_id: str = "robot0"
-    token: str | None = None
-    image_encoding: str = "jpeg"
-    zenoh_mode: str = "pubsub"
-    connect_timeout_s: float = 15.0
-    record: str | None = None
-    video: str | None = None
-    video_size: int = 256
-    cameras: tuple[str, ...] | None = None  # None: what the spec's image keys need
-    image_size: int | None = None
-    inject_latency_s: float = 0.0
-    inject_jitter_s: float = 0.0
-    inject_loss: float = 0.0
-    panda_host: str = "172.16.0.2"
-    panda_backend: str = "franky"
-    dynamics_factor: float = 0.1
-    home_q: tuple[float, ...] | None = None
-    fake_compute_s: float = 0.0
 
 
 @dataclass
@@ -116,6 +82,7 @@ def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = F
             max_steps=opts.loop.max_steps or 600,
             home_q=opts.home_q,
             instruction=opts.instruction,
+            max_stop_distance=opts.max_stop_distance,
         )
     raise ValueError(f"unknown robot {opts.robot!r} (sim, panda, mock)")
 
@@ -152,14 +119,9 @@ def _link(opts: ClientOptions) -> Link:
         fake_policy=_fake_policy(opts),
         fake_compute_s=opts.fake_compute_s,
     )
-    if opts.inject_latency_s > 0 or opts.inject_jitter_s > 0 or opts.inject_loss > 0:
-        link = FaultyLink(
-            link,
-            latency_s=opts.inject_latency_s,
-            jitter_s=opts.inject_jitter_s,
-            loss=opts.inject_loss,
-            seed=opts.seed,
-        )
+    f = opts.faults
+    if f.any:
+        link = FaultyLink(link, latency_s=f.latency_s, jitter_s=f.jitter_s, loss=f.loss, seed=opts.seed)
     return link
 
 
@@ -172,13 +134,9 @@ def _connect(opts: ClientOptions, mailbox: Mailbox) -> PolicySpec:
         raise LinkError(f"cannot connect to {opts.server}: {exc}") from exc
 
 
-def _safety(opts: ClientOptions, robot: Robot) -> SafetyConfig | None:
-    """The options' limits, with the robot's own workspace box when none was given."""
-    safety = opts.safety
-    if safety is not None and opts.robot_workspace and safety.workspace_low is None and robot.workspace:
-        low, high = robot.workspace
-        safety = dataclasses.replace(safety, workspace_low=low, workspace_high=high)
-    return safety
+def _safety(opts: ClientOptions, robot: Robot) -> SafetyConfig:
+    """The options' limits, with the robot's own workspace box unless ``--workspace`` says."""
+    return opts.safety.to_config(robot.workspace)
 
 
 def _writer(opts: ClientOptions, spec: PolicySpec, loop: ControlLoop) -> RolloutWriter | None:
@@ -286,9 +244,3 @@ def run_client(
             videos = list(getattr(robot, "video_paths", []))
         # after the robot is closed: its videos are written then
         return _outcome(opts, spec, loop, results, record, [v for v in videos if v.exists()])
-
-
-def default_session_id() -> str:
-    host = os.uname().nodename.split(".")[0] if hasattr(os, "uname") else "robot"
-    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in host) or "robot"
-    return f"{safe}-{os.getpid()}"

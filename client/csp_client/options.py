@@ -1,0 +1,272 @@
+"""What a client run is configured by: nested dataclasses, the one source of its flags.
+
+:class:`ClientOptions` (with its sections :class:`~csp_client.loop.LoopConfig`,
+:class:`SafetyLimits` and :class:`FaultOptions`) declares every ``csp-client`` setting once,
+with its default and help; :mod:`csp_core.settings` builds the flags from it and the options
+back from the parsed flags, so nothing is copied field by field. Flags stay flat (``--max-lin-speed``
+fills ``options.safety.max_lin_speed``) and keep the units people type (``--watchdog-ms``
+fills ``watchdog_s``). Library users (the demo, the benchmarks, the tests) construct the
+same dataclasses directly.
+
+The parse hooks here raise ValueError; on the command line that is a usage error (exit 2)
+naming the flag.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from csp_core.settings import option, section_title
+
+from .loop import LoopConfig
+from .safety import SafetyConfig, parse_workspace
+from .transports.urls import parse_server_url
+
+__all__ = [
+    "GROUPS",
+    "ROBOTS",
+    "ClientOptions",
+    "FaultOptions",
+    "SafetyLimits",
+    "default_session_id",
+    "parse_servers",
+]
+
+ROBOTS = ("sim", "panda", "mock")
+#: Help groups, in the order ``csp-client --help`` shows them.
+GROUPS = ("run", "chunks", "safety", "network", "fault injection (tests, benchmarks)", "panda (real Franka)")
+
+
+def default_session_id() -> str:
+    host = os.uname().nodename.split(".")[0] if hasattr(os, "uname") else "robot"
+    safe = "".join(c if c.isalnum() or c in "-_" else "-" for c in host) or "robot"
+    return f"{safe}-{os.getpid()}"
+
+
+def parse_servers(text: str) -> str:
+    """``--server``: one URL, or a comma-separated list of them to fail over between."""
+    urls = [u.strip() for u in text.split(",") if u.strip()]
+    if not urls:
+        raise ValueError("needs a server URL")
+    for u in urls:
+        parse_server_url(u)  # ValueError naming the URL and the accepted forms
+    if len(urls) > 1 and any(parse_server_url(u).scheme == "fake" for u in urls):
+        raise ValueError("fake:// cannot be part of a list of servers")
+    return ",".join(urls)
+
+
+def parse_workspace_flag(text: str) -> tuple[tuple[float, ...], ...]:
+    """``--workspace x0,y0,z0,x1,y1,z1`` -> (low, high); ``none`` -> () (no box at all)."""
+    if text.strip().lower() == "none":
+        return ()
+    low, high = parse_workspace(text)
+    SafetyConfig(workspace_low=low, workspace_high=high)  # low < high, three numbers each
+    return tuple(low), tuple(high)
+
+
+def read_token(path: str) -> str | None:
+    """``--token-file F``: the file's content, stripped; an empty file is no token."""
+    try:
+        return Path(path).read_text().strip() or None
+    except OSError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def parse_home(text: str) -> tuple[float, ...]:
+    try:
+        q = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        q = ()
+    if len(q) != 7:
+        raise ValueError("must be 7 comma-separated joint angles")
+    return q
+
+
+def record_path(text: str) -> str:
+    if not Path(text).resolve().parent.exists():
+        raise ValueError(f"directory {Path(text).parent} does not exist")
+    return text
+
+
+@dataclass
+class SafetyLimits:
+    """The safety flags, in their units; :meth:`to_config` makes the filter's :class:`SafetyConfig`."""
+
+    max_lin_speed: float = option(0.25, above=0, help="m/s per axis")
+    max_ang_speed: float = option(1.0, above=0, help="rad/s per axis")
+    max_lin_accel: float = option(2.5, above=0, help="m/s^2 per axis")
+    max_ang_accel: float = option(10.0, above=0, help="rad/s^2 per axis")
+    #: None: the robot's own box; (): no box; else (low, high) corners in metres.
+    workspace: tuple[tuple[float, ...], ...] | None = option(
+        None,
+        parse=parse_workspace_flag,
+        metavar="x0,y0,z0,x1,y1,z1|none",
+        default_text="the robot's",
+        help="workspace box in metres, or 'none'",
+    )
+    watchdog_s: float = option(
+        0.25, flag="--watchdog-ms", scale=1e-3, minimum=0, help="zero twist after this long without action"
+    )
+
+    def to_config(
+        self, robot_workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    ) -> SafetyConfig:
+        """The filter's limits; the box is ``workspace``, else ``robot_workspace`` (the robot's)."""
+        lin, ang, la, aa = self.max_lin_speed, self.max_ang_speed, self.max_lin_accel, self.max_ang_accel
+        box = robot_workspace if self.workspace is None else (self.workspace or None)
+        return SafetyConfig(
+            max_twist=(lin,) * 3 + (ang,) * 3,
+            max_accel=(la,) * 3 + (aa,) * 3,
+            starvation_decel=(la / 2,) * 3 + (aa / 2,) * 3,
+            workspace_low=None if box is None else tuple(box[0]),
+            workspace_high=None if box is None else tuple(box[1]),
+            watchdog_s=self.watchdog_s if self.watchdog_s > 0 else 1e-3,
+        )
+
+
+@dataclass
+class FaultOptions:
+    """Fault injection between the mailbox and the link (:class:`csp_client.faults.FaultyLink`)."""
+
+    latency_s: float = option(
+        0.0, flag="--inject-latency-ms", scale=1e-3, minimum=0, help="extra round-trip latency"
+    )
+    jitter_s: float = option(
+        0.0, flag="--inject-jitter-ms", scale=1e-3, minimum=0, help="uniform jitter per direction"
+    )
+    loss: float = option(0.0, flag="--inject-loss", minimum=0, maximum=1, help="fraction of round trips lost")
+
+    @property
+    def any(self) -> bool:
+        return self.latency_s > 0 or self.jitter_s > 0 or self.loss > 0
+
+
+@dataclass
+class ClientOptions:
+    """One ``csp-client`` run (see the module doc); the CLI's flags are built from these fields."""
+
+    robot: str = option("mock", choices=ROBOTS, required=True, help="which robot to drive", group="run")
+    server: str = option(
+        "grpc://127.0.0.1:50051",
+        parse=parse_servers,
+        metavar="URL[,URL...]",
+        required=True,
+        default_text="",
+        help="grpc://HOST:PORT, zenoh://tcp/HOST:PORT (or fake://); a comma-separated list fails over"
+        " to the next server when the link is down",
+        group="run",
+    )
+    task: str | None = option(
+        None, help="sim task (csp-sim tasks); names the recording for other robots", group="run"
+    )
+    variant: str | None = option(None, help="sim task variant", group="run")
+    instruction: str | None = option(
+        None, help="language instruction (default: the task's, or the policy's only one)", group="run"
+    )
+    episodes: int = option(1, minimum=1, help="episodes to run", group="run")
+    seed: int = option(0, help="seed of the first episode (episode i uses seed+i)", group="run")
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    record: str | None = option(
+        None,
+        parse=record_path,
+        metavar="FILE",
+        help="write the rollouts to this HDF5 file (dataset layout)",
+        group="run",
+    )
+    video: str | None = option(
+        None, metavar="MP4", help="sim: episode video; '{episode}' in the name is replaced", group="run"
+    )
+    video_size: int = option(256, minimum=16, help="sim: video frame side in pixels", group="run")
+    #: None: the cameras the spec's image keys need.
+    cameras: tuple[str, ...] | None = option(
+        None, help="sim: comma-separated cameras (default: what the policy observes)", group="run"
+    )
+    image_size: int | None = option(
+        None, minimum=1, help="sim: camera image side (default: the policy's)", group="run"
+    )
+    safety: SafetyLimits = field(default_factory=SafetyLimits, metadata=section_title("safety"))
+    session_id: str = option(
+        default_factory=default_session_id,
+        default_text="host-pid",
+        metavar="ID",
+        help="robot/session id on the server",
+        group="network",
+    )
+    token: str | None = option(
+        None, flag="--token-file", dest="token", parse=read_token, metavar="F",
+        help="file holding the server's bearer token", group="network",
+    )  # fmt: skip
+    zenoh_mode: str = option(
+        "pubsub", choices=("pubsub", "query"), help="zenoh: pub/sub or queries", group="network"
+    )
+    zenoh_config: str | None = option(
+        None,
+        metavar="FILE",
+        help="zenoh: Zenoh's own JSON5 config (TLS, mutual TLS, access control); the --server"
+        " URL's endpoint replaces its connect endpoints",
+        group="network",
+    )
+    zenoh_prefix: str = option(
+        "csp", metavar="KEY", help="zenoh: the server's key expression prefix", group="network"
+    )
+    image_encoding: str = option(
+        "jpeg", choices=("jpeg", "png", "raw"), help="camera frames", group="network"
+    )
+    connect_timeout_s: float = option(
+        15.0,
+        flag="--connect-timeout",
+        above=0,
+        metavar="S",
+        help="seconds to reach the server",
+        group="network",
+    )
+    faults: FaultOptions = field(
+        default_factory=FaultOptions, metadata=section_title("fault injection (tests, benchmarks)")
+    )
+    panda_host: str = option("172.16.0.2", help="FCI address of the control box", group="panda (real Franka)")
+    panda_backend: str = option(
+        "franky", choices=("franky", "panda_py", "fake"), help="arm library", group="panda (real Franka)"
+    )
+    dynamics_factor: float = option(
+        0.1,
+        above=0,
+        maximum=1,
+        help="fraction of the arm's acceleration and jerk limits (and of the homing speed) on both"
+        " backends; it does not scale the speed (--max-lin-speed and --max-stop-distance do)",
+        group="panda (real Franka)",
+    )
+    max_stop_distance: float = option(
+        0.02,
+        above=0,
+        metavar="M",
+        help="cap the linear speed so the arm stops within this many metres if the client stalls",
+        group="panda (real Franka)",
+    )
+    home_q: tuple[float, ...] | None = option(
+        None,
+        flag="--home",
+        dest="home",
+        parse=parse_home,
+        metavar="q1,...,q7",
+        help="7 joint angles to move to before each episode",
+        group="panda (real Franka)",
+    )
+    #: Emulated model time of the in-process ``fake://`` policy (tests, benchmarks).
+    fake_compute_s: float = 0.0
+
+    @property
+    def servers(self) -> list[str]:
+        """The ``--server`` URLs, in failover order."""
+        return [u.strip() for u in self.server.split(",") if u.strip()]
+
+    def validate(self) -> None:
+        """Checks across fields (ValueError), and the video name made per episode when needed."""
+        parse_servers(self.server)
+        if self.robot == "sim" and not self.task:
+            raise ValueError("--robot sim needs --task")
+        if self.video and self.episodes > 1 and "{episode}" not in self.video:
+            stem = Path(self.video)
+            self.video = str(stem.with_name(f"{stem.stem}_{{episode}}{stem.suffix or '.mp4'}"))
+        self.safety.to_config()  # the limits make a valid filter
