@@ -13,10 +13,12 @@ on CPU (one instance, one onnxruntime thread each), every server a subprocess:
    time from the fault to the next chunk, and the longest gap between chunks around it.
 
 Everything shares the machine's cores (2 here, with other work): the gateway, the Tritons and
-the clients. On a GPU host the same script measures the GPU path if the repository is the
-``onnxruntime`` kind on NVIDIA's container (``--engine`` pointing at it); not available here.
+the clients. On a GPU host, ``--triton HOST:PORT [HOST:PORT]`` with ``--bundle`` measures
+Tritons that are already running (NVIDIA's container serving the ``onnxruntime`` repository
+written from that bundle): figures 1 and 2, not the failover (the script cannot kill them).
 
     .venv/bin/python bench/bench_triton.py [--seconds 2] [--iters 300] [--clients 1 8 32] [--json]
+    .venv/bin/python bench/bench_triton.py --bundle B --triton gpu-a:8001 gpu-b:8001
 """
 
 from __future__ import annotations
@@ -211,7 +213,13 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=2.0, help="measurement time per throughput point")
     p.add_argument("--clients", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--json", action="store_true", help="last stdout line: all figures as JSON")
+    p.add_argument("--triton", nargs="+", metavar="HOST:PORT", help="running Tritons (needs --bundle)")
+    p.add_argument("--bundle", type=Path, help="the bundle the running Tritons' repository came from")
     args = p.parse_args()
+    if args.triton:
+        if not args.bundle:
+            p.error("--triton needs --bundle")
+        return external(args)
 
     install, why = find_install()
     if install is None:
@@ -279,6 +287,33 @@ def main() -> int:
     print(report(results, args.clients))
     if args.json:
         print(json.dumps(results))
+    return 0
+
+
+def external(args: argparse.Namespace) -> int:
+    """Figures 1 and 2 against Tritons already running (a GPU host)."""
+    results: dict[str, Any] = {"cpus": os.cpu_count(), "tritons": args.triton}
+    msg = observation(args.bundle)
+    direct = triton_direct(args.triton[0], args.bundle, args.iters)
+    results["triton_direct"] = {"p50_ms": pct(direct, 50), "p99_ms": pct(direct, 99)}
+    engines: list[tuple[str, str | None]] = [
+        ("local", None),
+        ("gateway_1_triton", f"triton://{args.triton[0]}"),
+    ]
+    if len(args.triton) > 1:
+        engines.append(("gateway_2_tritons", ",".join(f"triton://{t}" for t in args.triton[:2])))
+    for label, engine in engines:
+        log(f"bench_triton: {label}")
+        server = Server(args.bundle, engine)
+        try:
+            lat = unary(server.grpc, msg, args.iters)
+            r: dict[str, Any] = {"infer_p50_ms": pct(lat, 50), "infer_p99_ms": pct(lat, 99)}
+            for c in args.clients:
+                r[f"clients_{c}"] = throughput(server.grpc, args.bundle, c, args.seconds)
+            results[label] = r
+        finally:
+            server.close()
+    print(json.dumps(results, indent=None if args.json else 2))
     return 0
 
 
