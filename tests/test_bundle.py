@@ -230,3 +230,23 @@ def test_language_table_is_float32_row_aligned_and_never_unpickled(tmp_path):
     np.save(tmp_path / "language.npy", np.array([{"x": 1}, None], dtype=object), allow_pickle=True)
     with pytest.raises(ValueError, match="allow_pickle"):
         load_language_table(tmp_path, m)
+
+
+def test_decode_is_float32_arithmetic_bit_for_bit():
+    """The server's staged path, csp-eval and the exporter's parity check compare against this
+    decode: its arithmetic is float32 throughout, so they agree exactly, not approximately."""
+    m = stats_manifest(seed=2)
+    n = m.normalization
+    rng = np.random.default_rng(3)
+    low = rng.normal(size=(3, 4, 6)).astype(np.float32)
+    high = rng.normal(size=(3, 12, 6)).astype(np.float32)
+    grip = rng.normal(size=(3, 16, 1)).astype(np.float32)
+    f32 = np.float32
+    coeffs = np.concatenate([low, high], axis=1) * np.asarray(n["coeff_std"], f32) + np.asarray(
+        n["coeff_mean"], f32
+    )
+    want = idct(coeffs.astype(f32))
+    grip_want = grip * np.asarray(n["gripper_std"], f32) + np.asarray(n["gripper_mean"], f32)
+    out = m.decode(low, high, grip)
+    np.testing.assert_array_equal(out[..., :6], want)
+    np.testing.assert_array_equal(out[..., 6:], grip_want)
