@@ -224,6 +224,9 @@ def test_v3_video_timestamps_are_what_lerobot_asks_for(converted):
     some = ds.video_frames(2, "observation.images.agentview", [13, 0, 7])
     assert some.shape == (3, 32, 32, 3)
     assert np.array_equal(some[1], ds.video(2, "observation.images.agentview")[0])
+    # the open file is reused: an earlier read must not shift a later one (episode 0 starts at 0 s)
+    first = ds.video_frames(0, "observation.images.agentview", [0, 11])
+    assert np.array_equal(first, ds.video(0, "observation.images.agentview")[[0, 11]])
 
 
 def test_rerun_reads_it_as_lerobot_v3(converted):

@@ -681,6 +681,7 @@ class LeRobotDataset:
             except json.JSONDecodeError as exc:
                 raise LeRobotFormatError(f"{stats_path}: not valid JSON ({exc})") from None
         self._tables: dict[Path, pa.Table] = {}
+        self._readers: dict[Path, VideoReader] = {}
 
     def _read_parquet(self, path: Path) -> pa.Table:
         if not path.is_file():
@@ -763,6 +764,17 @@ class LeRobotDataset:
             chunk_index=ep[f"videos/{key}/chunk_index"],
             file_index=ep[f"videos/{key}/file_index"],
         )
+
+    def _reader(self, path: Path) -> VideoReader:
+        """Open video files are kept (a few), as LeRobot keeps its decoders: a random-frame
+        loader then pays a seek and a short decode per frame, not an open."""
+        r = self._readers.pop(path, None)
+        if r is None:
+            r = VideoReader(path)
+            if len(self._readers) >= 8:
+                self._readers.pop(next(iter(self._readers))).close()
+        self._readers[path] = r
+        return r
 
     def _table(self, path: Path) -> pa.Table:
         if path not in self._tables:
@@ -847,8 +859,7 @@ class LeRobotDataset:
         ts = float(ep[f"videos/{key}/from_timestamp"]) + idx / self.fps
         path = self.video_file(episode, key)
         try:
-            with VideoReader(path) as r:
-                return r.frames_at(ts, TOLERANCE_S)
+            return self._reader(path).frames_at(ts, TOLERANCE_S)
         except VideoError as exc:
             raise LeRobotFormatError(f"{exc} (field videos/{key}, episode {episode})") from None
 

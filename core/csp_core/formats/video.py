@@ -100,6 +100,7 @@ class VideoWriter:
             self._options["preset"] = preset or "veryfast"
             self._options["threads"] = str(int(threads))
         else:
+            os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner on stderr otherwise
             self._options["preset"] = preset or "10"
             # SVT-AV1 takes its thread count as a library parameter
             self._options["svtav1-params"] = f"lp={max(1, int(threads))}"
@@ -267,10 +268,10 @@ class VideoReader:
 
     def _decode_from(self, start_s: float) -> Iterable[tuple[float, Any]]:
         try:
-            if start_s > 0:
-                self._container.seek(
-                    max(0, int(start_s / self.time_base) - 1), stream=self._stream, backward=True
-                )
+            # always seek: the reader may be reused after an earlier read left it mid-file
+            self._container.seek(
+                max(0, int(start_s / self.time_base) - 1), stream=self._stream, backward=True
+            )
             for frame in self._container.decode(self._stream):
                 if frame.pts is None:
                     continue
