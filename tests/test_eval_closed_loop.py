@@ -83,6 +83,14 @@ def test_cli_json_and_video(bundles, tmp_path, capsys):
     assert main([*argv, "--video", str(mp4)]) == 0
     cap = cv2.VideoCapture(str(mp4))
     assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) > 5
+    import av
+
+    with av.open(str(mp4)) as container:  # what browsers play: H.264 in yuv420p
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and stream.codec_context.pix_fmt == "yuv420p"
+    rrd = tmp_path / "eval.rrd"
+    assert main([*argv, "--rerun", str(rrd)]) == 0
+    assert rrd.stat().st_size > 1000  # chunks, actions and frames of 3 episodes
     assert main([*argv, "--horizon", "99"]) == 1
     assert "--horizon must be in [1, chunk=16]" in capsys.readouterr().err
 

@@ -119,8 +119,14 @@ def rollout(
     frames: list[np.ndarray] | None = None,
     frame_key: str | None = None,
     timings: list[float] | None = None,
+    rerun: Any = None,
+    tick0: int = 0,
 ) -> EpisodeResult:
-    """One episode: query a chunk, run its first ``horizon`` actions, repeat until done."""
+    """One episode: query a chunk, run its first ``horizon`` actions, repeat until done.
+
+    ``rerun`` (a :class:`csp_core.formats.rerun_log.RerunLog`) gets every chunk and tick,
+    numbered from ``tick0`` so several episodes share one timeline.
+    """
     obs = env.reset(seed)
     low, high = np.asarray(env.action_low), np.asarray(env.action_high)
     keys = [o.key for o in policy.manifest.observation]
@@ -135,10 +141,15 @@ def rollout(
         if timings is not None:
             timings.append(time.perf_counter() - t0)
         queries += 1
+        if rerun is not None:
+            rerun.chunk(tick0 + t, tick0 + t, chunk, latency_ms=(time.perf_counter() - t0) * 1e3)
         for a in chunk[:horizon]:
             action = np.zeros(len(low))
             action[list(env_index)] = a
             obs, _, done, info = env.step(np.clip(action, low, high))
+            if rerun is not None:
+                images = {k: v for k, v in obs.items() if k.endswith("_image")}
+                rerun.tick(tick0 + t, commanded=a, images=images or None, ee_pos=obs.get("robot0_eef_pos"))
             t += 1
             if frames is not None and frame_key is not None and frame_key in obs:
                 frames.append(np.asarray(obs[frame_key]))
@@ -149,27 +160,23 @@ def rollout(
 
 
 def write_video(frames: list[np.ndarray], path: str | os.PathLike[str], fps: float) -> str:
-    """An MP4 (OpenCV, mp4v) or, for a ``.png`` path, a strip of up to 8 frames."""
-    import cv2
-
+    """A browser-playable MP4 (H.264, :mod:`csp_core.formats.video`) or, for a ``.png`` path,
+    a strip of up to 8 frames."""
     out = Path(path)
     if not frames:
         raise RuntimeError("no frames were recorded for the video")
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".png":
+        import cv2
+
         idx = np.linspace(0, len(frames) - 1, min(8, len(frames))).round().astype(int)
         strip = np.concatenate([frames[i] for i in idx], axis=1)
         if not cv2.imwrite(str(out), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR)):
             raise RuntimeError(f"{out}: cannot write PNG")
         return str(out)
-    h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not writer.isOpened():
-        raise RuntimeError(f"{out}: OpenCV cannot open an MP4 writer")
-    for f in frames:
-        writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
-    writer.release()
-    return str(out)
+    from csp_core.formats.video import write_video as write_mp4
+
+    return str(write_mp4(out, frames, fps))
 
 
 def evaluate(
@@ -185,8 +192,13 @@ def evaluate(
     video: str | None = None,
     env_factory: Callable[..., Any] | None = None,
     progress: Callable[[int, int, int], None] | None = None,
+    rerun: str | None = None,
 ) -> EvalResult:
-    """Success rate of ``bundle`` on ``task``; episode ``i`` is reset with seed ``seed + i``."""
+    """Success rate of ``bundle`` on ``task``; episode ``i`` is reset with seed ``seed + i``.
+
+    ``rerun`` is ``--rerun``'s value: ``None`` (off), ``""`` (spawn or connect to a viewer),
+    an address, or a ``.rrd`` file to write.
+    """
     t_start = time.perf_counter()
     policy = BundleRuntime(bundle, graph=graph)
     m = policy.manifest
@@ -221,24 +233,37 @@ def evaluate(
     results: list[EpisodeResult] = []
     timings: list[float] = []
     frames: list[np.ndarray] = []
-    for i in range(episodes):
-        results.append(
-            rollout(
-                policy,
-                env,
-                seed + i,
-                horizon=h,
-                instruction=instruction,
-                env_index=index,
-                frames=frames if (video and i == 0) else None,
-                frame_key=frame_key,
-                timings=timings,
+    from csp_core.formats.rerun_log import open_rerun
+
+    rr = open_rerun(rerun, action_names=m.extra.get("action_names") or None)
+    ticks = 0
+    try:
+        for i in range(episodes):
+            results.append(
+                rollout(
+                    policy,
+                    env,
+                    seed + i,
+                    horizon=h,
+                    instruction=instruction,
+                    env_index=index,
+                    frames=frames if (video and i == 0) else None,
+                    frame_key=frame_key,
+                    timings=timings,
+                    rerun=rr,
+                    tick0=ticks,
+                )
             )
-        )
-        if progress is not None:
-            progress(i + 1, episodes, sum(r.success for r in results))
-    if hasattr(env, "close"):
-        env.close()
+            ticks += results[-1].steps
+            if rr is not None:
+                rr.event(ticks, f"episode {i} {'succeeded' if results[-1].success else 'failed'}")
+            if progress is not None:
+                progress(i + 1, episodes, sum(r.success for r in results))
+    finally:
+        if rr is not None:
+            rr.close()
+        if hasattr(env, "close"):
+            env.close()
     video_path = write_video(frames, video, m.control_hz) if video else None
     k = sum(r.success for r in results)
     errs = [r.precision_error for r in results if math.isfinite(r.precision_error)]

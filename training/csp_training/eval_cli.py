@@ -31,6 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
         " csp-server would (default: the task's own instruction)",
     )
     p.add_argument("--video", default=None, metavar="PATH", help="MP4 (or .png strip) of the first episode")
+    p.add_argument(
+        "--rerun",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDR|FILE.rrd",
+        help="log chunks, actions and camera frames to Rerun: a viewer (no value), an address or a .rrd",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_common_flags(p)
     return p
@@ -63,6 +71,7 @@ def _handler(args: argparse.Namespace) -> int:
             graph=args.graph,
             instruction=args.instruction,
             video=args.video,
+            rerun=args.rerun,
             progress=tick,
         )
     except (BundleError, ValueError) as exc:
