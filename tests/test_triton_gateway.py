@@ -326,3 +326,42 @@ def test_stub_env_is_reused(tmp_path):
     t0 = time.monotonic()
     assert make_stub_env(path) == path and time.monotonic() - t0 < 1.0
     assert shutil.which("python", path=str(path / "bin"))
+
+
+def test_sim_client_episode_through_gateway_and_triton_survives_a_killed_triton(
+    bundle, repo, fleet, robot_for
+):
+    """csp-client drives the sim Panda through the gateway; one of two Tritons dies mid-episode."""
+    import json
+    import subprocess
+    import sys
+
+    pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
+    for i, p in enumerate(fleet):  # the tests above leave Tritons dead: bring both back
+        if not p.alive:
+            port = p.grpc_port
+            p.stop()
+            fleet[i] = start(repo, port=port)
+    for p in fleet:
+        p.wait_ready(MODELS, timeout=120)
+    with ServerThread(gateway_config(bundle, fleet, probe_interval_s=5)) as server:
+        robot = robot_for(server)
+        cmd = [sys.executable, "-m", "csp_client.cli", "--robot", "sim", "--task", "reach"]
+        cmd += ["--server", server.endpoints["grpc"], "--instruction", INSTRUCTION]
+        cmd += ["--episodes", "1", "--max-steps", "100", "--json"]
+        env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
+        client = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        started = wait_until(
+            lambda: client.poll() is not None or robot.metric("csp_requests_total") >= 3,
+            timeout=60,
+            step=0.05,
+        )
+        assert started and client.poll() is None, client.communicate()[1][-2000:]
+        fleet[0].kill()  # mid-episode
+        out, err = client.communicate(timeout=120)
+        assert client.returncode == 0, err[-2000:]
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["episodes"] == 1 and summary["per_episode"][0]["steps"] >= 100 - 1
+        assert summary["starvation_ticks"] <= 2
+        assert robot.metric("csp_triton_failovers_total") == 1
+        assert robot.metric("csp_requests_total") > 5  # the episode went on after the kill
