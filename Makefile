@@ -19,6 +19,9 @@ $(STAMP): pyproject.toml setup.py constraints/dev.txt protos/csp/v1/policy.proto
 	$(PY) -m pip install --quiet -c constraints/dev.txt -e ".[$(EXTRAS)]"
 	@# openpi-client declares numpy<2 but runs with numpy 2: the openpi WebSocket tests use it as is
 	$(PY) -m pip install --quiet --no-deps -c constraints/dev.txt openpi-client
+	@# Triton: the gateway's client, and the wheel that ships a real tritonserver for the tests
+	@# (it declares numpy<2, which only the Python-backend stub's own environment needs)
+	$(PY) -m pip install --quiet --no-deps -c constraints/dev.txt tritonclient python-rapidjson nvidia-pytriton
 	@touch $(STAMP)
 
 setup: $(STAMP)

@@ -257,7 +257,8 @@ def test_a_new_model_version_on_triton_shows_in_the_chunks(bundle, repo, fleet, 
         for model in ("csp_low", "csp_high", "csp_fused"):  # both hosts, every model reloaded
             v = lambda m=model: robot.metric("csp_triton_model_version", model=m)  # noqa: E731
             assert wait_until(lambda v=v: v() == 2 * len(fleet))
-        assert robot.infer(robot.obs()).actions.shape == (16, 7)  # requests went on across the reload
+        after = robot.infer(robot.obs())  # requests went on across the reload
+        assert after.actions.shape == (16, 7) and after.model_version == "fixture-2@2"  # on the wire too
 
 
 def test_one_of_two_tritons_killed_mid_run_requests_go_on_one_failover(bundle, fleet, robot_for):

@@ -218,7 +218,7 @@ class PolicyService:
         out = pb.ActionChunk(
             start_tick=msg.tick if msg is not None else 0,
             stage=pb.COARSE if res.stage == "COARSE" else pb.FINAL,
-            model_version=self.engine.manifest.model_version,
+            model_version=res.model_version or self.engine.manifest.model_version,
             session_id=(msg.session_id if msg is not None and msg.session_id else session_id),
             request_id=msg.request_id if msg is not None else 0,
         )
@@ -250,7 +250,7 @@ class PolicyService:
         return {
             "actions": np.ascontiguousarray(res.actions, dtype=np.float32),
             "stage": res.stage,
-            "model_version": self.engine.manifest.model_version,
+            "model_version": res.model_version or self.engine.manifest.model_version,
             "server_timing": {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": res.total_ms},
             "policy_timing": {"infer_ms": res.infer_ms, "batch_size": res.batch_size},
         }
