@@ -91,7 +91,7 @@ class _Servicer:
                 )
         if not self.service.engine.ready:
             self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "model is not loaded yet")
+            await context.abort(grpc.StatusCode.UNAVAILABLE, self.service.engine.not_ready_reason)
 
     async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException, transport: str) -> None:
         err = self.service.failed(transport, exc)

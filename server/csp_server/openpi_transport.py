@@ -136,7 +136,8 @@ class OpenpiTransport:
                 HTTPStatus.UNAUTHORIZED, "missing or wrong api key (Authorization: Api-Key ...)\n"
             )
         if not self.service.engine.ready:
-            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, "model is not loaded yet\n")
+            reason = self.service.engine.not_ready_reason
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, f"{reason}\n")
         return None
 
     async def _handle(self, ws: ServerConnection) -> None:

@@ -139,7 +139,7 @@ class ZenohTransport:
                     self.service.received("zenoh")
                     msg = self.service.parse(_bytes(query.payload), "zenoh")
                     if not self.service.engine.ready:
-                        raise ServeError("UNAVAILABLE", "model is not loaded yet")
+                        raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
                     req = self.service.prepare(msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival)
                     async for res in self.service.results(req, "zenoh"):
                         self._reply(
@@ -197,7 +197,7 @@ class ZenohTransport:
             try:
                 msg = self.service.parse(_bytes(sample.payload), "zenoh_pubsub")
                 if not self.service.engine.ready:
-                    raise ServeError("UNAVAILABLE", "model is not loaded yet")
+                    raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
                 if not msg.session_id:
                     msg.session_id = robot
                 req = self.service.prepare(msg, "zenoh_pubsub", robot, arrival=arrival)
