@@ -150,16 +150,56 @@ def test_stop_event_ends_the_episode_with_zero_twist():
     assert np.all(loop.safety.cmd[:6] == 0.0)
 
 
-def test_no_first_chunk_is_a_clear_error():
-    class Mute(InProcessLink):
-        def send(self, request):
-            pass
+class Mute(InProcessLink):
+    """Answers the first ``answers`` requests, then nothing (a hung server)."""
 
+    def __init__(self, *a, answers=0, **kw):
+        super().__init__(*a, **kw)
+        self.answers = answers
+
+    def send(self, request):
+        if self.answers > 0:
+            self.answers -= 1
+            super().send(request)
+
+
+def test_no_first_chunk_fails_the_episode_not_the_run():
+    """A silent server: that episode ends failed with the reason, the robot stopped; the next runs."""
     spec = fake_spec(16, HZ)
-    tr, spec = connected(Mute(GoalPolicy(spec), spec))
-    loop = ControlLoop(MockRobot(HZ, max_steps=10), tr, spec, LoopConfig(first_chunk_timeout_s=0.3))
-    with tr, pytest.raises(LoopError, match="no action chunk"):
-        loop.run_episode(0)
+    link = Mute(GoalPolicy(spec), spec)
+    tr, spec = connected(link)
+    robot = MockRobot(HZ, max_steps=20, tolerance=0.0)
+    loop = ControlLoop(robot, tr, spec, LoopConfig(first_chunk_timeout_s=0.3, max_steps=20))
+    with tr:
+        t0 = time.monotonic()
+        res = loop.run_episode(0)
+        assert 0.3 <= time.monotonic() - t0 < 1.5
+        assert res.error is not None and "no action chunk from the server within 0.3 s" in res.error
+        assert res.failure and not res.success and res.steps == 0
+        assert robot.stops == 1 and robot.n_commands == 0  # stopped, never moved
+        link.answers = 10**6  # the server is back
+        res2 = loop.run_episode(1)
+    assert res2.error is None and res2.steps == 20 and res2.starvation_ticks == 0
+    s = summarize([res, res2], spec).as_dict()
+    assert s["episodes"] == 2 and s["episode_errors"] == 1
+    assert res.as_dict()["error"] == res.error and res2.as_dict()["error"] is None
+
+
+def test_a_server_that_hangs_mid_episode_ends_it_failed_with_zero_twist():
+    spec = fake_spec(16, HZ)
+    link = Mute(GoalPolicy(spec, max_speed=0.2), spec, answers=2)
+    tr, spec = connected(link)
+    robot = MockRobot(HZ, max_steps=400, tolerance=0.0, goal=(0.9, 0.3, 0.1))
+    loop = ControlLoop(robot, tr, spec, LoopConfig(first_chunk_timeout_s=0.4, max_steps=400))
+    with tr:
+        res = loop.run_episode(0)
+    assert res.error is not None and "no action chunk from the server for 0.4 s" in res.error
+    assert res.failure and 16 <= res.steps < 100  # ran on the two chunks, then gave up
+    sent = robot.sent
+    assert np.abs(sent[: res.steps // 2, :3]).max() > 0.05  # it moved on the plan
+    assert np.all(sent[-1, :6] == 0.0) and robot.stops == 1  # and ended stopped
+    step = np.abs(np.diff(sent[:, :3], axis=0)).max()
+    assert step <= 2.5 / HZ + 1e-9  # the ramp down stayed within the acceleration limit
 
 
 def test_missing_observation_is_reported_before_anything_moves():

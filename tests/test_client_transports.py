@@ -5,6 +5,7 @@ cleanly when the server side is not installed. One test runs ``csp-server`` as a
 it can be killed with SIGKILL and restarted on the same port (reconnection, session resume).
 """
 
+import json
 import os
 import shutil
 import signal
@@ -278,3 +279,35 @@ def test_signal_handler_thread_safety_smoke():
     with tr:
         res = loop.run_episode(0)
     assert res.interrupted
+
+
+def test_mock_robot_observes_what_any_bundle_needs(tmp_path, capsys):
+    """Issue 10 defect 11: --robot mock builds its observation from the served PolicySpec
+    (here the sim reach's 6-D object, joint angles and a camera), so it fits the bundle."""
+    pytest.importorskip("onnx")
+    pytest.importorskip("onnxruntime")
+    from support import FixtureConfig, ServerThread, build_bundle
+
+    from csp_client.cli import main
+    from csp_server.config import ServerConfig
+
+    state = {"robot0_eef_pos": (3,), "robot0_joint_pos": (7,), "object": (6,), "robot0_gripper_qpos": (2,)}
+    build_bundle(tmp_path, FixtureConfig(hidden=16, state=state, images={"agentview_image": (24, 24)}))
+    cfg = ServerConfig(bundle=str(tmp_path), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                       warmup_iters=1, global_threadpool=False)  # fmt: skip
+    with ServerThread(cfg) as srv:
+        argv = ["--robot", "mock", "--server", srv.endpoints["grpc"], "--max-steps", "20", "--json",
+                "--first-chunk-timeout", "5"]  # fmt: skip
+        assert main(argv) == 0, capsys.readouterr().err
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["steps"] == 20 and summary["chunks"] >= 1 and summary["episode_errors"] == 0
+    robot = MockRobot(20.0, observation=_fields(state))
+    obs = robot.reset(0)
+    assert obs["object"].shape == (6,) and obs["object"].dtype == np.float32
+    np.testing.assert_array_equal(obs["object"][:3], robot.goal.astype(np.float32))
+
+
+def _fields(state):
+    from csp_core.contract import ObservationField
+
+    return [ObservationField(k, s) for k, s in state.items()]

@@ -11,6 +11,11 @@ rate, observation keys) is read from the server; the loop runs at its control ra
 SIGINT/SIGTERM: the current tick finishes, the robot gets zero twist, the episodes so far
 are summarised (and recorded with ``--record``) and the exit code is 130/143. With
 ``--json`` the last stdout line is the summary object; progress goes to stderr.
+
+A server that cannot be reached at the start is exit 1 with one ``error:`` line. A server
+that stops answering during the run (longer than ``--first-chunk-timeout``) fails only the
+episode it happens in (robot stopped, the reason in its ``error``); the run goes on and is
+summarised, and then exits 1 with an ``error:`` line saying how many episodes failed so.
 """
 
 from __future__ import annotations
@@ -80,6 +85,13 @@ def format_table(summary: dict[str, Any], title: str = "") -> str:
         ("chunks / requests", f"{summary.get('chunks', '-')} / {summary.get('requests', '-')}"),
         ("watchdog / link downs", f"{summary.get('watchdog_trips', 0)} / {summary.get('link_downs', 0)}"),
     ]
+    if summary.get("failovers"):
+        rows.append(("failovers", str(summary["failovers"])))
+    refused = (summary.get("unverified_replies") or 0, summary.get("unmatched_replies") or 0)
+    if any(refused):
+        rows.append(("refused replies", f"{refused[0]} unverified / {refused[1]} unmatched"))
+    if summary.get("episode_errors"):
+        rows.append(("episodes failed by the server", str(summary["episode_errors"])))
     if summary.get("record"):
         rows.append(("recording", str(summary["record"])))
     for v in summary.get("videos") or []:
@@ -122,8 +134,9 @@ def _handle(args: argparse.Namespace) -> int:
 
     def on_episode(i: int, res: Any) -> None:
         state = "success" if res.success else ("interrupted" if res.interrupted else "failure")
+        why = f" ({res.error})" if res.error else ""
         print(
-            f"episode {i + 1}/{total}: {state}, {res.steps} steps, {res.starvation_ticks} starved ticks",
+            f"episode {i + 1}/{total}: {state}{why}, {res.steps} steps, {res.starvation_ticks} starved ticks",
             file=sys.stderr,
             flush=True,
         )
@@ -136,6 +149,13 @@ def _handle(args: argparse.Namespace) -> int:
     emit(summary, args.json, format_table(summary, title))
     if sig.signum is not None:
         return 128 + int(sig.signum)
+    failed = [r for r in outcome.results if r.error]
+    if failed:  # the run went on and is summarised, but the server let it down: exit 1
+        print(
+            f"error: {len(failed)} of {len(outcome.results)} episodes failed: {failed[0].error}",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

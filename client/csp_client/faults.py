@@ -183,6 +183,10 @@ class FaultyLink:
         if self._events is not None:
             self._events.link_down()
 
+    def unverified(self, what: str) -> None:
+        if self._events is not None:
+            self._events.unverified(what)
+
     # ---------------------------------------------------------------- helpers
     def _send_failed(self, request: Request, exc: Exception) -> None:
         """What the mailbox does when ``send`` raises, for a send we delayed."""

@@ -15,7 +15,12 @@ When the link goes down the plan is dropped: executing a stale open-loop plan wh
 is what the watchdog is there to prevent, so the robot decelerates to zero twist at once.
 
 An episode starts only after the first chunk has arrived (the warm-up request at tick 0
-is allowed ``first_chunk_timeout_s``), so server start-up never counts as starvation.
+is allowed ``first_chunk_timeout_s``; it is asked again at once whenever the link comes
+back), so server start-up never counts as starvation. A server that stays silent longer
+than that, at the start or with the plan run dry mid-episode, ends the episode failed with
+the reason in :attr:`EpisodeResult.error`; the robot is stopped and the caller goes on with
+the next episode. When the link comes back mid-episode, the requests lost with it are
+forgotten and the current observation is sent at the next tick.
 
 The loop counts and records nothing itself: it reports requests, replies (with the
 scheduler's :class:`~csp_client.scheduler.Verdict`), lost requests, link drops and ticks to
@@ -232,18 +237,22 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- episode
     def run_episode(self, seed: int, instruction: str | None = None) -> EpisodeResult:
+        """Run one episode; a server that does not answer fails it (``result.error``), not the run."""
         ep = self._begin(seed, instruction)
         try:
-            self._wait_first_chunk(ep)
-            self._start_clock(ep)
-            while ep.tick < ep.max_steps:
+            ep.result.error = self._wait_first_chunk(ep)
+            if ep.result.error is None:
+                self._start_clock(ep)
+            while ep.result.error is None and ep.tick < ep.max_steps:
                 if self.stop.is_set():
                     ep.result.interrupted = True
                     break
                 self._step(ep)
                 if ep.step is not None and ep.step.done:
                     break
-                self._sleep_to_next_tick(ep)
+                ep.result.error = self._server_gone(ep)
+                if ep.result.error is None:
+                    self._sleep_to_next_tick(ep)
         finally:
             self._halt(ep)
         return self._finish(ep)
@@ -263,29 +272,60 @@ class ControlLoop:
             s.on_episode_start(start)
         return _Episode(instr, max_steps, obs, EpisodeResult(seed), np.zeros(max_steps), np.zeros(max_steps))
 
-    def _wait_first_chunk(self, ep: _Episode) -> None:
-        """Ask for tick 0 until it is answered (retrying with backoff) or the timeout passes."""
+    def _wait_first_chunk(self, ep: _Episode) -> str | None:
+        """Ask for tick 0 until it is answered, or the timeout passes (returns why, then).
+
+        Asked again with backoff (0.5 s, doubling to 4 s) in case a request was lost, and at
+        once whenever the link comes back up (what was asked during the outage is dropped
+        as stale by the mailbox).
+        """
         now = time.monotonic()
         self._request(ep)
         deadline = now + self.config.first_chunk_timeout_s
         retry_every = 0.5
         retry_at = now + retry_every
+        was_up = self.mailbox.connected
         while self.scheduler.action(0) is None:
             if self.stop.is_set():
-                return
+                return None
             now = time.monotonic()
             if now > deadline:
-                last = self.scheduler.stats.last_error
-                raise LoopError(
+                return self._silence_reason(
                     f"no action chunk from the server within {self.config.first_chunk_timeout_s:g} s"
-                    + (f"; it answered {last}" if last else "")
                 )
-            if now > retry_at:  # the first request may have been lost (or sent before the link was up)
+            up = self.mailbox.connected
+            if up and not was_up:  # back: ask now, with a fresh observation
+                self.scheduler.forget_requests()
+                self._request(ep)
+                retry_every = 0.5
+                retry_at = now + retry_every
+            elif now > retry_at:  # the request may have been lost (or sent before the link was up)
                 self._request(ep)
                 retry_every = min(2 * retry_every, 4.0)
                 retry_at = now + retry_every
+            was_up = up
             self._drain(ep, now)
             time.sleep(0.001)
+        return None
+
+    def _silence_reason(self, what: str) -> str:
+        last = self.scheduler.stats.last_error
+        return (
+            what
+            + ("" if self.mailbox.connected else "; the link is down")
+            + (f"; it last answered {last}" if last else "")
+        )
+
+    def _server_gone(self, ep: _Episode) -> str | None:
+        """Why to end the episode: the plan ran dry, no chunk came for the first-chunk timeout,
+        and the ramp down has reached zero twist (so the episode never ends mid-ramp)."""
+        timeout = self.config.first_chunk_timeout_s
+        now = time.monotonic()
+        if self.scheduler.remaining(ep.tick) > 0 or now - max(ep.t0, self.scheduler.last_chunk_at) <= timeout:
+            return None
+        if self.safety.cmd[:6].any():
+            return None
+        return self._silence_reason(f"no action chunk from the server for {timeout:g} s")
 
     def _start_clock(self, ep: _Episode) -> None:
         """Tick 0 starts now, from rest (holding the first chunk's gripper command)."""
@@ -328,6 +368,8 @@ class ControlLoop:
             ep.unanswered = None
             for s in self.subscribers:
                 s.on_link_down(ep.tick)
+        elif healthy and not ep.link_up:
+            self.scheduler.forget_requests()  # lost with the link: ask again this tick
         ep.link_up = healthy
 
     def _request(self, ep: _Episode) -> None:
@@ -388,6 +430,8 @@ class ControlLoop:
             r.success = bool(step.success)
             r.failure = bool(step.failure)
             r.precision_error = float(step.info.get("precision_error", r.precision_error))
+        if r.error is not None:
+            r.success, r.failure = False, True
         r.period_error_ms = ep.period_err[: max(0, ep.tick - 1)].copy()
         r.work_ms = ep.work[: ep.tick].copy()
         for s in self.subscribers:

@@ -16,12 +16,21 @@ What the mailbox tracks, and nothing else does:
 * the link's state: up or down, with disconnect / reconnect counts. While the link is down
   nothing is sent; an observation that waited through the outage and is older than
   ``stale_s`` when the link comes back is dropped rather than sent late.
+
+What it refuses: a chunk whose request id is not pending (never asked for, or already
+answered with its FINAL chunk or an error) is dropped and counted in ``stats.unmatched``,
+so an old chunk replayed, or one injected for a request that does not exist, is never
+executed; replies a link could not authenticate are counted in ``stats.unverified``. Both
+are logged at most once per 10 s. Request ids start at a random point per mailbox, so a
+chunk recorded in an earlier run matches nothing in this one.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import logging
+import secrets
 import threading
 import time
 from collections.abc import Mapping
@@ -30,9 +39,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from .link import Link, LinkError
-from .messages import Chunk, PolicySpec, Reply, ReplyError, Request, Ticket
+from .messages import Chunk, PolicySpec, Reply, ReplyError, Request, Stage, Ticket
 
 __all__ = ["Mailbox", "MailboxStats"]
+
+log = logging.getLogger("csp_client.mailbox")
+
+
+class _Throttled:
+    """One warning per ``every_s`` per kind, saying how many it stands for."""
+
+    def __init__(self, every_s: float = 10.0) -> None:
+        self.every_s = every_s
+        self._next: dict[str, float] = {}
+        self._held: collections.Counter[str] = collections.Counter()
+
+    def warn(self, kind: str, text: str) -> None:
+        now = time.monotonic()
+        if now < self._next.get(kind, -1.0):
+            self._held[kind] += 1
+            return
+        self._next[kind] = now + self.every_s
+        held, self._held[kind] = self._held[kind], 0
+        log.warning("%s%s", text, f" ({held} more since the last such warning)" if held else "")
 
 
 @dataclass
@@ -46,6 +75,8 @@ class MailboxStats:
     errors: int = 0
     disconnects: int = 0
     reconnects: int = 0
+    unverified: int = 0  # replies a link refused: they failed authentication
+    unmatched: int = 0  # chunks for no pending request (never asked, or already answered)
 
 
 class Mailbox:
@@ -67,7 +98,8 @@ class Mailbox:
         self._cv = threading.Condition()  # guards everything below
         self._slot: Request | None = None
         self._pending: collections.OrderedDict[int, Ticket] = collections.OrderedDict()
-        self._next_id = 1
+        self._next_id = 1 + secrets.randbits(48)  # see the module doc: replays from other runs
+        self._warn = _Throttled()
         self._up = False
         self._closed = False
         self._inbox: collections.deque[Reply] = collections.deque()
@@ -132,18 +164,43 @@ class Mailbox:
 
     # --------------------------------------------------- LinkEvents (link threads)
     def deliver(self, reply: Reply) -> None:
-        """Stamp a reply with its arrival time and its request's ticket, then queue it."""
+        """Stamp a reply with its arrival time and its request's ticket, then queue it.
+
+        A chunk whose request is not pending is refused (see the module doc). A FINAL chunk
+        or a trusted error completes its request: anything for it after that is refused.
+        """
         now = time.monotonic()
         with self._cv:
-            ticket = self._pending.get(reply.request_id)
+            rid = reply.request_id
+            ticket = self._pending.get(rid)
             if isinstance(reply, Chunk):
-                self.stats.chunks += 1
+                if ticket is None:
+                    self.stats.unmatched += 1
+                    unmatched = True
+                else:
+                    unmatched = False
+                    self.stats.chunks += 1
+                    if reply.stage != Stage.COARSE:
+                        del self._pending[rid]
             else:
+                unmatched = False
                 self.stats.errors += 1
+                if ticket is not None and reply.trusted:
+                    del self._pending[rid]
+        if unmatched:
+            self._warn.warn(
+                "unmatched", f"refused a chunk for request {rid}, which is not pending (a replay?)"
+            )
+            return
         reply.received_at = now
         if isinstance(reply, Chunk):
             reply.ticket = ticket
         self._inbox.append(reply)
+
+    def unverified(self, what: str) -> None:
+        with self._cv:
+            self.stats.unverified += 1
+        self._warn.warn("unverified", f"refused an unauthenticated reply: {what}")
 
     def link_up(self) -> None:
         with self._cv:

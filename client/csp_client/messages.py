@@ -98,6 +98,9 @@ class ReplyError:
     request_id: int = 0
     field: str = ""
     received_at: float = math.nan
+    #: False when the link could not authenticate it (a Zenoh query error with a token set):
+    #: it is reported, but it does not complete its request in the mailbox.
+    trusted: bool = True
 
     @staticmethod
     def not_sent(request: Request, exc: Exception) -> ReplyError:

@@ -38,6 +38,8 @@ class EpisodeResult:
     requests: int = 0
     retries: int = 0
     precision_error: float = math.nan
+    #: Why the episode ended early without an outcome (the server did not answer), else None.
+    error: str | None = None
     record: EpisodeRecord | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -57,6 +59,7 @@ class EpisodeResult:
             "retries": self.retries,
             "loop_jitter_p99_ms": float(np.percentile(pe, 99)) if pe.size else None,
             "precision_error": self.precision_error if math.isfinite(self.precision_error) else None,
+            "error": self.error,
         }
 
 
@@ -117,6 +120,7 @@ def summarize(results: list[EpisodeResult], spec: PolicySpec, **extra: Any) -> R
             "link_downs": int(sum(r.link_downs for r in results)),
             "steps": int(sum(r.steps for r in results)),
             "interrupted": any(r.interrupted for r in results),
+            "episode_errors": sum(r.error is not None for r in results),
             **extra,
         },
     )

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .faults import FaultyLink
-from .link import Link, LinkError
+from .link import Link, LinkError, chain
 from .loop import ControlLoop
 from .mailbox import Mailbox
 from .messages import PolicySpec
@@ -47,7 +47,12 @@ def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = F
     if opts.robot == "mock":
         from .robots.mock import MockRobot
 
-        return MockRobot(spec.control_hz, max_steps=opts.loop.max_steps or 400)
+        return MockRobot(
+            spec.control_hz,
+            max_steps=opts.loop.max_steps or 400,
+            observation=spec.observation,  # exactly what the served policy observes
+            instruction=None if spec.instructions else "reach the goal",  # the policy's own, when it has some
+        )
     if opts.robot == "sim":
         if not opts.task:
             raise ValueError("--robot sim needs --task (see csp-sim tasks)")
@@ -108,21 +113,43 @@ def _fake_policy(opts: ClientOptions) -> Callable[[], tuple[Callable, PolicySpec
     return make
 
 
-def _link(opts: ClientOptions) -> Link:
-    """The link ``--server`` names, wrapped in fault injection when any is asked for."""
-    link = open_link(
-        opts.server,
+def _one_link(opts: ClientOptions, url: str) -> Link:
+    return open_link(
+        url,
         session_id=opts.session_id,
         token=opts.token,
         image_encoding=opts.image_encoding,
         zenoh_mode=opts.zenoh_mode,
+        zenoh_config=opts.zenoh_config,
+        zenoh_prefix=opts.zenoh_prefix,
+        link_timeout_s=opts.loop.link_timeout_s,
         fake_policy=_fake_policy(opts),
         fake_compute_s=opts.fake_compute_s,
     )
+
+
+def _link(opts: ClientOptions) -> Link:
+    """The link ``--server`` names (a failover over several), wrapped in fault injection when asked."""
+    urls = opts.servers
+    if len(urls) == 1:
+        link = _one_link(opts, urls[0])
+    else:
+        from .failover import FailoverLink
+
+        link = FailoverLink(
+            [_one_link(opts, u) for u in urls],
+            open_timeout_s=max(opts.loop.link_timeout_s, 0.25),
+            names=urls,
+        )
     f = opts.faults
     if f.any:
         link = FaultyLink(link, latency_s=f.latency_s, jitter_s=f.jitter_s, loss=f.loss, seed=opts.seed)
     return link
+
+
+def failovers(link: Link) -> int:
+    """How many times a :class:`~csp_client.failover.FailoverLink` in the chain moved to another server."""
+    return sum(int(getattr(x, "failovers", 0)) for x in chain(link))
 
 
 def _connect(opts: ClientOptions, mailbox: Mailbox) -> PolicySpec:
@@ -200,11 +227,13 @@ def _outcome(
     opts: ClientOptions,
     spec: PolicySpec,
     loop: ControlLoop,
+    mailbox: Mailbox,
     results: list[EpisodeResult],
     record: Path | None,
     videos: list[Path],
 ) -> RunOutcome:
     fixed = loop.scheduler.fixed_threshold
+    stats = mailbox.stats
     summary = summarize(
         results,
         spec,
@@ -215,6 +244,9 @@ def _outcome(
         model_version=spec.model_version,
         record=str(record) if record else None,
         videos=[str(v) for v in videos],
+        unverified_replies=stats.unverified,
+        unmatched_replies=stats.unmatched,
+        failovers=failovers(mailbox.link),
         per_episode=[r.as_dict() for r in results],
     )
     return RunOutcome(summary, results, spec, record, videos)
@@ -231,7 +263,7 @@ def run_client(
     stop = stop or threading.Event()
     with Mailbox(link or _link(opts)) as mailbox:
         spec = _connect(opts, mailbox)
-        fake = link is None and parse_server_url(opts.server).scheme == "fake"
+        fake = link is None and parse_server_url(opts.servers[0]).scheme == "fake"
         robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim")
         recorder = EpisodeRecorder(spec.action_dim, spec.chunk) if opts.record else None
         with robot:
@@ -243,4 +275,4 @@ def run_client(
             results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
             videos = list(getattr(robot, "video_paths", []))
         # after the robot is closed: its videos are written then
-        return _outcome(opts, spec, loop, results, record, [v for v in videos if v.exists()])
+        return _outcome(opts, spec, loop, mailbox, results, record, [v for v in videos if v.exists()])

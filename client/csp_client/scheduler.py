@@ -190,6 +190,11 @@ class ChunkScheduler:
         self._coarse_rid = -1
         self._inflight.clear()
 
+    def forget_requests(self) -> None:
+        """Stop waiting for the requests in flight (the link came back: they were lost), so the
+        next :meth:`should_request` asks again at once instead of after ``retry_after``."""
+        self._inflight.clear()
+
     # ----------------------------------------------------------------- requests
     @property
     def threshold(self) -> int:

@@ -11,16 +11,35 @@ one place they are defined; prefix ``csp`` by default):
   arrive.
 
 The spec comes from the ``keys.spec`` queryable. The session is a peer that connects to the
-given endpoint only (multicast scouting off); Zenoh re-establishes the link by itself after
-an outage, and since the robot id (= session id) and key expressions do not change, the
-session resumes as soon as it is back. Link state is the presence of a connected peer or
-router (``session.info``), checked every 100 ms by a watcher thread. Zenoh delivers replies
-on its own threads, which only decode them and hand them to the link's events.
+given endpoint only (multicast scouting off, reconnection retried every 100 to 250 ms), or
+what a ``--zenoh-config`` file says (Zenoh's own JSON5: TLS, mutual TLS, access control),
+with the URL's endpoint as its connect endpoint. Zenoh re-establishes the link by itself
+after an outage, and since the robot id (= session id) and key expressions do not change,
+the session resumes as soon as it is back.
+
+**Authenticated replies.** With a token the server tags every reply
+(:mod:`csp_protos.reply_auth`: an HMAC over the key expression and the payload, keyed from
+the token), and this link delivers nothing whose tag does not verify: a chunk published on
+``<prefix>/<robot>/actions`` by any other peer, or an answer to our query from a rogue
+queryable, is dropped and reported through ``events.unverified`` (the mailbox counts it).
+Query errors cannot carry a tag (Zenoh's ``reply_err`` has no attachment): they are
+delivered as untrusted :class:`~csp_client.messages.ReplyError`s, which never move the robot
+and never complete a request. A verified chunk replayed later is refused by the mailbox,
+whose pending requests it no longer matches. Without a token nothing can be verified.
+
+**Link state** is "a peer or router is connected and the server was heard from within the
+link timeout" (:class:`~csp_client.link.Liveness`): every verified reply counts, and when
+the server is quiet a probe (a query on ``keys.spec``, verified too) goes out every
+0.25 s, so a killed, hung or impersonated server is reported down within the link timeout.
+Zenoh delivers replies on its own threads, which only verify and decode them and hand them
+to the link's events.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
+import logging
 import threading
 import time
 
@@ -28,17 +47,50 @@ import zenoh
 
 from csp_protos.codec import CodecError, pb, spec_from_proto
 from csp_protos.keys import DEFAULT_PREFIX, ZenohKeys, check_robot_id
+from csp_protos.reply_auth import reply_key, verify_reply
 from csp_protos.zenoh_config import build_config
 
-from ..link import LinkError, LinkEvents
-from ..messages import PolicySpec, Request
+from ..link import LinkError, LinkEvents, Liveness, same_policy_shape
+from ..messages import PolicySpec, ReplyError, Request
 from .wire import encode_request, reply_from_chunk, reply_from_error, reply_from_stream
 
-__all__ = ["ZenohLink"]
+__all__ = ["ZenohLink", "session_config"]
+
+log = logging.getLogger("csp_client.zenoh")
+
+#: Reconnection to the configured endpoint after an outage (Zenoh's default starts at 1 s).
+RETRY = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
+
+
+def session_config(endpoint: str, config_file: str | None = None) -> zenoh.Config:
+    """The client's session: a peer connected to ``endpoint`` only, or ``config_file`` with
+    ``endpoint`` as its connect endpoint (the file brings TLS, access control, the mode)."""
+    if config_file:
+        cfg = build_config(config_file=config_file)
+    else:
+        cfg = build_config(connect=[endpoint])
+        cfg.insert_json5("connect/retry", json.dumps(RETRY))
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return cfg
+
+
+def _bytes(z: object) -> bytes | None:
+    return None if z is None else z.to_bytes()  # type: ignore[attr-defined]
 
 
 class ZenohLink:
-    """See the module doc. ``robot_id`` names the pub/sub keys and the server session."""
+    """See the module doc. ``robot_id`` names the pub/sub keys and the server session.
+
+    Args:
+        endpoint: Zenoh endpoint of the server (or of a router), e.g. ``tcp/127.0.0.1:7447``.
+        robot_id: robot / session id (one key-expression chunk).
+        prefix: the server's key-expression prefix (``--zenoh-prefix``).
+        mode: ``pubsub`` or ``query``.
+        token: shared token: sent as the attachment ``Bearer <token>``, and the key that
+            every reply must be tagged with.
+        config_file: Zenoh's own JSON5 configuration (``--zenoh-config``).
+        silence_s: the server is down after this long without a verified message (0: off).
+    """
 
     def __init__(
         self,
@@ -50,6 +102,8 @@ class ZenohLink:
         token: str | None = None,
         image_encoding: str = "jpeg",
         query_timeout_s: float = 5.0,
+        config_file: str | None = None,
+        silence_s: float = 1.0,
     ) -> None:
         if mode not in ("pubsub", "query"):
             raise ValueError(f"zenoh mode must be pubsub or query, got {mode!r}")
@@ -59,26 +113,40 @@ class ZenohLink:
         self.mode = mode
         self.image_encoding = image_encoding
         self.query_timeout_s = query_timeout_s
+        self.config_file = config_file
         self.spec: PolicySpec | None = None
         self._attachment = f"Bearer {token}".encode() if token else None
+        self._key = reply_key(token) if token else None
+        self._actions_key = self.keys.actions(self.robot_id)
+        self.liveness = Liveness(silence_s)
         self._events: LinkEvents | None = None
         self._closed = threading.Event()
         self._session: zenoh.Session | None = None
         self._pub = None
         self._sub = None
         self._watch: threading.Thread | None = None
+        self._up = True
 
     # -------------------------------------------------------------------- Link
     def open(self, events: LinkEvents, timeout_s: float) -> PolicySpec:
         self._events = events
+        self._closed.clear()
         try:
-            self._session = zenoh.open(build_config(connect=[self.endpoint]))
+            self._session = zenoh.open(session_config(self.endpoint, self.config_file))
+        except ValueError as exc:  # an unreadable --zenoh-config
+            raise LinkError(str(exc)) from None
         except Exception as exc:
             raise LinkError(f"zenoh {self.endpoint}: cannot open a session ({exc})") from None
-        self.spec = self._get_spec(timeout_s)
+        try:
+            self.spec = self._get_spec(timeout_s)
+        except LinkError:
+            self.close()
+            raise
         if self.mode == "pubsub":
             self._pub = self._session.declare_publisher(self.keys.obs(self.robot_id))
-            self._sub = self._session.declare_subscriber(self.keys.actions(self.robot_id), self._on_sample)
+            self._sub = self._session.declare_subscriber(self._actions_key, self._on_sample)
+        self.liveness.restart()
+        self._up = True
         self._watch = threading.Thread(target=self._watch_link, name="ZenohLink-watch", daemon=True)
         self._watch.start()
         return self.spec
@@ -112,6 +180,7 @@ class ZenohLink:
             if d is not None:
                 with contextlib.suppress(Exception):
                     d.undeclare()
+        self._sub = self._pub = None
         if self._session is not None:
             with contextlib.suppress(Exception):
                 self._session.close()
@@ -119,18 +188,32 @@ class ZenohLink:
         if self._watch is not None and self._watch is not threading.current_thread():
             self._watch.join(timeout=2.0)
 
+    # ------------------------------------------------------------ verification
+    def _verified(self, key_expr: str, payload: bytes, attachment: bytes | None) -> bool:
+        """Without a token everything passes (nothing can be checked); with one, only tagged replies."""
+        return self._key is None or verify_reply(self._key, key_expr, payload, attachment)
+
+    def _refuse(self, where: str) -> None:
+        if self._events is not None:
+            self._events.unverified(f"zenoh {where}: reply without a valid tag (not from the server)")
+
     # ---------------------------------------------------------------- plumbing
     def _get_spec(self, timeout_s: float) -> PolicySpec:
         assert self._session is not None
         deadline = time.monotonic() + timeout_s
         last_err = "no reply"
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self._closed.is_set():
             try:
                 for reply in self._session.get(
                     self.keys.spec, attachment=self._attachment, timeout=min(2.0, timeout_s)
                 ):
                     if reply.ok is not None:
-                        return spec_from_proto(pb.PolicySpec.FromString(reply.ok.payload.to_bytes()))
+                        payload = reply.ok.payload.to_bytes()
+                        if not self._verified(self.keys.spec, payload, _bytes(reply.ok.attachment)):
+                            self._refuse(self.keys.spec)
+                            last_err = "only unauthenticated answers"
+                            continue
+                        return spec_from_proto(pb.PolicySpec.FromString(payload))
                     err = pb.Error.FromString(reply.err.payload.to_bytes())
                     last_err = f"{err.code}: {err.message}"
                     if err.code == "UNAUTHENTICATED":
@@ -154,29 +237,76 @@ class ZenohLink:
         except Exception:
             return False
 
+    def _probe(self) -> None:
+        """Ask for the spec without waiting: a verified answer is the server's sign of life."""
+        session = self._session
+        if session is None:
+            return
+        with contextlib.suppress(Exception):
+            session.get(
+                self.keys.spec,
+                self._on_probe,
+                attachment=self._attachment,
+                timeout=max(0.05, self.liveness.silence_s),
+            )
+
+    def _on_probe(self, reply: zenoh.Reply) -> None:
+        try:
+            if reply.ok is None:
+                return
+            payload = reply.ok.payload.to_bytes()
+            if not self._verified(self.keys.spec, payload, _bytes(reply.ok.attachment)):
+                self._refuse(self.keys.spec)
+                return
+            spec = spec_from_proto(pb.PolicySpec.FromString(payload))
+        except Exception:
+            return
+        if self.spec is not None and not same_policy_shape(self.spec, spec):
+            log.warning("zenoh %s: the server now serves a different policy shape; link down", self.endpoint)
+            return
+        self.liveness.heard()
+
     def _watch_link(self) -> None:
         events = self._events
         assert events is not None
-        while not self._closed.wait(0.1):
-            if self._linked():
-                events.link_up()
-            else:
-                events.link_down()
+        while not self._closed.wait(0.025):
+            now = time.monotonic()
+            if self.liveness.probe_due(now):
+                self._probe()
+            up = self._linked() and not self.liveness.silent(now)
+            if up != self._up:
+                self._up = up
+                if up:
+                    events.link_up()
+                else:
+                    events.link_down()
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if not self._verified(self._actions_key, payload, _bytes(sample.attachment)):
+            self._refuse(self._actions_key)
+            return
         try:
-            reply = reply_from_stream(pb.StreamReply.FromString(sample.payload.to_bytes()))
+            reply = reply_from_stream(pb.StreamReply.FromString(payload))
         except Exception:  # not a StreamReply: not for us
             return
+        self.liveness.heard()
         if reply is not None and self._events is not None:
             self._events.deliver(reply)
 
     def _on_reply(self, reply: zenoh.Reply) -> None:
         try:
             if reply.ok is not None:
-                out = reply_from_chunk(pb.ActionChunk.FromString(reply.ok.payload.to_bytes()))
+                payload = reply.ok.payload.to_bytes()
+                if not self._verified(self.keys.infer, payload, _bytes(reply.ok.attachment)):
+                    self._refuse(self.keys.infer)
+                    return
+                out = reply_from_chunk(pb.ActionChunk.FromString(payload))
+                self.liveness.heard()
             else:
                 out = reply_from_error(pb.Error.FromString(reply.err.payload.to_bytes()))
+                if self._key is not None:  # reply_err carries no tag: an error we cannot trust
+                    out = ReplyError(out.code, out.message, out.request_id, out.field, trusted=False)
         except Exception:  # undecodable: nothing to say about which request it was
             return
         if self._events is not None:

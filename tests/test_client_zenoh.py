@@ -1,0 +1,191 @@
+"""The client over Zenoh against a live csp-server: authenticated replies, replays, config file, prefix.
+
+Issue 10 defect 1: with a token, any Zenoh peer could publish chunks on
+``csp/<robot>/actions`` and the robot executed them. The server now tags every reply
+(``csp_protos.reply_auth``); these tests put a rogue peer (no token) on the same network
+as a real server and a real client, and check that nothing it sends is executed, that
+every piece is counted, and that a genuine chunk it captured and replays is refused too.
+"""
+
+import contextlib
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zenoh")
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnx")
+
+import zenoh
+from support import FixtureConfig, ServerThread, build_bundle, free_port
+
+from csp_client.loop import ControlLoop, LoopConfig
+from csp_client.mailbox import Mailbox
+from csp_client.robots.mock import MockRobot
+from csp_client.subscribers import Subscriber
+from csp_client.transports.zenoh_link import ZenohLink
+from csp_protos.codec import pb, to_tensor
+from csp_protos.reply_auth import reply_key, sign_reply, verify_reply
+from csp_protos.zenoh_config import build_config
+
+TOKEN = "s3cret-token"
+ROBOT = "arm7"
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    d = tmp_path_factory.mktemp("zenoh_bundle")
+    build_bundle(d, FixtureConfig(hidden=16))
+    return d
+
+
+def _server(bundle, zport, **kw):
+    from csp_server.config import ServerConfig
+
+    cfg = ServerConfig(
+        bundle=str(bundle),
+        grpc="off",
+        http="off",
+        openpi="off",
+        zenoh_listen=[f"tcp/127.0.0.1:{zport}"],
+        warmup_iters=1,
+        global_threadpool=False,
+        grace_s=0.5,
+        **kw,
+    )
+    return ServerThread(cfg)
+
+
+@pytest.fixture(scope="module")
+def secured(bundle, tmp_path_factory):
+    token = tmp_path_factory.mktemp("tok") / "token"
+    token.write_text(TOKEN + "\n")
+    zport = free_port()
+    with _server(bundle, zport, token_file=str(token)):
+        yield f"tcp/127.0.0.1:{zport}"
+
+
+class Replies(Subscriber):
+    def __init__(self):
+        self.versions = []
+
+    def on_reply(self, reply, tick, verdict):
+        self.versions.append(getattr(reply, "model_version", "error"))
+
+
+def _wait(cond, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return cond()
+
+
+def test_a_rogue_peer_drives_nothing_and_every_injection_is_counted(secured):
+    """A peer without the token reads the robot's observations and answers each with a chunk
+    for exactly that request (the strongest forgery it can make), tagged with a wrong key or
+    not at all, and replays genuine signed chunks it captured. None is executed."""
+    rport = free_port()
+    rogue = zenoh.open(build_config(listen=[f"tcp/127.0.0.1:{rport}"], connect=[secured]))
+    link = ZenohLink(secured, robot_id=ROBOT, token=TOKEN)
+    mb = Mailbox(link)
+    forged, captured, stop = [0], [], threading.Event()
+    actions_key = f"csp/{ROBOT}/actions"
+    wrong_key = reply_key("guessed-token")
+
+    def forge(sample):  # on the rogue: answer the robot's observation before the server does
+        if stop.is_set():
+            return
+        obs = pb.Observation.FromString(sample.payload.to_bytes())
+        chunk = pb.ActionChunk(start_tick=obs.tick, request_id=obs.request_id, stage=pb.FINAL,
+                               model_version="rogue")  # fmt: skip
+        acts = np.zeros((16, 7), np.float32)
+        acts[:, 2] = 0.25  # straight up at full speed, as in the attack of issue 10
+        to_tensor(acts, chunk.actions)
+        payload = pb.StreamReply(chunk=chunk).SerializeToString()
+        tag = sign_reply(wrong_key, actions_key, payload) if forged[0] % 2 else None
+        rogue.put(actions_key, payload, attachment=tag)
+        forged[0] += 1
+
+    def capture(sample):  # the rogue sees the server's genuine, signed replies too
+        att = sample.attachment
+        captured.append((sample.payload.to_bytes(), att.to_bytes() if att is not None else None))
+
+    subs = [
+        rogue.declare_subscriber(f"csp/{ROBOT}/obs", forge),
+        rogue.declare_subscriber(actions_key, capture),
+    ]
+    try:
+        spec = mb.connect(20.0)
+        assert _wait(lambda: len(list(link._session.info.peers_zid())) >= 2)  # gossip: linked to the rogue
+        robot = MockRobot(spec.control_hz, max_steps=60, tolerance=0.0, observation=spec.observation)
+        seen = Replies()
+        loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=60, instruction=spec.instructions[0]),
+                           subscribers=[seen])  # fmt: skip
+        res = loop.run_episode(0)
+        stop.set()
+        assert forged[0] >= 3 and _wait(lambda: mb.stats.unverified == forged[0])
+        assert "rogue" not in seen.versions and set(seen.versions) == {"fixture-1"}
+        assert res.steps == 60 and res.chunks_accepted >= 3
+        assert np.abs(robot.sent[:, 2]).max() < 0.25  # never the injected full-speed climb
+        # replay: genuine signed chunks, already answered -> matched to nothing, refused
+        genuine = [c for c in captured if verify_reply(reply_key(TOKEN), actions_key, *c)]  # not its own
+        assert len(genuine) >= 3
+        before, unmatched = mb.stats.chunks, mb.stats.unmatched
+        for payload, tag in genuine:
+            rogue.put(actions_key, payload, attachment=tag)
+        assert _wait(lambda: mb.stats.unmatched - unmatched == len(genuine))
+        assert mb.stats.chunks == before and mb.poll() is None  # nothing reached the loop
+    finally:
+        stop.set()
+        for s in subs:
+            s.undeclare()
+        mb.close()
+        rogue.close()
+
+
+def test_without_the_token_replies_cannot_be_checked_and_a_wrong_token_is_refused(secured):
+    with Mailbox(ZenohLink(secured, robot_id="arm8", token="wrong")) as mb, pytest.raises(Exception) as err:
+        mb.connect(5.0)
+    assert "UNAUTHENTICATED" in str(err.value)
+
+
+def test_cli_with_zenoh_config_file_prefix_and_mock_from_the_spec(bundle, tmp_path, capsys):
+    """--zenoh-config (Zenoh's JSON5, used as is but connecting to the URL) and --zenoh-prefix
+    reach a server with a non-default prefix; the mock observes what that bundle needs."""
+    from csp_client.cli import main
+
+    zport = free_port()
+    conf = tmp_path / "client.json5"
+    conf.write_text("{ mode: 'peer', scouting: { multicast: { enabled: false } }, // JSON5\n"
+                    " connect: { endpoints: ['tcp/127.0.0.1:1'] } }")  # fmt: skip
+    token = tmp_path / "t"
+    token.write_text(TOKEN)
+    with _server(bundle, zport, zenoh_prefix="fleet/cell3", token_file=str(token)):
+        argv = ["--robot", "mock", "--server", f"zenoh://tcp/127.0.0.1:{zport}", "--zenoh-config", str(conf),
+                "--zenoh-prefix", "fleet/cell3", "--token-file", str(token), "--max-steps", "30", "--json",
+                "--session-id", "cell3-arm"]  # fmt: skip
+        assert main(argv) == 0, capsys.readouterr().err
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert summary["chunks"] >= 2 and summary["steps"] == 30 and summary["unverified_replies"] == 0
+        code = main([*argv[:6], "--max-steps", "30", "--connect-timeout", "2"])  # the default prefix: no spec
+        assert code == 1 and "no policy spec on csp/spec" in capsys.readouterr().err
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    assert main(["--robot", "mock", "--server", "zenoh://tcp/127.0.0.1:1", "--zenoh-config", str(bad)]) == 1
+    assert "--zenoh-config" in capsys.readouterr().err
+
+
+def test_zenoh_query_mode_verifies_answers(secured):
+    """In query mode a chunk answers a get; with the token it must carry the server's tag."""
+    link = ZenohLink(secured, robot_id="arm9", token=TOKEN, mode="query")
+    with Mailbox(link) as mb:
+        spec = mb.connect(20.0)
+        robot = MockRobot(spec.control_hz, max_steps=30, tolerance=0.0, observation=spec.observation)
+        loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=30, instruction=spec.instructions[0]))
+        res = loop.run_episode(0)
+    assert res.steps == 30 and res.chunks_accepted >= 2 and mb.stats.unverified == 0
+    with contextlib.suppress(Exception):
+        link.close()
