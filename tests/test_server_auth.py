@@ -39,6 +39,7 @@ class FakeEngine:
             chunk=16, control_hz=20.0, action_dim=7, observation=(ObservationField("x", (3,)),)
         )
         self.ready = ready
+        self.not_ready_reason = "still warming up (test engine)"
         self.providers = ["CPUExecutionProvider"]
 
 
@@ -123,7 +124,7 @@ def test_grpc_checks_the_token_before_readiness():
     assert grpc_check(svc, [("authorization", "Bearer wrong")])[0] == grpc.StatusCode.UNAUTHENTICATED
     assert errors(svc, "grpc") == 2 and errors(svc, "grpc", "UNAVAILABLE") == 0
     code, details = grpc_check(svc, [("authorization", "Bearer s3cret")])
-    assert code == grpc.StatusCode.UNAVAILABLE and details == "model is not loaded yet"
+    assert code == grpc.StatusCode.UNAVAILABLE and details == "still warming up (test engine)"  # the reason
     assert errors(svc, "grpc", "UNAVAILABLE") == 1 and errors(svc, "grpc") == 2
 
 
@@ -216,7 +217,7 @@ def test_openpi_checks_the_api_key_at_the_handshake():
         status, text = openpi_check(svc, authorization=auth)
         assert status == 401 and text == "missing or wrong api key (Authorization: Api-Key ...)\n"
     assert errors(svc, "openpi") == 4
-    assert openpi_check(svc, authorization="Api-Key s3cret") == (503, "model is not loaded yet\n")
+    assert openpi_check(svc, authorization="Api-Key s3cret") == (503, "still warming up (test engine)\n")
     assert openpi_check(service(), authorization="Api-Key s3cret") is None  # go on to the WebSocket
     assert openpi_check(service(token=None)) is None
     assert errors(svc, "openpi") == 4
