@@ -12,6 +12,14 @@
 3. Time from a server kill (SIGKILL of a ``csp-server`` process; and an in-process kill)
    to the first zero-twist command.
 4. Allocation per tick of the control loop (tracemalloc over a mock run).
+5. Recovery (issue 10 defect 10, issue 11 failover), ``--parts recovery``: a ``csp-server``
+   over gRPC killed (SIGKILL, restarted after 2 s) and hung (SIGSTOP for 2 s, SIGCONT)
+   mid-episode, the robot moving at about 0.2 m/s (a synthetic bundle whose chunks carry a
+   0.2 m/s drift), and two servers with the first killed (failover). Per event: time to the
+   link reported down, to the first decelerating tick and to zero twist, the largest
+   change of velocity per tick against the acceleration limit, and the time from the
+   server being ready again (its ``ready`` line; SIGCONT for the hang) to the first chunk
+   merged; for the failover, the kill to the first chunk merged from the second server.
 
 Everything is loopback; the machine is shared, so timing figures carry its load.
 """
@@ -332,6 +340,251 @@ def part_kill(quick: bool) -> dict:
     return out
 
 
+# ------------------------------------------------------------------- 5. recovery
+def _drift_bundle(speed: float = 0.2) -> str | None:
+    """A synthetic bundle whose every chunk moves at about ``speed`` m/s along x, y and z.
+
+    The fixture's actions are small random numbers; the recovery figures need a robot in
+    motion, so the DC coefficient of the linear dims is raised in the manifest's
+    normalisation (the staged path) and in the fused graph's baked copy of it.
+    """
+    try:
+        import onnx
+        from onnx import numpy_helper
+        from support import FixtureConfig, build_bundle
+    except ImportError:
+        return None
+    d = tempfile.mkdtemp(prefix="bench_client_drift_")
+    build_bundle(d, FixtureConfig(hidden=16))
+    dc = speed * math.sqrt(K) / math.sqrt(3.0)  # orthonormal DCT: constant a -> DC a*sqrt(K)
+    path = os.path.join(d, "manifest.json")
+    with open(path) as f:
+        manifest = json.load(f)
+    for i in range(3):
+        manifest["normalization"]["coeff_mean"][0][i] = dc
+    with open(path, "w") as f:
+        json.dump(manifest, f)
+    graph = onnx.load(os.path.join(d, "policy.onnx"))
+    for init in graph.graph.initializer:
+        if init.name == "dec.mean":
+            mean = numpy_helper.to_array(init).copy()
+            mean[0, :3] = dc
+            init.CopyFrom(numpy_helper.from_array(mean, init.name))
+    onnx.save(graph, os.path.join(d, "policy.onnx"))
+    return d
+
+
+class _Server:
+    """``csp-server --json`` on a fixed port; ``ready`` holds the time of each ready line."""
+
+    def __init__(self, bundle_dir: str, port: int) -> None:
+        exe = shutil.which("csp-server", path=os.path.dirname(sys.executable))
+        if exe is None:
+            raise FileNotFoundError("csp-server is not installed")
+        self.cmd = [exe, "--bundle", bundle_dir, "--grpc", f"127.0.0.1:{port}", "--http", "off",
+                    "--openpi", "off", "--no-zenoh", "--warmup-iters", "1", "--json"]  # fmt: skip
+        self.target = f"127.0.0.1:{port}"
+        self.ready: list[float] = []
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self) -> None:
+        import threading
+
+        p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        self.procs.append(p)
+
+        def watch() -> None:
+            for line in p.stdout:  # type: ignore[union-attr]
+                if '"ready"' in line:
+                    self.ready.append(time.monotonic())
+
+        threading.Thread(target=watch, daemon=True).start()
+
+    def wait_ready(self, n: int, timeout: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(self.ready) < n and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def signal(self, sig: int) -> None:
+        self.procs[-1].send_signal(sig)
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)
+                p.kill()
+            p.wait(10)
+
+
+class _TimedMailbox(Mailbox):
+    """A mailbox that notes when its link went down and came back up."""
+
+    def __init__(self, link) -> None:
+        super().__init__(link)
+        self.downs: list[float] = []
+        self.ups: list[float] = []
+
+    def link_down(self) -> None:
+        if self.connected:
+            self.downs.append(time.monotonic())
+        super().link_down()
+
+    def link_up(self) -> None:
+        if not self.connected:
+            self.ups.append(time.monotonic())
+        super().link_up()
+
+
+def _event_episode(mb: _TimedMailbox, event, resume, resumed_at, *, resume_after_s=2.0, event_tick=30):
+    """One episode: ``event()`` at ``event_tick``, ``resume()`` ``resume_after_s`` later; the figures."""
+    from csp_client.messages import Chunk
+    from csp_client.subscribers import Subscriber
+
+    spec = mb.spec
+    robot = MockRobot(spec.control_hz, max_steps=2000, tolerance=0.0, observation=spec.observation)
+    loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=2000, instruction=spec.instructions[0],
+                                                   first_chunk_timeout_s=30.0))  # fmt: skip
+    ev: dict = {"ticks": []}
+
+    class Merged(Subscriber):
+        def on_reply(self, reply, tick, verdict):
+            fresh = "resume" in ev and "chunk" not in ev
+            if fresh and isinstance(reply, Chunk) and verdict and reply.received_at >= resumed_at(ev):
+                ev["chunk"] = reply.received_at
+                ev["chunk_version"] = reply.model_version
+
+    def hook(t):
+        if t.index == event_tick:
+            ev["speed"] = float(np.linalg.norm(t.cmd[:3]))
+            event()
+            ev["event"] = time.monotonic()
+        if "event" not in ev:
+            return
+        ev["ticks"].append((t.now, t.cmd[:3].copy(), t.starved))
+        if "resume" not in ev and time.monotonic() - ev["event"] >= resume_after_s:
+            resume()
+            ev["resume"] = time.monotonic()
+        if "chunk" in ev and t.now > ev["chunk"] + 0.5:
+            loop.stop.set()
+        if time.monotonic() - ev["event"] > resume_after_s + 20:
+            loop.stop.set()  # never came back: give up
+
+    loop.subscribers += [OnTick(hook), Merged()]
+    loop.run_episode(0)
+    e = ev["event"]
+    after = [(now, cmd, starved) for now, cmd, starved in ev["ticks"] if now >= e]
+    decel = next((now for now, _, starved in after if starved), math.nan)
+    zero = next((now for now, cmd, _ in after if not cmd.any()), math.nan)
+    cmds = np.asarray([cmd for _, cmd, _ in ev["ticks"]])
+    dv = float(np.abs(np.diff(cmds, axis=0)).max()) if len(cmds) > 1 else 0.0
+    downs = [d for d in mb.downs if d >= e - 0.05]
+    r = resumed_at(ev)
+    return {
+        "speed_m_s": ev["speed"],
+        "link_down_ms": 1000 * (downs[0] - e) if downs else math.nan,
+        "first_decel_tick_ms": 1000 * (decel - e),
+        "zero_twist_ms": 1000 * (zero - e),
+        "max_dv_per_tick": dv,
+        "dv_limit_per_tick": float(loop.safety.config.max_accel[0] * spec.dt),
+        "ready_to_first_chunk_ms": 1000 * (ev.get("chunk", math.nan) - r) if math.isfinite(r) else math.nan,
+        "chunk_version": ev.get("chunk_version"),
+    }
+
+
+def part_recovery(quick: bool) -> dict:
+    b = _drift_bundle()
+    if b is None:
+        return {}
+    from support import free_port
+
+    from csp_client.failover import FailoverLink
+    from csp_client.transports.grpc_link import GrpcLink
+
+    reps = 1 if quick else 3
+    out: dict = {"kill": [], "hang": [], "failover": []}
+    for _ in range(reps):
+        for kind in ("kill", "hang"):
+            srv = _Server(b, free_port())
+            try:
+                srv.start()
+                srv.wait_ready(1)
+                mb = _TimedMailbox(GrpcLink(srv.target, session_id=f"bench-{kind}"))
+                with mb:
+                    mb.connect(60.0)
+                    if kind == "kill":
+                        fig = _event_episode(
+                            mb, lambda s=srv: s.signal(signal.SIGKILL), srv.start,
+                            lambda ev, s=srv: s.ready[1] if len(s.ready) > 1 else math.inf,
+                        )  # fmt: skip
+                    else:
+                        fig = _event_episode(
+                            mb,
+                            lambda s=srv: s.signal(signal.SIGSTOP),
+                            lambda s=srv: s.signal(signal.SIGCONT),
+                            lambda ev: ev.get("resume", math.inf),
+                        )
+                out[kind].append(fig)
+                print(f"  {kind}: {fig}", file=sys.stderr, flush=True)
+            finally:
+                srv.close()
+        a, c = _Server(b, free_port()), _Server(b, free_port())
+        try:
+            a.start()
+            c.start()
+            a.wait_ready(1)
+            c.wait_ready(1)
+            link = FailoverLink(
+                [GrpcLink(a.target, session_id="bench-fo"), GrpcLink(c.target, session_id="bench-fo")]
+            )
+            mb = _TimedMailbox(link)
+            with mb:
+                mb.connect(60.0)
+                fig = _event_episode(
+                    mb,
+                    lambda s=a: s.signal(signal.SIGKILL),
+                    lambda: None,
+                    lambda ev: ev.get("event", math.inf),
+                    resume_after_s=0.0,
+                )
+                fig["kill_to_chunk_from_next_ms"] = fig.pop("ready_to_first_chunk_ms")
+                fig["switch_down_ms"] = 1000 * link.switches[0].down_s if link.switches else math.nan
+                fig["failovers"] = link.failovers
+            out["failover"].append(fig)
+            print(f"  failover: {fig}", file=sys.stderr, flush=True)
+        finally:
+            a.close()
+            c.close()
+    return out
+
+
+def report_recovery(rec: dict) -> None:
+    def med(rows, key):
+        vals = [r[key] for r in rows if r.get(key) is not None and math.isfinite(r[key])]
+        return statistics.median(vals) if vals else math.nan
+
+    print("\nRecovery, csp-server over gRPC, robot at ~0.2 m/s (medians; ms from the event)")
+    print(f"  {'event':9s} {'link down':>9s} {'decel tick':>10s} {'zero twist':>10s} {'max dv/tick':>12s}"
+          f" {'ready->chunk':>12s}")  # fmt: skip
+    for kind in ("kill", "hang", "failover"):
+        rows = rec.get(kind) or []
+        if not rows:
+            continue
+        back = "kill_to_chunk_from_next_ms" if kind == "failover" else "ready_to_first_chunk_ms"
+        limit = rows[0]["dv_limit_per_tick"]
+        print(
+            f"  {kind:9s} {med(rows, 'link_down_ms'):9.0f} {med(rows, 'first_decel_tick_ms'):10.0f}"
+            f" {med(rows, 'zero_twist_ms'):10.0f} {med(rows, 'max_dv_per_tick'):5.3f} <= {limit:.3f}"
+            f" {med(rows, back):12.0f}"
+        )
+    fo = rec.get("failover") or []
+    if fo:
+        down, nxt = med(fo, "switch_down_ms"), med(fo, "kill_to_chunk_from_next_ms")
+        print(
+            f"  failover: link down for {down:.0f} ms;"
+            f" next chunk from the second server {nxt:.0f} ms after the kill"
+        )
+
+
 def part_alloc() -> dict:
     spec = fake_spec(K, HZ * 5)
     tr = Mailbox(InProcessLink(GoalPolicy(spec), spec))
@@ -362,7 +615,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes (a smoke run)")
     ap.add_argument("--out", help="also write the JSON results here")
-    ap.add_argument("--parts", default="timing,merges,kill,alloc", help="comma-separated subset to run")
+    ap.add_argument(
+        "--parts", default="timing,merges,kill,alloc,recovery", help="comma-separated subset to run"
+    )
     ap.add_argument("--conditions", help="comma-separated merge-table conditions to run (default all)")
     args = ap.parse_args()
     try:
@@ -375,20 +630,23 @@ def main() -> int:
     parts = set(args.parts.split(","))
     only = set(args.conditions.split(",")) if args.conditions else None
     empty: dict = {}
-    print("1/4 loop timing", file=sys.stderr, flush=True)
+    print("1/5 loop timing", file=sys.stderr, flush=True)
     timing = part_loop_timing(args.quick) if "timing" in parts else empty
-    print("2/4 merges x latency/loss", file=sys.stderr, flush=True)
+    print("2/5 merges x latency/loss", file=sys.stderr, flush=True)
     merges = part_merges(args.quick, only) if "merges" in parts else []
-    print("3/4 server kill", file=sys.stderr, flush=True)
+    print("3/5 server kill", file=sys.stderr, flush=True)
     kill = part_kill(args.quick) if "kill" in parts else empty
-    print("4/4 allocation", file=sys.stderr, flush=True)
+    print("4/5 allocation", file=sys.stderr, flush=True)
     alloc = part_alloc() if "alloc" in parts else empty
+    print("5/5 recovery (kill, hang, failover)", file=sys.stderr, flush=True)
+    recovery = part_recovery(args.quick) if "recovery" in parts else empty
     results = {
         "machine": {"cpus": os.cpu_count(), "loadavg_1min_at_start": load},
         "timing": timing,
         "merges": merges,
         "kill": kill,
         "alloc": alloc,
+        "recovery": recovery,
         "wall_s": time.monotonic() - t0,
     }
 
@@ -400,6 +658,8 @@ def main() -> int:
         report_kill(kill)
     if alloc:
         report_alloc(alloc)
+    if recovery:
+        report_recovery(recovery)
     text = json.dumps(results, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     if args.out:
         with open(args.out, "w") as f:

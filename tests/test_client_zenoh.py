@@ -189,3 +189,88 @@ def test_zenoh_query_mode_verifies_answers(secured):
     assert res.steps == 30 and res.chunks_accepted >= 2 and mb.stats.unverified == 0
     with contextlib.suppress(Exception):
         link.close()
+
+
+def _certs(d):
+    """A CA, and server and robot certificates it signed (CN server / robot, for 127.0.0.1)."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+
+    def run(*args):
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    run("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", "2", "-subj", "/CN=csp-test-ca")
+    for name in ("server", "robot"):
+        (d / f"{name}.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+        run("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext")  # fmt: skip
+
+
+@pytest.mark.slow
+def test_zenoh_mutual_tls_and_access_control_from_config_files(bundle, tmp_path, capsys):
+    """The README's recipe: the server listens on TLS only, requires client certificates and
+    lets the robot's certificate use only its own keys; the robot connects with its own."""
+    from csp_client.cli import main
+
+    _certs(tmp_path)
+    port = free_port()
+    d = tmp_path
+    tls_server = (
+        f'tls: {{ listen_certificate: "{d}/server.pem", listen_private_key: "{d}/server.key", '
+        f'root_ca_certificate: "{d}/ca.pem", enable_mtls: true }}'
+    )
+    acl = """access_control: { enabled: true, default_permission: "deny",
+      rules: [
+        { id: "in", permission: "allow", flows: ["ingress"],
+          messages: ["put", "query", "declare_subscriber"],
+          key_exprs: ["csp/robot/obs", "csp/robot/actions", "csp/infer", "csp/spec"] },
+        { id: "out", permission: "allow", flows: ["egress"],
+          messages: ["put", "reply", "declare_subscriber", "declare_queryable"],
+          key_exprs: ["csp/*/obs", "csp/robot/actions", "csp/infer", "csp/spec"] } ],
+      subjects: [ { id: "robots", cert_common_names: ["robot"] } ],
+      policies: [ { rules: ["in", "out"], subjects: ["robots"] } ] }"""
+    (d / "server.json5").write_text(
+        f'{{ mode: "peer", listen: {{ endpoints: ["tls/127.0.0.1:{port}"] }},'
+        f" scouting: {{ multicast: {{ enabled: false }} }},"
+        f" transport: {{ link: {{ {tls_server} }} }}, {acl} }}"
+    )
+    (d / "robot.json5").write_text(
+        f'{{ mode: "client", transport: {{ link: {{ tls: {{ root_ca_certificate: "{d}/ca.pem",'
+        f' enable_mtls: true, connect_certificate: "{d}/robot.pem",'
+        f' connect_private_key: "{d}/robot.key" }} }} }} }}'
+    )
+    (d / "nocert.json5").write_text(
+        f'{{ mode: "client", transport: {{ link: {{ tls: {{ root_ca_certificate: "{d}/ca.pem" }} }} }} }}'
+    )
+    (d / "token").write_text(TOKEN)
+    from csp_server.config import ServerConfig
+
+    cfg = ServerConfig(
+        bundle=str(bundle),
+        grpc="off",
+        http="off",
+        openpi="off",
+        zenoh_config=str(d / "server.json5"),
+        token_file=str(d / "token"),
+        warmup_iters=1,
+        global_threadpool=False,
+        grace_s=0.5,
+    )
+    with ServerThread(cfg):
+        url = f"zenoh://tls/127.0.0.1:{port}"
+        base = ["--robot", "mock", "--server", url, "--token-file", str(d / "token"), "--max-steps", "20",
+                "--json", "--connect-timeout", "3", "--first-chunk-timeout", "5"]  # fmt: skip
+        assert main([*base, "--zenoh-config", str(d / "robot.json5"), "--session-id", "robot"]) == 0
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert summary["steps"] == 20 and summary["chunks"] >= 1
+        # another robot id: the access control lets none of its observations through
+        assert main([*base, "--zenoh-config", str(d / "robot.json5"), "--session-id", "other"]) == 1
+        assert "no action chunk from the server within 5 s" in capsys.readouterr().err
+        # no client certificate: no TLS session at all
+        assert main([*base, "--zenoh-config", str(d / "nocert.json5"), "--session-id", "robot"]) == 1
+        assert "cannot open a session" in capsys.readouterr().err
