@@ -78,7 +78,7 @@ def stats_manifest(k=16, split=4, seed=0):
         "coeff_mean": rng.normal(size=(k, 6)).tolist(),
         "coeff_std": rng.uniform(0.5, 2.0, size=(k, 6)).tolist(),
         "gripper_mean": [0.3],
-        "gripper_std": [2.0],
+        "gripper_std": [1.7],  # not a power of two: float32 vs float64 products differ
     }
     return m
 
@@ -94,7 +94,7 @@ def test_decode_undoes_the_normalization_of_coefficients_and_gripper():
     assert out.dtype == np.float32 and out.shape == (2, 16, 7)
     want = idct(np.concatenate([low, high], axis=1) * std + mean)
     np.testing.assert_allclose(out[..., :6], want, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(out[..., 6:], grip * 2.0 + 0.3, rtol=1e-6)
+    np.testing.assert_allclose(out[..., 6:], grip * 1.7 + 0.3, rtol=1e-6)
     coarse = m.decode(low.astype(np.float32), None, grip.astype(np.float32))
     want_coarse = idct(np.concatenate([low, np.zeros((2, 12, 6))], axis=1) * std + mean)
     np.testing.assert_allclose(coarse[..., :6], want_coarse, rtol=1e-5, atol=1e-5)  # high band at its mean
@@ -250,3 +250,11 @@ def test_decode_is_float32_arithmetic_bit_for_bit():
     out = m.decode(low, high, grip)
     np.testing.assert_array_equal(out[..., :6], want)
     np.testing.assert_array_equal(out[..., 6:], grip_want)
+
+
+def test_from_json_reads_model_version_and_extra_back():
+    m = manifest()
+    m.model_version = "v9"
+    m.extra = {"action_names": ["vx"], "trained_on": "peg_insert"}
+    back = Manifest.from_json(json.loads(json.dumps(m.to_json())))
+    assert back.model_version == "v9" and back.extra == m.extra and back.schema_version == 1

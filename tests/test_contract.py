@@ -78,8 +78,9 @@ def test_spec_defaults_coerce_sequences_and_derive_properties():
     assert s.dt == pytest.approx(0.05) and s.obs_keys == ("pos", "cam") and s.image_keys == ("cam",)
     assert [f.key for f in s.state_fields] == ["pos"] and [f.key for f in s.image_fields] == ["cam"]
     assert s.field("cam").is_image and s.dct_dims == (0, 1, 2)
-    with pytest.raises(KeyError):
+    with pytest.raises(KeyError) as info:
         s.field("nope")
+    assert info.value.args == ("nope",)
     d = spec()
     assert (d.split, d.spectral_dims, d.gripper_dims, d.observation, d.instructions) == (0, (), (), (), ())
     assert (d.method, d.model_version, d.coarse_available, d.max_batch, d.action_names) == (
@@ -144,6 +145,7 @@ def test_instruction_lookup_normalizes_case_space_and_full_stop():
         assert t.index(text) == 0, text
     assert t.index("press the g key") == 1 and t.index("Press the G key.") == 1
     assert InstructionTable.normalize("  Open  The\tDoor.. ") == "open the door"
+    assert InstructionTable.normalize("Relax.") == "relax" and InstructionTable.normalize("Fix X") == "fix x"
     np.testing.assert_array_equal(t.embed("press the g key"), [4, 5, 6, 7])
     dup = table(("go", "GO", "stop"))
     assert dup.index("go") == 0 and dup.index("stop") == 2  # the first spelling keeps its row
@@ -157,12 +159,15 @@ def test_unknown_and_missing_instructions_are_instruction_errors():
     ) as info:
         t.index("fly")
     assert info.value.field == "instruction" and info.value.detail == str(info.value)
+    assert info.value.args == (str(info.value),)  # what logging and pickling see
     long = "x" * 500
     with pytest.raises(InstructionError) as info:
         t.index(long)
     assert f"'{'x' * 200}... (500 characters)'" in str(info.value) and len(str(info.value)) < 320
     with pytest.raises(InstructionError, match=r"unknown instruction '" + "y" * 200 + "';"):
         t.index("y" * 200)  # exactly 200 characters are shown whole
+    with pytest.raises(InstructionError, match=r"'" + "z" * 200 + r"\.\.\. \(201 characters\)'"):
+        t.index("z" * 201)
     for missing in (None, ""):
         with pytest.raises(
             InstructionError,
@@ -208,3 +213,17 @@ def test_table_must_have_one_row_per_instruction():
         InstructionTable(["a", "b"], np.zeros(2))
     t = InstructionTable(("a", "b"), np.zeros((2, 3)))
     assert t.instructions == ["a", "b"]
+
+
+def test_a_repeated_instruction_is_normalized_once():
+    t = table()
+    calls = []
+
+    def counting(text):
+        calls.append(text)
+        return InstructionTable.normalize(text)
+
+    t.normalize = counting
+    for _ in range(3):
+        assert t.index("PRESS the c key") == 0
+    assert calls == ["PRESS the c key"]  # robots send the same text every tick

@@ -181,6 +181,7 @@ def test_metadata_attrs_bytes_bad_json_and_non_objects(tmp_path):
     write_raw(p, "demo_0", attrs={"problem_info": info})
     with DatasetFile(p) as f:  # bytes attrs (older h5py writers) and word lists both read
         assert f.instruction == "open the drawer" and f.env_args == {} and f.obs_keys() == []
+        assert f.action_dim() == 7  # from the first (here: only) demo
     for key in ("env_args", "problem_info"):
         write_raw(p, "demo_0", attrs={key: "{not json"})
         with pytest.raises(DatasetError, match=rf"{p}: data attr '{key}' is not valid JSON"):
@@ -247,3 +248,11 @@ def test_corrupt_action_bytes_are_a_dataset_error_naming_the_demo(tmp_path):
     p.write_bytes(bytes(raw))
     with DatasetFile(p) as f, pytest.raises(DatasetError, match=rf"^{p}: demo_0/actions is unreadable \("):
         f.load("demo_0")
+
+
+def test_unknown_image_filter_names_the_choices(tmp_path):
+    with pytest.raises(
+        DatasetError, match=r"^unknown image filter 'zstd' \(choose from none, lzf, gzip1, gzip4, gzip9\)$"
+    ):
+        DatasetWriter(tmp_path / "d.hdf5", env_args={}, problem_info={}, image_filter="zstd")
+    assert list(tmp_path.iterdir()) == []

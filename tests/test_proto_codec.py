@@ -224,6 +224,8 @@ def test_tensor_size_checks_are_exact_at_their_limits():
     assert from_tensor(raw_tensor(pb.FLOAT32, [], 4), "f").shape == ()  # a scalar
     ok = from_tensor(raw_tensor(pb.UINT8, [1] * 8, 1), "f")
     assert ok.ndim == 8
+    with pytest.raises(CodecError, match=r"a dimension of shape \[1, 1, 1, 1, 1, 1, 1, 65\] exceeds"):
+        from_tensor(raw_tensor(pb.UINT8, [1] * 7 + [65], 65), "f", lim)  # 8 dims: shown in full
     with pytest.raises(CodecError, match=r"^f: 9 dimensions exceeds the limit of 8$"):
         from_tensor(raw_tensor(pb.UINT8, [1] * 9, 1), "f")
     with pytest.raises(CodecError, match=r"^f: negative dimension in shape \[2, -3\]$"):
@@ -273,6 +275,11 @@ def test_schema_key_errors_name_one_key_shortly():
     with pytest.raises(CodecError) as info:
         SCHEMA.decode(m)
     assert info.value.field == "state." + "k" * 80  # 80 characters are shown whole
+    m = good_obs()
+    to_tensor(np.ones(1, np.float32), m.state["k" * 81])
+    with pytest.raises(CodecError) as info:
+        SCHEMA.decode(m)
+    assert info.value.field == "state." + "k" * 80 + "..."
     two = ObservationSchema([ObservationField("p", (1,)), ObservationField("q", (1,))])
     with pytest.raises(CodecError, match=r"^state\.p: missing$"):
         two.decode(make_observation({}))
@@ -295,9 +302,11 @@ def test_schema_decode_uses_the_limits_and_checks_images():
     out = SCHEMA.decode(m)
     assert out["cam"].dtype == np.uint8 and out["cam"].shape == (8, 8, 3)
     m.images["cam"].CopyFrom(encode_image(np.zeros((4, 8, 3), np.uint8), "png"))
-    with pytest.raises(CodecError) as info:
-        SCHEMA.decode(m)
+    with pytest.raises(CodecError, match=r"^images\.cam: image is 4x8, expected 8x8") as info:
+        SCHEMA.decode(m)  # refused from the header, before decoding
     assert info.value.field == "images.cam"
+    with pytest.raises(CodecError, match=r"^images\.cam: .*encoded bytes exceeds"):
+        SCHEMA.decode(good_obs(), Limits(max_image_bytes=16))
 
 
 def test_check_array_casts_only_when_asked_and_only_real_numbers():
@@ -335,7 +344,9 @@ def test_check_mapping_names_keys_and_refuses_non_text_keys_and_ragged_values():
         SCHEMA.check_mapping({"pos": [1.0, 2.0, 3.0]})
     with pytest.raises(CodecError, match=r"^obs\.x: unknown key \(expected obs keys \['pos', 'cam'\]\)$"):
         SCHEMA.check_mapping({**good, "x": 1})
-    with pytest.raises(CodecError, match=r"^obs\.pos: not a rectangular array \("):
+    with pytest.raises(
+        CodecError, match=r"^obs\.pos: not a rectangular array \(ValueError\('setting an array"
+    ):
         SCHEMA.check_mapping({**good, "pos": [[1.0], [2.0, 3.0]]})
     with pytest.raises(CodecError, match=r"^obs\.pos: dtype float64, expected float32$"):
         SCHEMA.check_mapping({**good, "pos": np.ones(3)}, cast=False)
@@ -380,15 +391,29 @@ def test_decode_chunk_keeps_every_field_and_refuses_bad_actions():
     assert decode_chunk(msg).actions.dtype == np.float64
     with pytest.raises(CodecError, match=r"^actions: 64 bytes exceeds the limit of 16$"):
         decode_chunk(msg, Limits(max_tensor_bytes=16))
+    to_tensor(np.ones((2, 2), np.float32), msg.actions)
+    to_tensor(np.ones((4, 2), np.float32), msg.coeff_low)
+    with pytest.raises(CodecError, match=r"^coeff_low: 32 bytes exceeds the limit of 31$"):
+        decode_chunk(msg, Limits(max_tensor_bytes=31))
+    to_tensor(np.ones((1, 2), np.float32), msg.coeff_low)
+    to_tensor(np.ones((8, 2), np.float32), msg.coeff_high)
+    with pytest.raises(CodecError, match=r"^coeff_high: 64 bytes exceeds the limit of 32$"):
+        decode_chunk(msg, Limits(max_tensor_bytes=32))
+    msg.coeff_low.data = b"\0"
+    with pytest.raises(CodecError, match=r"^coeff_low: has 1 bytes"):
+        decode_chunk(msg)
+    to_tensor(np.ones((1, 2), np.float32), msg.coeff_low)
     msg.coeff_high.data = b"\0"
     with pytest.raises(CodecError, match=r"^coeff_high: has 1 bytes"):
         decode_chunk(msg)
 
 
 def test_spec_from_proto_names_the_part_that_breaks_the_contract():
-    spec = PolicySpec(chunk=8, control_hz=10.0, action_dim=3, observation=(ObservationField("p", (2,)),))
+    spec = PolicySpec(
+        chunk=8, control_hz=10.0, action_dim=3, observation=(ObservationField("p", (2,)),), model_version="v3"
+    )
     msg = spec_to_proto(spec)
-    assert spec_from_proto(msg) == spec
+    assert spec_from_proto(msg) == spec and spec_from_proto(msg).model_version == "v3"
     msg.observation[0].dtype = 0
     with pytest.raises(CodecError, match=r"^spec\.observation\[0\]: unknown or unspecified dtype 0$") as info:
         spec_from_proto(msg)

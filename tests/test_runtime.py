@@ -120,7 +120,7 @@ def tiny_bundle(root, graphs=("fused", "low", "high"), gripper=True, observation
         "coeff_mean": rng.normal(size=(4, s)).tolist(),
         "coeff_std": rng.uniform(0.5, 2.0, size=(4, s)).tolist(),
         "gripper_mean": [0.3],
-        "gripper_std": [2.0],
+        "gripper_std": [1.7],
     }
     m = Manifest(
         method="csp", chunk=4, split=2, action_dim=3, spectral_dims=spectral, control_hz=10.0,
@@ -343,9 +343,10 @@ def test_graph_io_is_checked_when_the_backend_opens(tmp_path):
 def test_a_policy_without_gripper_dims_needs_no_gripper_output(tmp_path):
     made = []
     rt = fake_runtime(tiny_bundle(tmp_path, gripper=False), "stages", made)
-    coeff_low, gripper = rt.run_low(rt.feeds({"s": [[1, 1], [2, 2]], "cam": np.zeros((2, 2, 2, 3))}, "a")[0])
+    batch = {"s": [[1, 1], [2, 2], [3, 3]], "cam": np.zeros((3, 2, 2, 3))}
+    coeff_low, gripper = rt.run_low(rt.feeds(batch, "a")[0])
     assert made[0].calls[-1][1] == ["coeff_low"]
-    assert coeff_low.shape == (2, 2, 3) and gripper.shape == (2, 4, 0) and gripper.dtype == np.float32
+    assert coeff_low.shape == (3, 2, 3) and gripper.shape == (3, 4, 0) and gripper.dtype == np.float32
     out = rt.infer(one_obs(), "a").actions
     assert out.shape == (4, 3) and np.isfinite(out).all()
 
@@ -403,3 +404,25 @@ def test_lazy_open_close_and_spec(tmp_path):
     assert made[0].closed and rt.backend is None
     rt.close()  # twice is fine
     assert not fake_runtime(root, "fused").spec().coarse_available
+
+
+def test_backend_extra_roles_are_fine_but_short_answers_are_errors(tmp_path):
+    root = tiny_bundle(tmp_path)
+
+    class Extra(FakeBackend):
+        def roles(self):
+            return [*self._roles, "low_int8"]  # e.g. a Triton repository with more models
+
+        def io(self, role):
+            return (super().io("low")[0], ["x"]) if role == "low_int8" else super().io(role)
+
+    rt = BundleRuntime(root, "fused", backend=lambda r, m, roles: Extra(m, roles))
+    assert rt.roles == {"fused", "low_int8"}
+
+    class Short(FakeBackend):
+        def run(self, role, outputs, feeds):
+            return super().run(role, outputs, feeds)[:1]  # asked for three, answers one
+
+    rt = BundleRuntime(root, "fused", backend=lambda r, m, roles: Short(m, roles))
+    with pytest.raises(ValueError, match="zip"):
+        rt.infer(one_obs(), "a")

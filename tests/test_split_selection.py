@@ -75,6 +75,8 @@ def test_elbow_range_is_inclusive_clamped_and_honoured():
     assert select_split(p, alpha=0.5, elbow_range=(2, 6)).elbow == 7  # hi is included
     with pytest.raises(ValueError, match=r"empty elbow range \[9, 8\] for K=16"):
         select_split(p, elbow_range=(9, 8))
+    assert select_split(p, alpha=0.5).split == 2
+    assert select_split(p, alpha=0.5, snap=(0, 9)).split == 9  # 0 is never a split, however near
 
 
 def test_elbow_at_the_last_searchable_index():
