@@ -120,7 +120,8 @@ def grpc_check(svc, metadata):
 def test_grpc_checks_the_token_before_readiness():
     svc = service(ready=False)
     code, details = grpc_check(svc, None)
-    assert code == grpc.StatusCode.UNAUTHENTICATED and "authorization: Bearer" in details
+    assert code == grpc.StatusCode.UNAUTHENTICATED
+    assert details == "missing or wrong token (authorization: Bearer ...)"
     assert grpc_check(svc, [("authorization", "Bearer wrong")])[0] == grpc.StatusCode.UNAUTHENTICATED
     assert errors(svc, "grpc") == 2 and errors(svc, "grpc", "UNAVAILABLE") == 0
     code, details = grpc_check(svc, [("authorization", "Bearer s3cret")])
@@ -272,7 +273,8 @@ def test_zenoh_auth_takes_the_token_from_the_attachment():
     for bad in (None, ZBytes(b""), ZBytes(b"Bearer wrong"), ZBytes(b"s3cret")):
         with pytest.raises(ServeError) as info:
             t._auth(bad)
-        assert info.value.code == "UNAUTHENTICATED" and "attachment 'Bearer <token>'" in str(info.value)
+        assert info.value.code == "UNAUTHENTICATED"
+        assert info.value.detail == "missing or wrong token (attachment 'Bearer <token>')"
     ZenohTransport(service(token=None))._auth(None)
 
 
