@@ -390,7 +390,10 @@ class _Server:
     def start(self) -> None:
         import threading
 
-        p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        self.log = tempfile.NamedTemporaryFile(  # noqa: SIM115 - open as long as the server runs
+            "w+", prefix="bench_client_server_", suffix=".log", delete=False
+        )
+        p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self.log, text=True)
         self.procs.append(p)
 
         def watch() -> None:
@@ -400,10 +403,15 @@ class _Server:
 
         threading.Thread(target=watch, daemon=True).start()
 
-    def wait_ready(self, n: int, timeout: float = 60.0) -> None:
+    def wait_ready(self, n: int, timeout: float = 120.0) -> None:
         deadline = time.monotonic() + timeout
         while len(self.ready) < n and time.monotonic() < deadline:
+            if self.procs[-1].poll() is not None:
+                self.log.seek(0)
+                raise RuntimeError(f"csp-server exited: {self.log.read()[-2000:]}")
             time.sleep(0.02)
+        if len(self.ready) < n:
+            raise RuntimeError(f"csp-server not ready after {timeout:g} s")
 
     def signal(self, sig: int) -> None:
         self.procs[-1].send_signal(sig)
@@ -475,8 +483,9 @@ def _event_episode(mb: _TimedMailbox, event, resume, resumed_at, *, resume_after
     after = [(now, cmd, starved) for now, cmd, starved in ev["ticks"] if now >= e]
     decel = next((now for now, _, starved in after if starved), math.nan)
     zero = next((now for now, cmd, _ in after if not cmd.any()), math.nan)
-    cmds = np.asarray([cmd for _, cmd, _ in ev["ticks"]])
-    dv = float(np.abs(np.diff(cmds, axis=0)).max()) if len(cmds) > 1 else 0.0
+    # the ramp: from the tick before the first decelerating one to the first zero-twist tick
+    ramp = np.asarray([cmd for now, cmd, _ in ev["ticks"] if decel - 1.5 * spec.dt <= now <= zero])
+    dv = float(np.abs(np.diff(ramp, axis=0)).max()) if len(ramp) > 1 and math.isfinite(zero) else math.nan
     downs = [d for d in mb.downs if d >= e - 0.05]
     r = resumed_at(ev)
     return {
@@ -484,7 +493,7 @@ def _event_episode(mb: _TimedMailbox, event, resume, resumed_at, *, resume_after
         "link_down_ms": 1000 * (downs[0] - e) if downs else math.nan,
         "first_decel_tick_ms": 1000 * (decel - e),
         "zero_twist_ms": 1000 * (zero - e),
-        "max_dv_per_tick": dv,
+        "ramp_max_dv_per_tick": dv,
         "dv_limit_per_tick": float(loop.safety.config.max_accel[0] * spec.dt),
         "ready_to_first_chunk_ms": 1000 * (ev.get("chunk", math.nan) - r) if math.isfinite(r) else math.nan,
         "chunk_version": ev.get("chunk_version"),
@@ -563,7 +572,7 @@ def report_recovery(rec: dict) -> None:
         return statistics.median(vals) if vals else math.nan
 
     print("\nRecovery, csp-server over gRPC, robot at ~0.2 m/s (medians; ms from the event)")
-    print(f"  {'event':9s} {'link down':>9s} {'decel tick':>10s} {'zero twist':>10s} {'max dv/tick':>12s}"
+    print(f"  {'event':9s} {'link down':>9s} {'decel tick':>10s} {'zero twist':>10s} {'ramp dv/tick':>12s}"
           f" {'ready->chunk':>12s}")  # fmt: skip
     for kind in ("kill", "hang", "failover"):
         rows = rec.get(kind) or []
@@ -573,7 +582,7 @@ def report_recovery(rec: dict) -> None:
         limit = rows[0]["dv_limit_per_tick"]
         print(
             f"  {kind:9s} {med(rows, 'link_down_ms'):9.0f} {med(rows, 'first_decel_tick_ms'):10.0f}"
-            f" {med(rows, 'zero_twist_ms'):10.0f} {med(rows, 'max_dv_per_tick'):5.3f} <= {limit:.3f}"
+            f" {med(rows, 'zero_twist_ms'):10.0f} {med(rows, 'ramp_max_dv_per_tick'):5.3f} <= {limit:.3f}"
             f" {med(rows, back):12.0f}"
         )
     fo = rec.get("failover") or []
