@@ -156,8 +156,8 @@ def server(args):
     with tempfile.TemporaryDirectory() as d:
         bundle = Path(d) / "b"
         build_bundle(bundle, FixtureConfig(images={"cam": (96, 96)}, hidden=64))
-        cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
-                           warmup_iters=2, intra_threads=1, global_threadpool=False)  # fmt: skip
+        cfg = ServerConfig.of(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                              warmup_iters=2, intra_threads=1, global_threadpool=False)  # fmt: skip
         res = {}
         with ServerThread(cfg) as srv:
             ch = grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://"))

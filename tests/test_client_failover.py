@@ -112,7 +112,7 @@ def _server(bundle, *, zenoh_port=None):
 
     from csp_server.config import ServerConfig
 
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle),
         grpc="off" if zenoh_port else "127.0.0.1:0",
         http="off",

@@ -154,7 +154,7 @@ def live(bundle):
     from csp_server.config import ServerConfig
 
     zport = free_port()
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle),
         grpc="127.0.0.1:0",
         http="off",
@@ -293,8 +293,8 @@ def test_mock_robot_observes_what_any_bundle_needs(tmp_path, capsys):
 
     state = {"robot0_eef_pos": (3,), "robot0_joint_pos": (7,), "object": (6,), "robot0_gripper_qpos": (2,)}
     build_bundle(tmp_path, FixtureConfig(hidden=16, state=state, images={"agentview_image": (24, 24)}))
-    cfg = ServerConfig(bundle=str(tmp_path), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
-                       warmup_iters=1, global_threadpool=False)  # fmt: skip
+    cfg = ServerConfig.of(bundle=str(tmp_path), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                          warmup_iters=1, global_threadpool=False)  # fmt: skip
     with ServerThread(cfg) as srv:
         argv = ["--robot", "mock", "--server", srv.endpoints["grpc"], "--max-steps", "20", "--json",
                 "--first-chunk-timeout", "5"]  # fmt: skip

@@ -45,7 +45,7 @@ def bundle(tmp_path_factory):
 def _server(bundle, zport, **kw):
     from csp_server.config import ServerConfig
 
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle),
         grpc="off",
         http="off",
@@ -250,7 +250,7 @@ def test_zenoh_mutual_tls_and_access_control_from_config_files(bundle, tmp_path,
     (d / "token").write_text(TOKEN)
     from csp_server.config import ServerConfig
 
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle),
         grpc="off",
         http="off",

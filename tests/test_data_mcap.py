@@ -137,8 +137,8 @@ def bundle(tmp_path_factory):
 @pytest.fixture(scope="module")
 def recorded(bundle, tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
-    cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
-                       warmup_iters=1, grace_s=5, global_threadpool=False)  # fmt: skip
+    cfg = ServerConfig.of(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                          warmup_iters=1, grace_s=5, global_threadpool=False)  # fmt: skip
     with ServerThread(cfg) as srv:
         svc = srv.app.service
         svc.recorder = rec = Recorder(
@@ -199,8 +199,8 @@ def test_replay_reports_a_different_model(recorded, bundle, tmp_path, capsys):
     out, _, _, _ = recorded
     other = tmp_path / "other"
     build_bundle(other, FixtureConfig(hidden=32, seed=7, model_version="fixture-2"))
-    cfg = ServerConfig(bundle=str(other), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
-                       warmup_iters=1, grace_s=5, global_threadpool=False)  # fmt: skip
+    cfg = ServerConfig.of(bundle=str(other), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                          warmup_iters=1, grace_s=5, global_threadpool=False)  # fmt: skip
     with ServerThread(cfg) as srv:
         files = [str(p) for p in sorted(out.glob("*.mcap"))]
         code = data_main(["replay", *files, "--server", srv.endpoints["grpc"], "--compare", "--json"])
@@ -225,7 +225,8 @@ def test_server_cli_record_flags(tmp_path):
     from csp_server.config import load_config
 
     cfg = load_config({"bundle": "b", "record": str(tmp_path), "record_max_file_mb": 8}, {})
-    assert cfg.record == str(tmp_path) and cfg.record_max_file_mb == 8 and cfg.record_max_total_mb == 4096
+    rec = cfg.record
+    assert rec.directory == str(tmp_path) and rec.max_file_mb == 8 and rec.max_total_mb == 4096
     from csp_core.cli import UsageError
 
     with pytest.raises(UsageError, match=r"--record .*: no such directory"):
@@ -235,4 +236,4 @@ def test_server_cli_record_flags(tmp_path):
             {"bundle": "b", "record": str(tmp_path), "record_max_file_mb": 10, "record_max_total_mb": 5}, {}
         )
     cfg = load_config({"bundle": "b"}, {"CSP_SERVER_RECORD": str(tmp_path)})
-    assert cfg.record == str(tmp_path)
+    assert cfg.record.directory == str(tmp_path)

@@ -4,7 +4,6 @@ profiles, healthchecks (run for real against a server), settings names, commands
 What this cannot check (no engine here): that the images build and the containers start.
 """
 
-import dataclasses
 import itertools
 import os
 import re
@@ -16,6 +15,7 @@ import httpx
 import pytest
 import tomllib
 
+from csp_core import settings
 from csp_server.config import ENV_PREFIX, ServerConfig
 
 yaml = pytest.importorskip("yaml", reason="needs PyYAML (dev extra) to parse the compose files")
@@ -23,7 +23,7 @@ yaml = pytest.importorskip("yaml", reason="needs PyYAML (dev extra) to parse the
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
 K8S = DOCKER / "k8s"
-FIELDS = {f.name for f in dataclasses.fields(ServerConfig)}
+FIELDS = {leaf.dest for leaf in settings.leaves(ServerConfig)}
 SERVERS = ("server", "server-gpu", "gateway")
 
 
@@ -225,7 +225,7 @@ def test_healthcheck_asks_the_servers_own_port_and_ignores_http_proxy(tmp_path):
 
     build_bundle(tmp_path / "b", FixtureConfig(hidden=16))
     check = healthcheck_commands()["compose"]
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(tmp_path / "b"),
         grpc="off",
         http="127.0.0.1:0",

@@ -38,7 +38,7 @@ def bundle(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(bundle):
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle),
         grpc="127.0.0.1:0",
         http="off",
@@ -186,7 +186,7 @@ def test_zenoh_answers_hostile_payloads_with_named_errors(server, bundle):
 
     from csp_protos.zenoh_config import build_config
 
-    endpoint = server.cfg.zenoh_listen[0]
+    endpoint = server.cfg.zenoh.listen[0]
     inputs = sample_inputs(read_manifest(bundle))
     session = zenoh.open(build_config(connect=[endpoint]))
     try:

@@ -59,16 +59,22 @@ def test_settings_precedence_flags_env_file(tmp_path):
         "CSP_SERVER_ZENOH_CONNECT": "tcp/r:1,tcp/s:2",
     }
     cfg = load_config({"max_batch": None, "grpc": "0.0.0.0:1"}, env, str(f))
-    assert (cfg.bundle, cfg.max_batch, cfg.max_wait_ms, cfg.grpc) == ("/from/file", 8, 3.0, "0.0.0.0:1")
-    assert cfg.no_zenoh and cfg.zenoh_connect == ["tcp/r:1", "tcp/s:2"] and cfg.zenoh_listen == ["tcp/a:1"]
-    assert load_config({"max_batch": 2}, env, str(f)).max_batch == 2
-    defaults = ServerConfig()
+    assert (cfg.bundle, cfg.engine.max_batch, cfg.engine.max_wait_ms, cfg.transports.grpc) == (
+        "/from/file",
+        8,
+        3.0,
+        "0.0.0.0:1",
+    )
+    assert cfg.transports.no_zenoh and cfg.zenoh.connect == ["tcp/r:1", "tcp/s:2"]
+    assert cfg.zenoh.listen == ["tcp/a:1"]
+    assert load_config({"max_batch": 2}, env, str(f)).engine.max_batch == 2
+    defaults = ServerConfig().transports
     assert (defaults.grpc, defaults.http, defaults.openpi) == (
         "127.0.0.1:50051",
         "127.0.0.1:8000",
         "127.0.0.1:8001",
     )
-    assert defaults.zenoh_listen == ["tcp/127.0.0.1:7447"] and not defaults.zenoh_scout
+    assert ServerConfig().zenoh.listen == ["tcp/127.0.0.1:7447"] and not ServerConfig().zenoh.scout
     with pytest.raises(UsageError, match="unknown setting 'bogus'"):
         f.write_text(json.dumps({"bogus": 1}))
         load_config({}, {}, str(f))
@@ -131,8 +137,8 @@ def test_new_calls_are_refused_while_shutting_down(bundle):
     from csp_server.app import ServerApp
 
     async def main():
-        cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True)
-        cfg.warmup_iters, cfg.global_threadpool, cfg.grace_s = 1, False, 10
+        cfg = ServerConfig.of(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                              warmup_iters=1, global_threadpool=False, grace_s=10)  # fmt: skip
         app = ServerApp(cfg)
         await app.start()
         ch = grpc.aio.insecure_channel(app.endpoints["grpc"].removeprefix("grpc://"))

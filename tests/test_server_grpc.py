@@ -34,7 +34,7 @@ def config(bundle, **kw):
         warmup_iters=1,
         grace_s=5,
     )
-    return ServerConfig(**{**base, "global_threadpool": False, **kw})
+    return ServerConfig.of(**{**base, "global_threadpool": False, **kw})
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ def bundle(tmp_path_factory):
 
 def config(bundle, **kw):
     base = dict(bundle=str(bundle), grpc="127.0.0.1:0", http="127.0.0.1:0", openpi="off", no_zenoh=True)
-    return ServerConfig(**{**base, "warmup_iters": 1, "global_threadpool": False, **kw})
+    return ServerConfig.of(**{**base, "warmup_iters": 1, "global_threadpool": False, **kw})
 
 
 def test_probes_metrics_and_spec(bundle):

@@ -30,7 +30,7 @@ def bundle(tmp_path_factory):
 
 def config(bundle, **kw):
     base = dict(bundle=str(bundle), grpc="off", http="off", openpi="127.0.0.1:0", no_zenoh=True)
-    return ServerConfig(**{**base, "warmup_iters": 1, "global_threadpool": False, **kw})
+    return ServerConfig.of(**{**base, "warmup_iters": 1, "global_threadpool": False, **kw})
 
 
 @pytest.fixture(scope="module")

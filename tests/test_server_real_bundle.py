@@ -38,8 +38,9 @@ def test_exported_bundle_served_coarse_first_and_matches_the_fused_graph(bundle)
     m = read_manifest(bundle)
     assert {"low", "high", "fused"} <= set(m.graphs)
     state, images = sample_inputs(m)
-    cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True)
-    cfg.warmup_iters, cfg.global_threadpool = 1, False  # never create process-wide pools in pytest
+    # global_threadpool=False: never create process-wide pools in pytest
+    cfg = ServerConfig.of(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                          warmup_iters=1, global_threadpool=False)  # fmt: skip
     with (
         ServerThread(cfg) as srv,
         grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch,

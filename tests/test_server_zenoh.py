@@ -29,7 +29,7 @@ def bundle(tmp_path_factory):
 
 def start(bundle, **kw):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    cfg = ServerConfig(
+    cfg = ServerConfig.of(
         bundle=str(bundle), grpc="off", http="off", openpi="off", zenoh_listen=[endpoint], warmup_iters=1,
         global_threadpool=False, **kw,
     )  # fmt: skip

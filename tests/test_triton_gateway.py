@@ -98,7 +98,7 @@ def gateway_config(bundle, procs, **options):
         f"{k}={v}" for k, v in {"probe_interval_s": 0.2, "breaker_open_s": 0.3, **options}.items()
     )
     engine = ",".join(f"triton://{p.url}" for p in procs) + f"?{query}"
-    return ServerConfig(
+    return ServerConfig.of(
         bundle=str(bundle),
         grpc="127.0.0.1:0",
         http="127.0.0.1:0",
@@ -315,8 +315,8 @@ def test_every_triton_down_not_ready_clear_errors_then_recovers(bundle, repo, fl
 def test_the_gateway_refuses_to_start_without_any_triton(bundle):
     from csp_core.cli import CliError
 
-    cfg = ServerConfig(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True)
-    cfg.engine = f"triton://127.0.0.1:{free_port()}?connect_timeout_s=1"
+    cfg = ServerConfig.of(bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True,
+                          engine=f"triton://127.0.0.1:{free_port()}?connect_timeout_s=1")  # fmt: skip
     with pytest.raises(CliError, match="no Triton host became ready"), ServerThread(cfg):
         pass
 

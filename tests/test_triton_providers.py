@@ -42,7 +42,7 @@ def config(bundle, **kw):
         providers="cpu",
         intra_threads=1,
     )
-    return ServerConfig(**{**base, **kw})
+    return ServerConfig.of(**{**base, **kw})
 
 
 def test_spec_and_metrics_report_the_loaded_providers(bundle):
@@ -106,4 +106,4 @@ def test_engine_flag_is_validated():
         {"bundle": "b"},
         {"CSP_SERVER_ENGINE": "triton://a:8001,triton://b:8001", "CSP_SERVER_REQUIRE_GPU": "1"},
     )
-    assert cfg.engine.startswith("triton://") and cfg.require_gpu
+    assert cfg.engine_url.startswith("triton://") and cfg.engine.require_gpu

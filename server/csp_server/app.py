@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from pathlib import Path
@@ -18,16 +19,15 @@ from typing import Any
 
 from csp_core.bundle import BundleError
 from csp_core.cli import CliError
-from csp_protos.codec import Limits
-from csp_server.config import ServerConfig, is_loopback, parse_hostport
-from csp_server.engine import EngineConfig, PolicyEngine
+from csp_server.config import ServerConfig, is_loopback
+from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError
-from csp_server.grpc_transport import GrpcOptions, GrpcTransport
+from csp_server.grpc_transport import GrpcTransport
 from csp_server.http_transport import HttpTransport, create_app
 from csp_server.metrics import Metrics
 from csp_server.openpi_transport import OpenpiTransport
 from csp_server.service import PolicyService
-from csp_server.zenoh_transport import ZenohOptions, ZenohTransport
+from csp_server.zenoh_transport import ZenohTransport
 
 __all__ = ["ServerApp", "read_token"]
 
@@ -54,31 +54,19 @@ class ServerApp:
         self.cfg = cfg
         self.metrics = Metrics()
         self.token = read_token(cfg.token_file)
-        engine_cfg = EngineConfig(
-            providers=cfg.providers,
-            intra_op_threads=cfg.intra_threads,
-            inter_op_threads=cfg.inter_threads,
-            global_thread_pool=cfg.global_threadpool,
-            max_batch=cfg.max_batch,
-            max_wait_ms=cfg.max_wait_ms,
-            warmup_iters=cfg.warmup_iters,
-            require_gpu=cfg.require_gpu,
-        )
         backend = None
-        if cfg.engine.strip().lower() != "local":
+        if cfg.gateway:
             # a gateway: the bundle's graphs run on Triton (its per-host metrics on our /metrics)
             from csp_server.triton.backend import triton_backend_factory
 
-            backend = triton_backend_factory(cfg.engine, registry=self.metrics.registry)
+            backend = triton_backend_factory(cfg.engine_url, registry=self.metrics.registry)
+        # a copy: the engine may lower max_batch to what the backend takes; cfg stays as given
+        engine_cfg = dataclasses.replace(cfg.engine)
         try:
             self.engine = PolicyEngine(cfg.bundle, engine_cfg, self.metrics, backend=backend)
         except (BundleError, ServeError, OSError) as exc:
             raise CliError(str(exc)) from None
-        limits = Limits(
-            max_tensor_bytes=int(cfg.max_message_mb * (1 << 20)),
-            max_image_bytes=int(cfg.max_image_mb * (1 << 20)),
-        )
-        self.service = PolicyService(self.engine, self.token, limits)
+        self.service = PolicyService(self.engine, self.token, cfg.limits.codec())
         self.grpc: GrpcTransport | None = None
         self.http: HttpTransport | None = None
         self.openpi: OpenpiTransport | None = None
@@ -123,55 +111,38 @@ class ServerApp:
             )
 
     async def start(self) -> dict[str, Any]:
-        cfg = self.cfg
+        cfg, t = self.cfg, self.cfg.transports
         self.started_at = time.monotonic()
         await self.engine.start()
         try:
-            if cfg.enabled("http"):
-                host, port = parse_hostport(cfg.http, "--http")
+            if t.enabled("http"):
+                host, port = t.address("http")
                 self._warn_exposed("HTTP", host)
                 app = create_app(self.service, self.is_ready, self._info)
                 self.http = HttpTransport(app, host, port)
                 self.endpoints["http"] = f"http://{host}:{await self.http.start()}"
-            if cfg.enabled("grpc"):
-                host, _ = parse_hostport(cfg.grpc, "--grpc")
+            if t.enabled("grpc"):
+                host, _ = t.address("grpc")
                 self._warn_exposed("gRPC", host)
-                opts = GrpcOptions(
-                    max_message_bytes=int(cfg.max_message_mb * (1 << 20)),
-                    tls_cert=cfg.tls_cert,
-                    tls_key=cfg.tls_key,
-                    tls_client_ca=cfg.tls_client_ca,
-                    grace_s=cfg.grace_s,
-                )
-                self.grpc = GrpcTransport(self.service, cfg.grpc, opts)
+                opts = dataclasses.replace(cfg.tls, max_message_bytes=cfg.limits.max_message_bytes)
+                self.grpc = GrpcTransport(self.service, t.grpc, opts)
                 port = await self.grpc.start()
                 self.endpoints["grpc"] = f"grpc://{host}:{port}"
-                self.endpoints["grpc_security"] = (
-                    "mtls" if cfg.tls_client_ca else "tls" if cfg.tls_cert else "insecure"
-                )
+                self.endpoints["grpc_security"] = opts.security
             await self.engine.load_async()
-            if cfg.enabled("openpi"):
-                host, port = parse_hostport(cfg.openpi, "--openpi")
+            if t.enabled("openpi"):
+                host, port = t.address("openpi")
                 self._warn_exposed("openpi WebSocket", host)
-                self.openpi = OpenpiTransport(self.service, host, port, int(cfg.max_message_mb * (1 << 20)))
+                self.openpi = OpenpiTransport(self.service, host, port, cfg.limits.max_message_bytes)
                 self.endpoints["openpi"] = f"ws://{host}:{await self.openpi.start()}"
-            if cfg.enabled("zenoh"):
-                self.zenoh = ZenohTransport(
-                    self.service,
-                    ZenohOptions(
-                        listen=cfg.zenoh_listen,
-                        connect=cfg.zenoh_connect,
-                        scout=cfg.zenoh_scout,
-                        mode=cfg.zenoh_mode,
-                        prefix=cfg.zenoh_prefix,
-                        config_file=cfg.zenoh_config,
-                    ),
-                )
+            if t.enabled("zenoh"):
+                z = cfg.zenoh
+                self.zenoh = ZenohTransport(self.service, z)
                 await self.zenoh.start()
                 self.endpoints["zenoh"] = {
-                    "listen": cfg.zenoh_listen,
-                    "connect": cfg.zenoh_connect,
-                    "scouting": cfg.zenoh_scout,
+                    "listen": z.listen,
+                    "connect": z.connect,
+                    "scouting": z.scout,
                     "keys": [self.zenoh.key_infer, self.zenoh.key_spec, self.zenoh.key_obs],
                 }
             if self.grpc is not None:
@@ -189,7 +160,7 @@ class ServerApp:
         return self.endpoints
 
     def startup_line(self) -> str:
-        m = self.engine.manifest
+        m, e = self.engine.manifest, self.engine.config
         parts = []
         for name in ("grpc", "http", "openpi"):
             if name in self.endpoints:
@@ -204,9 +175,9 @@ class ServerApp:
         return (
             f"csp-server ready: bundle {self.cfg.bundle} ({m.method}, K={m.chunk}, split={m.split}, "
             f"model {m.model_version}, graphs {sorted(m.graphs)}, providers {self.engine.providers}"
-            f"{'' if self.cfg.engine == 'local' else f', engine {self.cfg.engine}'}"
+            f"{f', engine {self.cfg.engine_url}' if self.cfg.gateway else ''}"
             f"{'' if self.engine.ready else f', NOT READY: {self.engine.not_ready_reason}'}); "
-            f"{'; '.join(parts)}; batching max {self.cfg.max_batch} / {self.cfg.max_wait_ms:g} ms; "
+            f"{'; '.join(parts)}; batching max {e.max_batch} / {e.max_wait_ms:g} ms; "
             f"auth {'token' if self.token else 'none'}"
         )
 

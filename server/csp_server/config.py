@@ -1,96 +1,58 @@
-"""Server settings from flags, environment (``CSP_SERVER_*``) and a file, in that precedence.
+"""Server settings: nested dataclasses, the one source of ``csp-server``'s flags, environment and file.
+
+:class:`ServerConfig` declares every setting once, with its default and help, in sections
+that are the parts' own option types: ``transports`` (the listen addresses), ``zenoh``
+(:class:`~csp_server.zenoh_transport.ZenohOptions`), ``tls``
+(:class:`~csp_server.grpc_transport.GrpcOptions`), ``engine``
+(:class:`~csp_server.engine.EngineConfig`), ``limits`` (codec and message sizes) and ``record``.
+:mod:`csp_core.settings` builds the flags from it (``csp_server.cli``) and the config back
+from flags > environment > file > defaults (:func:`load_config`), so nothing is copied
+field by field.
 
 Why three sources: flags for people, environment for containers (compose sets
-``CSP_SERVER_GRPC=0.0.0.0:50051``), a file for deployments with many knobs. Every setting has
-one name everywhere: field ``max_batch`` is ``--max-batch``, ``CSP_SERVER_MAX_BATCH`` and
-``"max_batch"`` in the file (JSON, or TOML on Python >= 3.11).
+``CSP_SERVER_GRPC=0.0.0.0:50051``), a file for deployments with many knobs. Flags stay flat and
+every setting has one name everywhere: ``engine.max_batch`` is ``--max-batch``,
+``CSP_SERVER_MAX_BATCH`` and ``"max_batch"`` in the file (JSON, or TOML on Python >= 3.11;
+keys flat, or nested by section: ``{"engine": {"max_batch": 4}}``). Tests and benchmarks
+build one from the same flat names with :meth:`ServerConfig.of`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import ipaddress
 import json
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from csp_core import settings
 from csp_core.cli import UsageError
 from csp_core.hostport import parse_hostport as _parse_hostport
+from csp_core.settings import option, section_title
+from csp_protos.codec import Limits
+from csp_server.engine import EngineConfig
+from csp_server.grpc_transport import GrpcOptions
+from csp_server.zenoh_transport import ZenohOptions
 
-__all__ = ["ENV_PREFIX", "ServerConfig", "is_loopback", "load_config", "parse_hostport"]
+__all__ = [
+    "ENV_PREFIX",
+    "GROUPS",
+    "MessageLimits",
+    "RecordOptions",
+    "ServerConfig",
+    "Transports",
+    "is_loopback",
+    "load_config",
+    "parse_hostport",
+]
 
 ENV_PREFIX = "CSP_SERVER_"
 OFF = ("", "off", "none", "no", "false", "0")
-
-
-@dataclass
-class ServerConfig:
-    bundle: str = ""
-    grpc: str = "127.0.0.1:50051"  # "off" disables a transport
-    http: str = "127.0.0.1:8000"
-    openpi: str = "127.0.0.1:8001"
-    zenoh_listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    zenoh_connect: list[str] = field(default_factory=list)
-    zenoh_scout: bool = False
-    no_zenoh: bool = False
-    zenoh_mode: str = "peer"
-    zenoh_prefix: str = "csp"
-    zenoh_config: str | None = None  # Zenoh's own JSON5 config file (TLS, ACL); replaces the flags above
-    token_file: str | None = None
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    tls_client_ca: str | None = None
-    providers: str = "auto"
-    # "local" (onnxruntime in this process) or triton://HOST:PORT[,triton://HOST:PORT...]:
-    # the server becomes a gateway and Triton computes (csp_server.triton.backend)
-    engine: str = "local"
-    require_gpu: bool = False  # not ready unless the graphs run on a GPU provider
-    intra_threads: int = 0
-    inter_threads: int = 1
-    global_threadpool: bool = True  # all sessions share onnxruntime's process-wide pools
-    max_batch: int = 16
-    max_wait_ms: float = 1.0
-    warmup_iters: int = 3
-    max_message_mb: float = 32.0
-    max_image_mb: float = 8.0
-    grace_s: float = 10.0
-    gil_switch_ms: float = 0.5
-    log_level: str = "info"
-    record: str | None = None  # directory for MCAP recordings of every observation and reply
-    record_max_file_mb: float = 256.0  # a recording file is closed at this size, the next started
-    record_max_total_mb: float = 4096.0  # the oldest recording files go past this total
-
-    def enabled(self, transport: str) -> bool:
-        if transport == "zenoh":
-            return not self.no_zenoh
-        return str(getattr(self, transport)).strip().lower() not in OFF
-
-    def validate(self) -> None:
-        if not self.bundle:
-            raise UsageError("--bundle is required (or CSP_SERVER_BUNDLE, or 'bundle' in --config)")
-        for name in ("grpc", "http", "openpi"):
-            if self.enabled(name):
-                parse_hostport(getattr(self, name), f"--{name}")
-        if self.max_batch < 1:
-            raise UsageError("--max-batch must be >= 1")
-        if self.max_wait_ms < 0:
-            raise UsageError("--max-wait-ms must be >= 0")
-        if bool(self.tls_cert) != bool(self.tls_key):
-            raise UsageError("--tls-cert and --tls-key go together")
-        if self.tls_client_ca and not self.tls_cert:
-            raise UsageError("--tls-client-ca (mutual TLS) needs --tls-cert and --tls-key")
-        if self.record and not Path(self.record).is_dir():
-            raise UsageError(f"--record {self.record}: no such directory")
-        if self.record and not 0 < self.record_max_file_mb <= self.record_max_total_mb:
-            raise UsageError("--record-max-file-mb must be > 0 and at most --record-max-total-mb")
-        if self.zenoh_mode not in ("peer", "client", "router"):
-            raise UsageError(f"--zenoh-mode must be peer, client or router, got {self.zenoh_mode!r}")
-        if self.engine.strip().lower() != "local":
-            from csp_server.triton.backend import parse_engine_url
-
-            parse_engine_url(self.engine)  # raises a UsageError naming --engine
+#: Help groups, in the order ``csp-server --help`` shows them.
+GROUPS = ("model", "transports", "zenoh", "auth and TLS", "engine", "limits", "recording", "process")
+_MB = 1 << 20
 
 
 def parse_hostport(text: str, name: str = "address") -> tuple[str, int]:
@@ -111,31 +73,144 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def _coerce(f: dataclasses.Field[Any], value: Any, source: str) -> Any:
-    kind = str(f.type)
-    try:
-        if kind.startswith("list"):
-            if isinstance(value, str):
-                return [v.strip() for v in value.split(",") if v.strip()]
-            return [str(v) for v in value]
-        if kind == "bool":
-            if isinstance(value, str):
-                v = value.strip().lower()
-                if v in ("1", "true", "yes", "on"):
-                    return True
-                if v in ("0", "false", "no", "off", ""):
-                    return False
-                raise ValueError(value)
-            return bool(value)
-        if kind == "int":
-            return int(value)
-        if kind == "float":
-            return float(value)
-        if value is None:
-            return None
-        return str(value)
-    except (TypeError, ValueError):
-        raise UsageError(f"{source}: invalid value {value!r} for {f.name}") from None
+@dataclass
+class Transports:
+    """Where each transport listens; ``off`` (``none``, ``no``, ``false``, ``0``, empty) turns it off."""
+
+    grpc: str = option("127.0.0.1:50051", metavar="HOST:PORT", help="gRPC address")
+    http: str = option("127.0.0.1:8000", metavar="HOST:PORT", help="HTTP health/metrics/spec address")
+    openpi: str = option("127.0.0.1:8001", metavar="HOST:PORT", help="openpi-compatible WebSocket address")
+    no_zenoh: bool = option(False, help="do not start the Zenoh transport", group="zenoh")
+
+    def enabled(self, transport: str) -> bool:
+        if transport == "zenoh":
+            return not self.no_zenoh
+        return str(getattr(self, transport)).strip().lower() not in OFF
+
+    def address(self, transport: str) -> tuple[str, int]:
+        """``(host, port)`` of ``grpc``, ``http`` or ``openpi``; a UsageError naming the flag."""
+        return parse_hostport(getattr(self, transport), f"--{transport}")
+
+
+@dataclass
+class MessageLimits:
+    """Sizes the server accepts: gRPC messages, tensors and WebSocket frames; encoded images."""
+
+    max_message_mb: float = option(32.0, above=0, metavar="MB", help="largest request/tensor")
+    max_image_mb: float = option(8.0, above=0, metavar="MB", help="largest encoded image")
+
+    @property
+    def max_message_bytes(self) -> int:
+        return int(self.max_message_mb * _MB)
+
+    def codec(self) -> Limits:
+        """The codec's :class:`~csp_protos.codec.Limits` (its other limits at their defaults)."""
+        return Limits(max_tensor_bytes=self.max_message_bytes, max_image_bytes=int(self.max_image_mb * _MB))
+
+
+@dataclass
+class RecordOptions:
+    """``--record DIR``: MCAP recordings of every observation and reply (:mod:`csp_server.recorder`)."""
+
+    directory: str | None = option(
+        None,
+        flag="--record",
+        metavar="DIR",
+        help="record every observation and reply as MCAP (csp.v1 protobuf; Foxglove, Rerun and"
+        " csp-data replay read it) into rotating files in DIR, off the request path",
+    )
+    max_file_mb: float = option(
+        256.0, flag="--record-max-file-mb", metavar="MB", help="size of one recording file"
+    )
+    max_total_mb: float = option(
+        4096.0,
+        flag="--record-max-total-mb",
+        metavar="MB",
+        help="disk budget of the recordings; the oldest files go",
+    )
+
+
+@dataclass
+class ServerConfig:
+    """One ``csp-server`` (see the module doc); the CLI's flags are built from these fields."""
+
+    bundle: str = option(
+        "", metavar="DIR", help="bundle directory written by csp-export (required)", group="model"
+    )
+    # "local" (onnxruntime in this process) or triton://HOST:PORT[,triton://HOST:PORT...]:
+    # the server becomes a gateway and Triton computes (csp_server.triton.backend)
+    engine_url: str = option(
+        "local",
+        flag="--engine",
+        metavar="URL",
+        default_text="",
+        help="where the graphs run: local (onnxruntime here, the default) or "
+        "triton://HOST:PORT[,triton://HOST:PORT...] (Triton's gRPC ports; the server is then a gateway "
+        "with failover across them; models written by csp-triton repo; triton://HOST:PORT/NAME for "
+        "csp-triton repo --name NAME)",
+        group="model",
+    )
+    transports: Transports = field(default_factory=Transports, metadata=section_title("transports"))
+    zenoh: ZenohOptions = field(default_factory=ZenohOptions, metadata=section_title("zenoh"))
+    token_file: str | None = option(
+        None,
+        metavar="F",
+        help="require this token on every transport (gRPC/HTTP Bearer, openpi Api-Key)",
+        group="auth and TLS",
+    )
+    tls: GrpcOptions = field(default_factory=GrpcOptions, metadata=section_title("auth and TLS"))
+    engine: EngineConfig = field(default_factory=EngineConfig, metadata=section_title("engine"))
+    limits: MessageLimits = field(default_factory=MessageLimits, metadata=section_title("limits"))
+    record: RecordOptions = field(default_factory=RecordOptions, metadata=section_title("recording"))
+    grace_s: float = option(
+        10.0, minimum=0, help="how long in-flight requests get at shutdown", group="process"
+    )
+    # The interpreter's switch interval in the server process (csp_server.cli); 0 leaves Python's.
+    gil_switch_ms: float = option(0.5, minimum=0, cli=False, help="sys.setswitchinterval in ms")
+    log_level: str = option(
+        "info", choices=("debug", "info", "warning", "error"), help="log level", group="process"
+    )
+
+    @classmethod
+    def of(cls, **flat: Any) -> ServerConfig:
+        """A checked config from flat setting names, as a ``--config`` file has them::
+
+            ServerConfig.of(bundle=d, grpc="127.0.0.1:0", http="off", no_zenoh=True, max_batch=4)
+
+        The same names (the flags' without ``--``), conversion and checks as the flags; an
+        unknown name or a bad value is a UsageError. Paths may be ``os.PathLike``.
+        """
+        data = {k: os.fspath(v) if isinstance(v, os.PathLike) else v for k, v in flat.items()}
+        cfg = settings.from_args(cls, {}, layers=[settings.file_layer(cls, data, "ServerConfig.of")])
+        cfg.validate()
+        return cfg
+
+    @property
+    def gateway(self) -> bool:
+        """True when the graphs run on Triton (``--engine triton://...``)."""
+        return self.engine_url.strip().lower() != "local"
+
+    def validate(self) -> None:
+        """Checks across fields and of addresses (each leaf's own bounds are checked as it is read)."""
+        if not self.bundle:
+            raise UsageError("--bundle is required (or CSP_SERVER_BUNDLE, or 'bundle' in --config)")
+        for name in ("grpc", "http", "openpi"):
+            if self.transports.enabled(name):
+                self.transports.address(name)
+        tls = self.tls
+        if bool(tls.tls_cert) != bool(tls.tls_key):
+            raise UsageError("--tls-cert and --tls-key go together")
+        if tls.tls_client_ca and not tls.tls_cert:
+            raise UsageError("--tls-client-ca (mutual TLS) needs --tls-cert and --tls-key")
+        rec = self.record
+        if rec.directory and not Path(rec.directory).is_dir():
+            raise UsageError(f"--record {rec.directory}: no such directory")
+        if rec.directory and not 0 < rec.max_file_mb <= rec.max_total_mb:
+            raise UsageError("--record-max-file-mb must be > 0 and at most --record-max-total-mb")
+        if self.gateway:
+            from csp_server.triton.backend import parse_engine_url
+
+            parse_engine_url(self.engine_url)  # raises a UsageError naming --engine
 
 
 def _read_file(path: str) -> dict[str, Any]:
@@ -148,37 +223,25 @@ def _read_file(path: str) -> dict[str, Any]:
             import tomllib
         except ImportError:  # pragma: no cover - Python 3.10
             raise UsageError("TOML config files need Python >= 3.11; use JSON") from None
-        data = tomllib.loads(text)
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise UsageError(f"--config {path}: invalid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise UsageError(f"--config {path}: expected an object of settings")
-    return data
+        return tomllib.loads(text)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"--config {path}: invalid JSON ({exc})") from None
 
 
 def load_config(
     flags: Mapping[str, Any], env: Mapping[str, str], config_file: str | None = None
 ) -> ServerConfig:
-    """Defaults < file < environment < flags (``flags`` holds only what was given)."""
-    fields = {f.name: f for f in dataclasses.fields(ServerConfig)}
-    values: dict[str, Any] = {}
+    """Defaults < file < environment < flags, checked.
+
+    ``flags`` maps setting names to values in the flags' units, only what was given (None:
+    not given); what ``csp-server``'s parser returns (names that are not settings are ignored).
+    """
+    layers = [settings.env_layer(ServerConfig, env, ENV_PREFIX)]
     if config_file:
-        for k, v in _read_file(config_file).items():
-            key = k.replace("-", "_")
-            if key not in fields:
-                raise UsageError(f"--config {config_file}: unknown setting {k!r}")
-            values[key] = _coerce(fields[key], v, f"--config {config_file}")
-    for k, v in env.items():
-        if k.startswith(ENV_PREFIX):
-            key = k[len(ENV_PREFIX) :].lower()
-            if key in fields:
-                values[key] = _coerce(fields[key], v, k)
-    for k, v in flags.items():
-        if k in fields and v is not None:
-            values[k] = _coerce(fields[k], v, f"--{k.replace('_', '-')}")
-    cfg = ServerConfig(**values)
+        layers.append(settings.file_layer(ServerConfig, _read_file(config_file), f"--config {config_file}"))
+    given = {k: v for k, v in flags.items() if v is not None}
+    cfg = settings.from_args(ServerConfig, given, layers=layers)
     cfg.validate()
     return cfg

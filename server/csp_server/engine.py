@@ -52,6 +52,7 @@ from prometheus_client import Gauge
 
 from csp_core.bundle import Manifest
 from csp_core.runtime import BundleRuntime, ComputeBackend
+from csp_core.settings import option
 from csp_server.errors import ServeError
 from csp_server.metrics import Metrics
 from csp_server.sessions import Sessions
@@ -63,21 +64,37 @@ log = logging.getLogger("csp_server.engine")
 
 @dataclass
 class EngineConfig:
-    """Knobs of the inference core; every one is a ``csp-server`` flag too."""
+    """Knobs of the inference core: the ``engine`` section of :class:`csp_server.config.ServerConfig`,
+    so each ``option`` here is a ``csp-server`` flag too (and ``CSP_SERVER_<NAME>``)."""
 
-    providers: str = "auto"  # "auto" or a comma list of cpu, cuda, tensorrt
-    intra_op_threads: int = 0  # 0: onnxruntime's default (one per core)
-    inter_op_threads: int = 1
+    providers: str = option(
+        "auto", metavar="LIST", help="onnxruntime providers: auto or a comma list of cpu,cuda,tensorrt"
+    )
+    # 0: onnxruntime's default (one per core)
+    intra_op_threads: int = option(
+        0,
+        flag="--intra-threads",
+        minimum=0,
+        default_text="0: auto",
+        help="onnxruntime intra-op threads, shared by all sessions",
+    )
+    inter_op_threads: int = option(1, flag="--inter-threads", minimum=0, help="onnxruntime inter-op threads")
     # Share onnxruntime's process-wide pools between the sessions. Process-wide for real:
     # afterwards *every* InferenceSession in the process must opt out of per-session threads
     # (csp_core.onnx_sessions handles that), so the server turns it on and so does this default.
-    global_thread_pool: bool = True
-    max_batch: int = 16  # 1 turns batching off
-    max_wait_ms: float = 1.0
-    warmup_iters: int = 3
+    global_thread_pool: bool = option(
+        True, dest="global_threadpool", cli=False, help="all sessions share onnxruntime's process-wide pools"
+    )
+    max_batch: int = option(16, minimum=1, help="largest micro-batch; 1 turns batching off")
+    max_wait_ms: float = option(1.0, minimum=0, help="longest wait to fill a batch")
+    warmup_iters: int = option(3, minimum=0, help="warm-up runs per graph and batch size")
     session_window_s: float = 2.0  # a session counts as active this long after its last request
     max_sessions: int = 10000
-    require_gpu: bool = False  # stay not ready unless every graph runs on a GPU provider
+    require_gpu: bool = option(
+        False,
+        help="stay not ready (/readyz 503, requests UNAVAILABLE) unless the graphs actually run on a GPU"
+        " provider (CUDA/TensorRT, or Triton GPU instances)",
+    )
 
 
 def onnxruntime_backend(config: EngineConfig) -> Callable[[Path, Manifest, Sequence[str]], ComputeBackend]:

@@ -25,6 +25,7 @@ from typing import Any
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from csp_core.settings import option
 from csp_protos.codec import pb
 from csp_server.errors import ServeError
 from csp_server.service import PolicyService
@@ -37,13 +38,23 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name  # "csp
 
 @dataclass
 class GrpcOptions:
-    max_message_bytes: int = 32 << 20
+    """The listener's options; the TLS ones are ``csp-server`` flags (its ``tls`` section)."""
+
+    max_message_bytes: int = 32 << 20  # csp-server: from --max-message-mb
     keepalive_time_ms: int = 20_000
     keepalive_timeout_ms: int = 10_000
-    tls_cert: str | None = None
-    tls_key: str | None = None
-    tls_client_ca: str | None = None  # set: clients must present a certificate signed by it
-    grace_s: float = 10.0
+    tls_cert: str | None = option(None, metavar="PEM", help="gRPC server certificate (enables TLS)")
+    tls_key: str | None = option(None, metavar="PEM", help="gRPC server private key")
+    # set: clients must present a certificate signed by it
+    tls_client_ca: str | None = option(
+        None, metavar="PEM", help="require client certificates signed by this CA (mutual TLS)"
+    )
+    grace_s: float = 10.0  # stop() without a grace period
+
+    @property
+    def security(self) -> str:
+        """``insecure``, ``tls`` or ``mtls`` (the ready line's ``grpc_security``)."""
+        return "mtls" if self.tls_client_ca else "tls" if self.tls_cert else "insecure"
 
 
 class _Servicer:

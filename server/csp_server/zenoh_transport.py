@@ -34,6 +34,7 @@ from typing import Any
 
 import zenoh
 
+from csp_core.settings import option, option_meta
 from csp_protos.codec import pb
 from csp_protos.keys import DEFAULT_PREFIX, ZenohKeys
 from csp_protos.reply_auth import sign_reply
@@ -48,12 +49,32 @@ log = logging.getLogger("csp_server.zenoh")
 
 @dataclass
 class ZenohOptions:
-    listen: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
-    connect: list[str] = field(default_factory=list)
-    scout: bool = False  # multicast scouting
-    mode: str = "peer"
-    prefix: str = DEFAULT_PREFIX
-    config_file: str | None = None  # Zenoh's own JSON5 config; replaces the four above
+    """The session and the key prefix: ``csp-server``'s ``--zenoh-*`` flags (its ``zenoh`` section)."""
+
+    listen: list[str] = field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        metadata=option_meta("Zenoh listen endpoint, repeatable", flag="--zenoh-listen", metavar="EP"),
+    )
+    connect: list[str] = field(
+        default_factory=list,
+        metadata=option_meta(
+            "Zenoh endpoint to connect to (a router), repeatable", flag="--zenoh-connect", metavar="EP"
+        ),
+    )
+    scout: bool = option(False, flag="--zenoh-scout", help="enable Zenoh multicast scouting (off by default)")
+    mode: str = option(
+        "peer", flag="--zenoh-mode", choices=("peer", "client", "router"), help="Zenoh session mode"
+    )
+    prefix: str = option(DEFAULT_PREFIX, flag="--zenoh-prefix", metavar="KEY", help="key expression prefix")
+    # Zenoh's own JSON5 config; replaces the four above
+    config_file: str | None = option(
+        None,
+        flag="--zenoh-config",
+        metavar="FILE",
+        help="Zenoh's own JSON5 config, used as is instead of the --zenoh-listen/-connect/-scout/-mode"
+        " flags: how to turn on Zenoh TLS, mutual TLS and access control (the token alone encrypts"
+        " nothing)",
+    )
 
 
 def _bytes(z: Any) -> bytes | None:
