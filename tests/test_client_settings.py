@@ -199,3 +199,15 @@ def test_options_are_plain_dataclasses_for_library_users():
     assert opts.video == "v_{episode}.mp4"
     with pytest.raises(ValueError, match="needs --task"):
         dataclasses.replace(opts, task=None).validate()
+
+
+def test_settings_needs_only_the_standard_library():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\nimport csp_core.settings\n"
+        "print([m for m in sys.modules if m.split('.')[0] in ('numpy', 'grpc', 'zenoh')])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "[]"
