@@ -254,6 +254,13 @@ def test_schema_splits_state_and_image_keys_in_field_order():
         ]
     )
     assert s.state_keys == ["b", "a"] and s.image_keys == ["cam"] and list(s.fields) == ["b", "cam", "a"]
+    m = make_observation(
+        {"a": np.ones(2, np.float32), "b": np.zeros(1, np.float32)},
+        {"cam": np.zeros((8, 8, 3), np.uint8)},
+        image_encoding="png",
+    )
+    out = s.decode(m)  # a schema built here, not at import time, decodes too
+    assert out["a"].tolist() == [1, 1] and out["b"].dtype == np.float32 and out["cam"].shape == (8, 8, 3)
 
 
 def test_schema_key_errors_name_one_key_shortly():

@@ -170,7 +170,7 @@ class FakeBackend:
         low = (base[:, None, None] + np.arange(split * s).reshape(1, split, s)).astype(np.float32)
         named = {
             "coeff_low": low,
-            "gripper": np.repeat(base[:, None, None], k, axis=1).astype(np.float32) / 10,
+            "gripper": (base[:, None, None] / 10 + 0.37 * np.arange(k)[None, :, None]).astype(np.float32),
             "coeff_high": (
                 feeds["coeff_low"].sum(axis=(1, 2))[:, None, None] * np.ones((1, k - split, s))
             ).astype(np.float32)
@@ -220,7 +220,8 @@ def test_stages_decode_bit_for_bit_like_the_manifest_and_unbatch(tmp_path):
     base = 2.0 + 3 + 4 + 5  # obs sum + language row "b"
     cl = (base + np.arange(4).reshape(1, 2, 2)).astype(np.float32)
     ch = np.full((1, 2, 2), cl.sum(), np.float32)
-    g = np.full((1, 4, 1), base / 10, np.float32)
+    g = rt.run_low(rt.feeds(one_obs(), "b")[0])[1]  # exactly what the low stage produced
+    np.testing.assert_allclose(g[0, :, 0], base / 10 + 0.37 * np.arange(4), rtol=1e-6)
     np.testing.assert_array_equal(out.coeff_low, cl[0])
     np.testing.assert_array_equal(out.coeff_high, ch[0])
     np.testing.assert_array_equal(out.actions, rt.manifest.decode(cl, ch, g)[0])  # same float32 math
