@@ -6,13 +6,10 @@ onto it: INVALID_ARGUMENT -> HTTP 400 / an error frame, UNAUTHENTICATED -> 401, 
 
 from __future__ import annotations
 
-import logging
-import time
-
 from csp_core.contract import InstructionError
 from csp_protos.codec import CodecError
 
-__all__ = ["HTTP_STATUS", "MAX_ECHO", "RateLimitedLog", "ServeError", "as_serve_error", "cap"]
+__all__ = ["HTTP_STATUS", "MAX_ECHO", "ServeError", "as_serve_error", "cap"]
 
 HTTP_STATUS = {
     "INVALID_ARGUMENT": 400,
@@ -58,29 +55,3 @@ def as_serve_error(exc: BaseException) -> ServeError:
     if isinstance(exc, InstructionError):
         return ServeError("INVALID_ARGUMENT", exc.detail, exc.field)
     return ServeError("INTERNAL", f"internal error ({type(exc).__name__})")
-
-
-class RateLimitedLog:
-    """At most one log line per ``interval_s`` for a kind of event, with the count it stands for.
-
-    Malformed requests come from outside at any rate; one line per request would let a
-    client fill the disk (a 691-byte traceback per call was measured).
-    """
-
-    def __init__(self, logger: logging.Logger, interval_s: float = 10.0) -> None:
-        self.logger = logger
-        self.interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def warning(self, kind: str, message: str, *args: object) -> bool:
-        now = time.monotonic()
-        last = self._last.get(kind)
-        if last is not None and now - last < self.interval_s:
-            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-            return False
-        self._last[kind] = now
-        n = self._suppressed.pop(kind, 0)
-        suffix = f" (and {n} more like it in the last {self.interval_s:g} s)" if n else ""
-        self.logger.warning(message + suffix, *args)
-        return True

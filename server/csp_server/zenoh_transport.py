@@ -34,12 +34,13 @@ from typing import Any
 
 import zenoh
 
+from csp_core.ratelimit import RateLimitedLog
 from csp_core.settings import option, option_meta
 from csp_protos.codec import pb
 from csp_protos.keys import DEFAULT_PREFIX, ZenohKeys
 from csp_protos.reply_auth import sign_reply
 from csp_protos.zenoh_config import build_config
-from csp_server.errors import RateLimitedLog, ServeError
+from csp_server.errors import ServeError
 from csp_server.service import PolicyService
 
 __all__ = ["ZenohOptions", "ZenohTransport"]
