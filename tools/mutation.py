@@ -82,6 +82,13 @@ TARGETS: dict[str, Target] = {
         "protos/csp_protos",
         "csp_protos/codec.py",
         ("tests/test_proto_codec.py",),
+        # these two read the checkout around the package (protos/csp, the sources), not the codec
+        extra_args=(
+            "--deselect",
+            "tests/test_proto_codec.py::test_no_pickle_and_no_top_level_csp_package",
+            "--deselect",
+            "tests/test_proto_codec.py::test_wire_names_stay_csp_v1_and_generated_code_is_current",
+        ),
         functions=(
             ("from_tensor", None),
             ("spec_from_proto", None),
@@ -227,7 +234,7 @@ def changed_line(diff: str, first_line: int) -> int | None:
     return None
 
 
-def run_target(name: str, t: Target, work: Path, env: dict, log: Path) -> dict:
+def run_target(name: str, t: Target, work: Path, env: dict, log: Path) -> dict | None:
     stage = write_stage(name, t, work)
     patterns = [f"{t.module}.{mangled(q)}__mutmut_*" for q, _ in t.functions]
     cmd = [sys.executable, "-m", "mutmut", "run", "--max-children", "1", *patterns]
@@ -236,8 +243,9 @@ def run_target(name: str, t: Target, work: Path, env: dict, log: Path) -> dict:
         proc = subprocess.run(cmd, cwd=stage, env=env, stdout=f, stderr=subprocess.STDOUT)
     seconds = time.monotonic() - start
     if proc.returncode != 0:
-        tail = log.read_text().splitlines()[-25:]
-        raise SystemExit(f"{name}: mutmut failed (exit {proc.returncode}); see {log}\n" + "\n".join(tail))
+        tail = log.read_text().splitlines()[-15:]
+        print(f"{name}: mutmut failed (exit {proc.returncode}); see {log}\n" + "\n".join(tail), flush=True)
+        return None
 
     nested = [(q, inner) for q, inner in t.functions if inner]
     results = report(stage, t, env, "*" if nested else [])
@@ -311,9 +319,13 @@ def main(argv: list[str] | None = None) -> int:
     total_k = total_n = 0
     unexplained: dict[str, str] = {}
     everything: dict[str, dict] = {}
+    failed: list[str] = []
     for name in names:
         t = targets[name]
         r = run_target(name, t, work, env, work / f"{name}.log")
+        if r is None:
+            failed.append(name)
+            continue
         res = r["results"]
         n = len(res)
         k = sum(1 for code, _ in res.values() if code in KILLED)
@@ -334,9 +346,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nSURVIVED, not in docs/testing.md: {key}\n{diff}")
     if args.json:
         Path(args.json).write_text(json.dumps(everything, indent=1, sort_keys=True))
+    if failed:
+        print(f"targets that did not run (not counted): {', '.join(failed)}")
     pct = 100.0 * total_k / total_n if total_n else 100.0
     print(f"mutation score: {total_k}/{total_n} killed ({pct:.1f}%)")
-    return 1 if unexplained else 0
+    return 1 if unexplained or failed else 0
 
 
 if __name__ == "__main__":
