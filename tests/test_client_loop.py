@@ -413,3 +413,22 @@ def test_episode_counts_are_the_episodes_own():
     assert second.requests >= 3 and second.chunks_accepted >= 3 and second.steps == 60
     assert len(second.latencies_ms) >= second.chunks_accepted
     assert loop.scheduler.stats.accepted == first.chunks_accepted + second.chunks_accepted
+
+
+def test_a_flood_of_unmatched_and_unverified_replies_is_one_log_line_per_kind(caplog):
+    """Replays and forgeries arrive at the sender's rate: the mailbox logs them through the
+    server's rate limiter (csp_core.ratelimit), one line per kind, the next one counting."""
+    spec = fake_spec(8, HZ)
+    mb, _ = connected(InProcessLink(GoalPolicy(spec), spec))
+    with mb, caplog.at_level("WARNING", logger="csp_client.mailbox"):
+        mb._warn.interval_s = 0.2
+        for i in range(50):
+            mb.deliver(Chunk(start_tick=0, actions=np.zeros((8, 7)), request_id=10**9 + i))
+            mb.unverified("bad tag")
+        assert mb.stats.unmatched == 50 and mb.stats.unverified == 50 and mb.poll() is None
+        assert len(caplog.messages) == 2
+        time.sleep(0.25)
+        mb.deliver(Chunk(start_tick=0, actions=np.zeros((8, 7)), request_id=1))
+    assert caplog.messages[0] == "refused a chunk for request 1000000000, which is not pending (a replay?)"
+    assert caplog.messages[1] == "refused an unauthenticated reply: bad tag"
+    assert caplog.messages[2].endswith("(and 49 more like it in the last 0.2 s)")

@@ -21,8 +21,9 @@ What it refuses: a chunk whose request id is not pending (never asked for, or al
 answered with its FINAL chunk or an error) is dropped and counted in ``stats.unmatched``,
 so an old chunk replayed, or one injected for a request that does not exist, is never
 executed; replies a link could not authenticate are counted in ``stats.unverified``. Both
-are logged at most once per 10 s. Request ids start at a random point per mailbox, so a
-chunk recorded in an earlier run matches nothing in this one.
+are logged at most once per 10 s per kind, the next line saying how many it stands for
+(:class:`csp_core.ratelimit.RateLimitedLog`, the server's too). Request ids start at a
+random point per mailbox, so a chunk recorded in an earlier run matches nothing in this one.
 """
 
 from __future__ import annotations
@@ -38,30 +39,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from csp_core.ratelimit import RateLimitedLog
+
 from .link import Link, LinkError
 from .messages import Chunk, PolicySpec, Reply, ReplyError, Request, Stage, Ticket
 
 __all__ = ["Mailbox", "MailboxStats"]
 
 log = logging.getLogger("csp_client.mailbox")
-
-
-class _Throttled:
-    """One warning per ``every_s`` per kind, saying how many it stands for."""
-
-    def __init__(self, every_s: float = 10.0) -> None:
-        self.every_s = every_s
-        self._next: dict[str, float] = {}
-        self._held: collections.Counter[str] = collections.Counter()
-
-    def warn(self, kind: str, text: str) -> None:
-        now = time.monotonic()
-        if now < self._next.get(kind, -1.0):
-            self._held[kind] += 1
-            return
-        self._next[kind] = now + self.every_s
-        held, self._held[kind] = self._held[kind], 0
-        log.warning("%s%s", text, f" ({held} more since the last such warning)" if held else "")
 
 
 @dataclass
@@ -99,7 +84,7 @@ class Mailbox:
         self._slot: Request | None = None
         self._pending: collections.OrderedDict[int, Ticket] = collections.OrderedDict()
         self._next_id = 1 + secrets.randbits(48)  # see the module doc: replays from other runs
-        self._warn = _Throttled()
+        self._warn = RateLimitedLog(log, 10.0)
         self._up = False
         self._closed = False
         self._inbox: collections.deque[Reply] = collections.deque()
@@ -188,8 +173,8 @@ class Mailbox:
                 if ticket is not None and reply.trusted:
                     del self._pending[rid]
         if unmatched:
-            self._warn.warn(
-                "unmatched", f"refused a chunk for request {rid}, which is not pending (a replay?)"
+            self._warn.warning(
+                "unmatched", "refused a chunk for request %s, which is not pending (a replay?)", rid
             )
             return
         reply.received_at = now
@@ -200,7 +185,7 @@ class Mailbox:
     def unverified(self, what: str) -> None:
         with self._cv:
             self.stats.unverified += 1
-        self._warn.warn("unverified", f"refused an unauthenticated reply: {what}")
+        self._warn.warning("unverified", "refused an unauthenticated reply: %s", what)
 
     def link_up(self) -> None:
         with self._cv:
