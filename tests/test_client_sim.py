@@ -51,8 +51,10 @@ def test_sim_reach_succeeds_records_and_replays_exactly(tmp_path):
     env.close()
 
 
-def test_sim_video_is_written(tmp_path):
-    cv2 = pytest.importorskip("cv2")
+def test_sim_video_is_browser_playable_h264(tmp_path):
+    """The episode video goes through csp_core.formats.video (H.264, yuv420p), not OpenCV's mp4v."""
+    from csp_core.formats.video import probe_video, read_video
+
     tr, spec = _oracle("reach")
     spec = tr.connect(5.0)
     video = tmp_path / "ep_{episode}.mp4"
@@ -65,6 +67,11 @@ def test_sim_video_is_written(tmp_path):
             pytest.skip(f"offscreen rendering unavailable: {exc}")
         raise
     path = tmp_path / "ep_0.mp4"
-    assert path.exists() and path.stat().st_size > 0
-    cap = cv2.VideoCapture(str(path))
-    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) >= 20
+    assert robot.video_paths == [path] and path.exists()
+    assert not list(tmp_path.glob(".*tmp*"))  # written under a temporary name, renamed at the end
+    info = probe_video(path)
+    assert info["video.codec"] == "h264" and info["video.pix_fmt"] == "yuv420p"
+    assert (info["video.height"], info["video.width"], info["video.fps"]) == (64, 64, 20)
+    frames = read_video(path)
+    assert len(frames) == 21  # the reset frame, then one per step
+    assert frames.shape[1:] == (64, 64, 3) and frames.std() > 1.0  # a picture, not a blank

@@ -1,11 +1,14 @@
 """The simulated Panda (``csp_sim.env.PandaEnv``) in-process, behind the robot interface.
 
 One ``apply`` = one ``env.step`` (one control period of physics). Camera frames go into
-the observation when the policy asks for them; an MP4 of each episode can be written with
-OpenCV from any camera (frames are rendered on the control thread right after the step,
-because MuJoCo's data must not be read while it is being stepped: leave video off when
-measuring loop timing). ``expose_state=True`` adds the full sim state as ``_sim_state`` to
-observations, which only the in-process oracle policy reads (it never goes on the wire).
+the observation when the policy asks for them (the client reads them through
+:class:`~csp_client.cameras.SimCameraSource`, the sim's renderer behind the camera
+interface). An MP4 of each episode can be written from any camera with
+:class:`csp_core.formats.video.VideoWriter` (H.264, ``yuv420p``: plays in browsers; frames
+are rendered on the control thread right after the step, because MuJoCo's data must not be
+read while it is being stepped: leave video off when measuring loop timing).
+``expose_state=True`` adds the full sim state as ``_sim_state`` to observations, which only
+the in-process oracle policy reads (it never goes on the wire).
 
 Importing this module needs mujoco (the ``sim`` extra); nothing else in the client does.
 """
@@ -15,43 +18,17 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from .base import Robot, RobotError, StepResult
+from .base import Robot, StepResult
 
-__all__ = ["SimRobot", "VideoWriter"]
+__all__ = ["SimRobot"]
 
 # Table top at z = 0, centred at x = 0.45 (csp_sim.tasks.base.add_workspace); the box lets the
 # fingers touch the table (press/insert tasks) but not leave it.
 SIM_WORKSPACE = ((-0.05, -0.6, -0.02), (1.0, 0.6, 0.8))
-
-
-class VideoWriter:
-    """MP4 (``mp4v``) of RGB frames via OpenCV; opened lazily on the first frame."""
-
-    def __init__(self, path: str | os.PathLike[str], fps: float) -> None:
-        self.path = Path(path)
-        self.fps = float(fps)
-        self._w = None
-        self.frames = 0
-
-    def add(self, rgb: np.ndarray) -> None:
-        import cv2
-
-        if self._w is None:
-            h, w = rgb.shape[:2]
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._w = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            if not self._w.isOpened():
-                raise RobotError(f"cannot open video file {self.path} for writing")
-        self._w.write(np.ascontiguousarray(rgb[:, :, ::-1]))
-        self.frames += 1
-
-    def close(self) -> None:
-        if self._w is not None:
-            self._w.release()
-            self._w = None
 
 
 class SimRobot(Robot):
@@ -98,7 +75,7 @@ class SimRobot(Robot):
         self.expose_state = expose_state
         self.control_hz = float(control_hz)
         self._obs: dict[str, np.ndarray] = {}
-        self._video: VideoWriter | None = None
+        self._video: Any = None  # csp_core.formats.video.VideoWriter while an episode is filmed
         self._renderer = None
         self.episode = -1
         self.video_paths: list[Path] = []
@@ -121,6 +98,8 @@ class SimRobot(Robot):
         self._obs = self.env.reset(seed)
         if self.video_pattern is not None:
             path = self.video_pattern.replace("{episode}", str(self.episode))
+            from csp_core.formats.video import VideoWriter
+
             self._video = VideoWriter(path, self.control_hz)
             self.video_paths.append(Path(path))
             self._video_frame()
