@@ -1,7 +1,9 @@
 """Camera data: recording speed with cameras, and the HDF5 filter for image datasets.
 
-Two parts (one run, medians):
+Three parts (one run, medians):
 
+* ``render``: milliseconds per control step to render both cameras, the MSAA renderer the
+  sim had before against the 2x2 supersampling it uses now, interleaved frame by frame.
 * ``record``: ``csp-sim record`` throughput with both cameras (demos per minute, per worker
   count and image size) against no cameras, on the same seeds.
 * ``filters``: one set of recorded camera demos rewritten with each candidate filter of the
@@ -15,6 +17,7 @@ Usage::
 
     .venv/bin/python bench/bench_vision_data.py filters --dataset data/peg_cam.hdf5 --demos 50
     .venv/bin/python bench/bench_vision_data.py record --task peg_insert --episodes 20
+    .venv/bin/python bench/bench_vision_data.py render --sizes 64,96
 """
 
 from __future__ import annotations
@@ -152,6 +155,56 @@ def bench_record(args: argparse.Namespace) -> dict:
     return {"task": args.task, "load_avg_1m_at_start": os.getloadavg()[0], "record": rows}
 
 
+_RENDER_CHILD = """
+import sys, time, numpy as np
+from csp_sim.env import PandaEnv
+task, size, ss, frames = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+env = PandaEnv(task, cameras=("agentview", "eye_in_hand"), image_size=size, render_supersample=ss)
+env.reset(0)
+env.observe()
+t = []
+for _ in range(frames):
+    t0 = time.perf_counter()
+    env.render("agentview")
+    env.render("eye_in_hand")
+    t.append(time.perf_counter() - t0)
+print(1e3 * float(np.median(t)))
+"""
+
+
+def bench_render(args: argparse.Namespace) -> dict:
+    """Both cameras per control step: the renderer before (4x MSAA, llvmpipe's rasteriser
+    threads on) against now (2x2 supersampling, threads off for small frames).
+
+    ``LP_NUM_THREADS`` is read once per process, so each variant runs in its own process;
+    the variants alternate for ``--rounds`` rounds so load from other jobs hits them alike.
+    """
+    import subprocess
+
+    variants = {
+        "msaa4, llvmpipe threads (before)": (1, str(os.cpu_count() or 1)),
+        "supersample2, no threads (now)": (2, "0"),
+    }
+    rows = []
+    for size in (int(s) for s in args.sizes.split(",")):
+        times: dict[str, list[float]] = {n: [] for n in variants}
+        for _ in range(args.rounds):
+            for name, (ss, lp) in variants.items():
+                env = {**os.environ, "LP_NUM_THREADS": lp, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+                cmd = [sys.executable, "-c", _RENDER_CHILD, args.task, str(size), str(ss), str(args.frames)]
+                out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+                times[name].append(float(out.stdout.strip().splitlines()[-1]))
+        for name, t in times.items():
+            rows.append(
+                {"variant": name, "image_size": size, "ms_per_step_both_cameras": float(np.median(t))}
+            )
+            print(
+                f"{size:4d} px {name:>34s}: {rows[-1]['ms_per_step_both_cameras']:.2f} ms / step",
+                file=sys.stderr,
+            )
+    return {"task": args.task, "load_avg_1m_at_start": os.getloadavg()[0], "render": rows}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="part", required=True)
@@ -167,9 +220,15 @@ def main() -> int:
     r.add_argument("--sizes", default="64,96")
     r.add_argument("--workers", default="1,2")
     r.add_argument("--tmp", default=None)
+    g = sub.add_parser("render")
+    g.add_argument("--task", default="peg_insert")
+    g.add_argument("--sizes", default="64,96")
+    g.add_argument("--frames", type=int, default=200)
+    g.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--out", default=None, help="also write the JSON here")
     args = ap.parse_args()
-    res = bench_filters(args) if args.part == "filters" else bench_record(args)
+    parts = {"filters": bench_filters, "record": bench_record, "render": bench_render}
+    res = parts[args.part](args)
     if args.out:
         Path(args.out).write_text(json.dumps(res, indent=1))
     print(json.dumps(res))

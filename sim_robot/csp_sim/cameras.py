@@ -12,13 +12,13 @@ display.  With software GL every effect costs, so shadows, reflections and the s
 images are small (96x96 or 128x128).
 
 Policy images (the env's cameras) are anti-aliased by supersampling: rendered at ``supersample``
-times the side without multisampling, then area-averaged down. On Mesa's llvmpipe the 4x MSAA
-resolve inside ``glReadPixels`` was most of a frame's cost; measured here, both cameras at 64 px
-took 5.9 ms per step with MSAA (the default before) and 2.5 ms with 2x2 supersampling, which
-averages the same four samples per pixel (``bench/bench_vision_data.py``). Small frames also
-render faster with llvmpipe's rasteriser threads off (``LP_NUM_THREADS=0``, set as a default
-before the first small-frame context when the user has not chosen): the thread hand-off costs more
-than a 64 px frame.
+times the side without multisampling, then area-averaged down (the same four samples per pixel as
+the 4x MSAA used before). On Mesa's llvmpipe the MSAA resolve inside ``glReadPixels`` was most of a
+small frame's cost, and llvmpipe's rasteriser threads cost more than they save on a 64 px frame, so
+they are off for small frames (``LP_NUM_THREADS=0``, set as a default before the first small-frame
+context when the user has not chosen). Both cameras at 64 px, per control step, on this 2-core
+machine: 5.9 ms before and 2.5 ms now when it was otherwise idle, 4.5 and 3.5 ms under load from
+other jobs; at 96 px the two are about equal (``bench/bench_vision_data.py render``).
 """
 
 from __future__ import annotations
