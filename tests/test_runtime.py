@@ -427,3 +427,21 @@ def test_backend_extra_roles_are_fine_but_short_answers_are_errors(tmp_path):
     rt = BundleRuntime(root, "fused", backend=lambda r, m, roles: Short(m, roles))
     with pytest.raises(ValueError, match="zip"):
         rt.infer(one_obs(), "a")
+
+
+def test_a_runtime_that_is_not_open_says_so(bundle):
+    rt = BundleRuntime(bundle, lazy=True)
+    feeds = rt.example_feeds(1)
+    for call in (lambda: rt.run_fused(feeds), lambda: rt.run_low(feeds)):
+        with pytest.raises(RuntimeError, match="not open yet"):
+            call()
+
+
+def test_a_bad_language_table_is_a_bundle_error(tmp_path):
+    build_bundle(tmp_path, FixtureConfig(hidden=8))
+    (tmp_path / "language.npy").write_bytes(b"not numpy at all")
+    with pytest.raises(BundleError, match="not a readable language table"):
+        BundleRuntime(tmp_path)
+    np.save(tmp_path / "language.npy", np.array([{"x": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(BundleError, match=r"language\.npy"):  # pickled objects are never loaded
+        BundleRuntime(tmp_path)

@@ -211,7 +211,12 @@ def load_language_table(bundle_dir: str | os.PathLike[str], manifest: Manifest) 
     path = Path(bundle_dir) / manifest.language.get("file", LANGUAGE_FILE)
     if not path.exists():
         raise BundleError(f"{path}: language table missing")
-    table = np.load(path, allow_pickle=False)
+    try:
+        table = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:  # not an .npy, truncated, or pickled objects
+        raise BundleError(f"{path}: not a readable language table ({exc})") from None
+    if not isinstance(table, np.ndarray) or table.dtype.kind != "f":
+        raise BundleError(f"{path}: expected a float array of embeddings")
     if table.ndim != 2 or table.shape[0] != len(manifest.instructions):
         raise BundleError(f"{path}: expected ({len(manifest.instructions)}, D) embeddings, got {table.shape}")
     return table.astype(np.float32, copy=False)

@@ -247,8 +247,9 @@ class BundleRuntime:
 
     # -- stages ---------------------------------------------------------------------------
     def run_fused(self, feeds: Mapping[str, np.ndarray], role: str = "fused") -> StageOutputs:
+        backend = self._backend  # first: a closed runtime says so, whatever the role
         names = self._fused_outputs[role]
-        named = dict(zip(names, self._backend.run(role, names, feeds), strict=True))
+        named = dict(zip(names, backend.run(role, names, feeds), strict=True))
         return StageOutputs(named["actions"], named.get("coeff_low"), named.get("coeff_high"))
 
     def run_low(self, feeds: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
