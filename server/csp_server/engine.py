@@ -13,8 +13,7 @@ instruction lookup, feeds and decoding. This module adds only what a server need
 * **A short wait only when it pays.** After the first request of a batch the thread waits
   up to ``max_wait_ms`` for more, but only while fewer requests are queued than sessions sent
   one within the last few typical latencies (a lone client never waits, nor does anyone for
-  a client that went quiet). Thread waits have microsecond resolution; the event
-  loop's timers round up to milliseconds.
+  a client that went quiet): :mod:`csp_server.batching`.
 * **Coarse first.** With stage graphs, the low stage runs, its chunk is decoded with the
   high band at its mean (``BundleRuntime.decode(coeff_low, None, gripper)``) and delivered
   before the high stage starts. Without a coarse request the fused graph runs (one call).
@@ -39,11 +38,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -53,8 +51,10 @@ from prometheus_client import Gauge
 from csp_core.bundle import Manifest
 from csp_core.runtime import BundleRuntime, ComputeBackend
 from csp_core.settings import option
+from csp_server.batching import BatchQueue
 from csp_server.errors import ServeError
 from csp_server.metrics import Metrics
+from csp_server.requests import ChunkResult, InferRequest, set_exception, set_result
 from csp_server.sessions import Sessions
 
 __all__ = ["ChunkResult", "EngineConfig", "InferRequest", "PolicyEngine"]
@@ -116,53 +116,6 @@ def onnxruntime_backend(config: EngineConfig) -> Callable[[Path, Manifest, Seque
     return make
 
 
-@dataclass
-class ChunkResult:
-    """One delivered chunk: ``actions`` (K, A); coefficients (normalized) when present."""
-
-    stage: str  # "COARSE" or "FINAL"
-    actions: np.ndarray
-    coeff_low: np.ndarray | None
-    coeff_high: np.ndarray | None
-    queue_ms: float
-    infer_ms: float
-    total_ms: float
-    batch_size: int
-    model_version: str | None = None  # the computing model's version when it is not the bundle's (Triton)
-
-
-@dataclass(eq=False)
-class InferRequest:
-    """One observation on its way through the batcher."""
-
-    obs: dict[str, np.ndarray]
-    lang: np.ndarray
-    want_coarse: bool = False
-    deadline: float | None = None  # time.monotonic() seconds
-    arrival: float = field(default_factory=time.perf_counter)
-    final: asyncio.Future[ChunkResult] | None = None
-    coarse: asyncio.Future[ChunkResult] | None = None
-    expect: int = 1  # active sessions when submitted: how big a batch is worth waiting for
-
-    def dead(self, now_mono: float) -> str | None:
-        if self.final is not None and self.final.done():
-            return "cancelled"
-        if self.deadline is not None and now_mono > self.deadline:
-            return "deadline"
-        return None
-
-
-def _set_result(fut: asyncio.Future[ChunkResult] | None, value: ChunkResult) -> None:
-    if fut is not None and not fut.done():
-        fut.set_result(value)
-
-
-def _set_exception(fut: asyncio.Future[Any] | None, exc: BaseException) -> None:
-    if fut is not None and not fut.done():
-        fut.set_exception(exc)
-        fut.exception()  # mark retrieved: a coarse future nobody awaits must not log an error
-
-
 class PolicyEngine:
     """Serves batched inference of one bundle to coroutines on one event loop."""
 
@@ -187,9 +140,7 @@ class PolicyEngine:
         self.metrics.track_sessions(self.sessions.active)
         self.has_stages = self.runtime.has_stages
         self.obs_keys = [f.key for f in self.runtime.fields]
-        self._queue: queue.SimpleQueue[InferRequest | None] = queue.SimpleQueue()
-        self._want = 0  # requests the batching thread is waiting for (0: not waiting)
-        self._enough = threading.Event()
+        self._queue = BatchQueue()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._inflight = 0
@@ -329,9 +280,6 @@ class PolicyEngine:
         self._idle.clear()
         req.final.add_done_callback(self._on_done)
         self._queue.put(req)
-        want = self._want
-        if want and self._queue.qsize() >= want:
-            self._enough.set()
         return req
 
     def _on_done(self, _fut: asyncio.Future[ChunkResult]) -> None:
@@ -345,43 +293,6 @@ class PolicyEngine:
         assert req.final is not None
         return await req.final
 
-    def _drain(self, batch: list[InferRequest], cap: int) -> bool:
-        """Move queued requests into ``batch`` (up to ``cap``); False once the stop mark is seen."""
-        q = self._queue
-        with contextlib.suppress(queue.Empty):
-            while len(batch) < cap:
-                item = q.get_nowait()
-                if item is None:
-                    q.put(None)  # leave the stop mark for the worker loop
-                    return False
-                batch.append(item)
-        return True
-
-    def _gather(self, first: InferRequest) -> list[InferRequest]:
-        """First request + whatever is queued; then wait briefly while more sessions are active.
-
-        A thread (not the event loop) does this: its timed waits have microsecond resolution,
-        where the loop's timers round up to whole milliseconds. It sleeps on one event that
-        ``submit`` sets when enough requests are queued, so it wakes once per batch instead of
-        once per request (each wake costs a GIL hand-over from a busy loop thread).
-        """
-        batch = [first]
-        cap = self.config.max_batch
-        if not self._drain(batch, cap):
-            return batch
-        if len(batch) < cap and self.config.max_wait_ms > 0:
-            target = min(cap, max(r.expect for r in batch))
-            remaining = first.arrival + self.config.max_wait_ms / 1000.0 - time.perf_counter()
-            if len(batch) < target and remaining > 0:
-                self._enough.clear()
-                self._want = target - len(batch)
-                if self._queue.qsize() < self._want:
-                    self._enough.wait(remaining)
-                self._want = 0
-                self._drain(batch, cap)
-        self.metrics.queue_depth.set(self._queue.qsize())
-        return batch
-
     def _worker(self) -> None:
         loop = self._loop
         assert loop is not None
@@ -389,7 +300,8 @@ class PolicyEngine:
             first = self._queue.get()
             if first is None:
                 return
-            batch = self._gather(first)
+            batch = self._queue.gather(first, self.config.max_batch, self.config.max_wait_ms)
+            self.metrics.queue_depth.set(self._queue.qsize())
             now = time.monotonic()
             live, dead = [], []
             for r in batch:
@@ -434,8 +346,8 @@ class PolicyEngine:
     def _fail(batch: list[InferRequest], err: ServeError | None) -> None:
         for r in batch:
             e = err or ServeError("DEADLINE_EXCEEDED", "deadline passed before the request was computed")
-            _set_exception(r.coarse, e)
-            _set_exception(r.final, e)
+            set_exception(r.coarse, e)
+            set_exception(r.final, e)
 
     # -- compute (worker thread) ----------------------------------------------------------------
     def _compute_arrays(
@@ -572,13 +484,13 @@ class PolicyEngine:
         for i, r in enumerate(batch):
             fut = r.coarse if coarse else r.final
             if results is None:
-                _set_exception(fut, ServeError("DEADLINE_EXCEEDED", "dropped after the coarse chunk"))
+                set_exception(fut, ServeError("DEADLINE_EXCEEDED", "dropped after the coarse chunk"))
                 continue
             res = results[i]
             if isinstance(res, ServeError):
-                _set_exception(fut, res)
+                set_exception(fut, res)
             elif res is not None:
-                _set_result(fut, res)
+                set_result(fut, res)
 
     # -- shutdown -------------------------------------------------------------------------------
     async def close(self, grace_s: float = 10.0) -> None:

@@ -22,8 +22,9 @@ from google.protobuf import json_format
 from csp_core.ratelimit import RateLimitedLog
 from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
 from csp_protos.reply_auth import reply_key
-from csp_server.engine import ChunkResult, InferRequest, PolicyEngine
+from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError, as_serve_error
+from csp_server.requests import ChunkResult, InferRequest
 
 __all__ = ["PolicyService"]
 
