@@ -10,7 +10,7 @@ EXTRAS := sim,train,server,client,dev
 export MUJOCO_GL ?= egl
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup test test-fast lint demo bench paper-table mutation clean
+.PHONY: setup test test-fast lint demo demo-vision bench paper-table mutation clean
 
 $(STAMP): pyproject.toml setup.py constraints/dev.txt protos/csp/v1/policy.proto
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)" >&2; exit 1; }
@@ -63,6 +63,27 @@ $(DEMO)/bundle/manifest.json: $(DEMO)/checkpoint/checkpoint.json
 demo: $(DEMO)/bundle/manifest.json
 	$(PY) -m csp_client.demo --bundle $(DEMO)/bundle --task $(DEMO_TASK) --episodes 5 --out $(DEMO)
 
+# The main job from pixels: demos with two 64 px cameras (agentview, wrist), a CSP policy
+# trained on cameras + proprioception only (no object pose; table_cpu_vision, ~10-15 min on
+# 2 CPU cores), exported with uint8 image inputs, served, and driven over gRPC with JPEG
+# frames. Same file targets as demo: a second run reuses data, checkpoint and bundle.
+VDEMO := demo_vision_out
+
+$(VDEMO)/$(DEMO_TASK).hdf5: | $(STAMP)
+	@mkdir -p $(VDEMO)
+	$(BIN)/csp-sim record --task $(DEMO_TASK) --episodes 200 --noise low --seed 0 --out $@ --workers 2 \
+		--cameras agentview,eye_in_hand --image-size 64
+
+$(VDEMO)/checkpoint/checkpoint.json: $(VDEMO)/$(DEMO_TASK).hdf5
+	$(BIN)/csp-train --dataset $< --method csp --chunk 16 --split auto --config table_cpu_vision --obs vision \
+		--out $(VDEMO)/checkpoint --seed 0 --threads 1
+
+$(VDEMO)/bundle/manifest.json: $(VDEMO)/checkpoint/checkpoint.json
+	$(BIN)/csp-export --checkpoint $(VDEMO)/checkpoint --out $(VDEMO)/bundle
+
+demo-vision: $(VDEMO)/bundle/manifest.json
+	$(PY) -m csp_client.demo --bundle $(VDEMO)/bundle --task $(DEMO_TASK) --episodes 5 --out $(VDEMO)
+
 bench: $(STAMP)
 	$(PY) bench/bench_spectral.py
 	$(PY) bench/bench_sim.py
@@ -75,4 +96,4 @@ paper-table: $(STAMP)
 	$(PY) -m csp_training.paper_table --out paper_table $(PAPER_TABLE_ARGS)
 
 clean:
-	rm -rf $(VENV) demo_out .pytest_cache .ruff_cache
+	rm -rf $(VENV) demo_out demo_vision_out .pytest_cache .ruff_cache
