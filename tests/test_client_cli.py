@@ -103,3 +103,67 @@ def test_sigterm_zeroes_and_exits_cleanly(tmp_path):
     assert summary["interrupted"] is True and 1 <= summary["episodes"] <= 3
     assert "Traceback" not in stderr
     assert out.exists()  # what ran is recorded
+
+
+@pytest.mark.parametrize(
+    "extra,msg",
+    [
+        (["--camera", "agentview_image=webcam:0"], "--camera"),
+        (["--camera", "a=file:x.mp4", "--camera", "a=file:y.mp4"], "already given"),
+        (["--jpeg-quality", "101"], "--jpeg-quality"),
+        (["--max-frame-age-ms", "0"], "--max-frame-age-ms"),
+        (["--format", "parquet"], "invalid choice"),
+    ],
+)
+def test_camera_and_recording_flags_are_checked_before_anything_runs(capsys, extra, msg):
+    assert main(["--robot", "mock", "--server", "fake://", *extra]) == 2
+    assert msg in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_a_lerobot_recording_must_be_a_new_directory(capsys, tmp_path):
+    argv = ["--robot", "mock", "--server", "fake://", "--record", str(tmp_path), "--format", "lerobot"]
+    assert main(argv) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_rerun_takes_an_optional_target():
+    from csp_client.cli import build_parser
+    from csp_client.options import ClientOptions
+    from csp_core import settings
+
+    p = build_parser()
+    base = ["--robot", "mock", "--server", "fake://"]
+    assert settings.from_args(ClientOptions, p.parse_args(base)).rerun is None
+    assert settings.from_args(ClientOptions, p.parse_args([*base, "--rerun"])).rerun == ""
+    assert settings.from_args(ClientOptions, p.parse_args([*base, "--rerun", "x.rrd"])).rerun == "x.rrd"
+    opts = settings.from_args(
+        ClientOptions, p.parse_args([*base, "--camera", "k=file:a.mp4", "--camera", "j=uvc:0"])
+    )
+    assert (
+        opts.camera == ["k=file:a.mp4", "j=uvc:0"]
+        and opts.jpeg_quality == 90
+        and opts.max_frame_age_ms == 200
+    )
+
+
+def test_record_as_lerobot_with_rerun_logging(capsys, tmp_path):
+    pytest.importorskip("rerun")
+    from csp_core.formats.convert import open_dataset
+
+    out, rrd = tmp_path / "rollouts", tmp_path / "run.rrd"
+    argv = ["--robot", "mock", "--server", "fake://", "--episodes", "2", "--json", "--max-steps", "30"]
+    assert main([*argv, "--record", str(out), "--format", "lerobot", "--rerun", str(rrd)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["record"] == str(out) and (out / "meta" / "info.json").exists()
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 20 and info["total_episodes"] == 2
+    with open_dataset(out) as ds:
+        demos = list(ds)
+        assert [len(d) for d in demos] == [e["steps"] for e in summary["per_episode"]]
+        groups = ds.groups(demos[0].name)["client"]
+        assert groups["planned"].shape == (len(demos[0]), 7) and groups["chunk_actions"].shape[1:] == (16, 7)
+    rr = summary["rerun"]
+    # every tick, every chunk with its seam, and a start and an end line per episode
+    assert rr["target"] == str(rrd) and rr["dropped"] == 0
+    assert rr["logged"] == summary["steps"] + 2 * summary["chunks"] + 2 * 2
+    assert rrd.stat().st_size > 1000

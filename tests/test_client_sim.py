@@ -75,3 +75,72 @@ def test_sim_video_is_browser_playable_h264(tmp_path):
     frames = read_video(path)
     assert len(frames) == 21  # the reset frame, then one per step
     assert frames.shape[1:] == (64, 64, 3) and frames.std() > 1.0  # a picture, not a blank
+
+
+def _image_link(size=64):
+    import dataclasses
+    import threading
+
+    from csp_client.messages import ObservationField
+    from csp_client.policies import GoalPolicy
+    from csp_client.transports.wire import encode_request
+
+    probe = sim_env.PandaEnv("reach", control_hz=20.0)
+    obj = int(probe.reset(0)["object"].shape[0])
+    probe.close()
+    base = fake_spec(16, 20.0, object_dim=obj)
+    spec = dataclasses.replace(
+        base, observation=(*base.observation, ObservationField("agentview_image", (size, size, 3), "uint8"))
+    )
+
+    class Wire(InProcessLink):
+        def __init__(self, *a):
+            super().__init__(*a)
+            self.sent = []
+
+        def send(self, request):
+            self.sent.append((request, encode_request(request, spec, "sim"), threading.current_thread().name))
+            super().send(request)
+
+    return Wire(GoalPolicy(spec), spec)
+
+
+def test_sim_cameras_are_sources_behind_the_camera_interface_without_flags(tmp_path):
+    """``--robot sim`` needs no --camera: the renderer feeds the policy's image keys through the
+    same rig, resize and encoder as a real camera; a --camera flag replaces one."""
+    from csp_client.runner import ClientOptions, run_client
+    from csp_protos.codec import encode_image
+
+    link = _image_link()
+    opts = ClientOptions(robot="sim", task="reach", server="fake://")
+    opts.loop.max_steps = 30
+    try:
+        out = run_client(opts, link=link)
+    except Exception as exc:  # no offscreen GL here
+        if "gl" in str(exc).lower():
+            pytest.skip(f"offscreen rendering unavailable: {exc}")
+        raise
+    s = out.summary.as_dict()
+    assert s["cameras"]["agentview_image"]["source"] == "sim:agentview_image"
+    assert s["cameras"]["agentview_image"]["frames"] >= 30 and s["stale_ticks"] == 0
+    assert s["images"]["requests"] == len(link.sent) >= 2 and s["images"]["encoded_on"] == "control thread"
+    for req, msg, _ in link.sent:
+        img = msg.images["agentview_image"]
+        assert (img.height, img.width) == (64, 64) and req.obs["agentview_image"].shape == (64, 64, 3)
+        assert img.data == encode_image(req.obs["agentview_image"], "jpeg", 90).data
+
+    import cv2
+
+    clip = tmp_path / "c.mp4"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (96, 80))
+    for _ in range(5):
+        vw.write(np.full((80, 96, 3), (30, 200, 10), np.uint8))  # BGR: red 10, green 200
+    vw.release()
+    link = _image_link()
+    opts = ClientOptions(robot="sim", task="reach", server="fake://", camera=[f"agentview_image=file:{clip}"])
+    opts.loop.max_steps = 20
+    out = run_client(opts, link=link)
+    assert out.summary.as_dict()["cameras"]["agentview_image"]["source"] == f"file:{clip}"
+    for req, _, _ in link.sent:
+        frame = req.obs["agentview_image"]
+        assert frame.shape == (64, 64, 3) and abs(int(np.median(frame[..., 1])) - 200) < 8

@@ -40,8 +40,23 @@ def build_parser() -> argparse.ArgumentParser:
     """The flags, built from :class:`~csp_client.options.ClientOptions` (the one source of defaults)."""
     p = parser("csp-client", "Drive a robot from a CSP policy server with asynchronous chunk execution.")
     settings.add_arguments(p, ClientOptions, group_order=GROUPS)
+    _value_optional(p, "--rerun", "")
     add_common_flags(p)
     return p
+
+
+def _value_optional(p: argparse.ArgumentParser, flag: str, const: str) -> None:
+    """Let ``flag`` be given without a value (``--rerun`` alone: ``const``), as ``csp-eval``'s.
+
+    ``csp_core.settings`` builds every flag with one value; this changes only how many
+    values the already declared flag takes (its default, help and checks stay the
+    declaration's)."""
+    for action in p._actions:
+        if flag in action.option_strings:
+            action.nargs = "?"
+            action.const = const
+            return
+    raise KeyError(flag)
 
 
 def _options(args: argparse.Namespace) -> ClientOptions:
@@ -92,6 +107,32 @@ def format_table(summary: dict[str, Any], title: str = "") -> str:
         rows.append(("refused replies", f"{refused[0]} unverified / {refused[1]} unmatched"))
     if summary.get("episode_errors"):
         rows.append(("episodes failed by the server", str(summary["episode_errors"])))
+    for key, cam in (summary.get("cameras") or {}).items():
+        rows.append(
+            (
+                f"camera {key}",
+                f"{cam['source']}: {cam['frames']} frames, {cam['stale']} stale, {cam['errors']} errors,"
+                f" {cam['reconnects']} reconnects",
+            )
+        )
+    img = summary.get("images")
+    if img and img.get("requests"):
+        rows.append(
+            (
+                "image bytes / request",
+                f"{img['bytes_per_request_mean']:.0f} ({img['encoding']}"
+                + (f" q{img['jpeg_quality']}" if img.get("jpeg_quality") else "")
+                + f", encoded on the {img['encoded_on']} in {_fmt(img['encode_ms_p50'], ' ms', 3)} p50)",
+            )
+        )
+    if summary.get("stale_ticks") or summary.get("camera_error_ticks"):
+        rows.append(
+            (
+                "camera stale / error ticks",
+                f"{summary.get('stale_ticks', 0)} / {summary.get('camera_error_ticks', 0)}"
+                f" ({summary.get('requests_held', 0)} requests held)",
+            )
+        )
     if summary.get("record"):
         rows.append(("recording", str(summary["record"])))
     for v in summary.get("videos") or []:

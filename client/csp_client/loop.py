@@ -22,24 +22,41 @@ the reason in :attr:`EpisodeResult.error`; the robot is stopped and the caller g
 the next episode. When the link comes back mid-episode, the requests lost with it are
 forgotten and the current observation is sent at the next tick.
 
+**Cameras.** With a :class:`~csp_client.cameras.CameraRig` the robot supplies the
+proprioception and the rig the image keys: right after each ``observe`` the loop takes the
+rig's snapshot (never blocking) and puts each key's newest frame under that key. A request
+goes out only when every frame is fresh (not older than ``--max-frame-age-ms``); otherwise
+it is held back (``requests_held``) and asked again the next tick, while the plan runs on.
+Every frame stale: the tick gets no plan action, so the robot decelerates as on starvation
+(``stale_ticks``). A camera in error (unplugged, a failed read; its source reconnects by
+itself): the plan is dropped, chunks for earlier requests are refused, the robot ramps to
+zero twist and stays there (``camera_error_ticks``) until the camera is back, and a
+camera still in error after ``first_chunk_timeout_s`` ends the episode failed, naming it.
+Frames are encoded when the request is made (:class:`~csp_client.cameras.FrameEncoder`: on
+this thread, ~0.04 ms per 96 px JPEG, or on the sender thread above 1 ms), and the link
+sends the encoded messages as they are.
+
 The loop counts and records nothing itself: it reports requests, replies (with the
 scheduler's :class:`~csp_client.scheduler.Verdict`), lost requests, link drops and ticks to
 its subscribers (:mod:`csp_client.subscribers`); :class:`EpisodeCounters` makes the
 episode's counts, :class:`Recording` the recording. The hot path allocates nothing per tick
-beyond what the robot's ``observe`` returns: one :class:`Tick` object is reused and
-timings go into preallocated arrays.
+beyond what the robot's ``observe`` returns (and, with cameras, the snapshot and one
+observation dict): one :class:`Tick` object is reused and timings go into preallocated arrays.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from csp_core.contract import InstructionTable
+from csp_core.ratelimit import RateLimitedLog
 from csp_core.settings import option
 
 from .mailbox import Mailbox
@@ -52,7 +69,12 @@ from .safety import SafetyConfig, SafetyFilter
 from .scheduler import ChunkScheduler
 from .subscribers import EpisodeCounters, EpisodeStart, Recording, Subscriber, Tick
 
+if TYPE_CHECKING:
+    from .cameras import CameraRig, CameraSnapshot, FrameEncoder
+
 __all__ = ["ControlLoop", "LoopConfig", "LoopError", "parse_threshold"]
+
+log = logging.getLogger("csp_client.loop")
 
 
 class LoopError(RuntimeError):
@@ -137,6 +159,14 @@ class _Episode:
     #: The first request since the last reply (its ticket's send time dates the silence).
     unanswered: Ticket | None = None
     step: StepResult | None = None
+    #: The cameras when ``obs`` was taken (None without a camera rig).
+    snap: CameraSnapshot | None = None
+    #: Since when a camera has been in error (None: none is), and whether the loop is blind
+    #: this tick (every frame stale, or a camera in error): no plan action, no request.
+    camera_error_since: float | None = None
+    blind: bool = False
+    requests_held: int = 0
+    ever_requested: bool = False
 
 
 class ControlLoop:
@@ -151,6 +181,10 @@ class ControlLoop:
         recorder: records each episode when given (through a :class:`Recording` subscriber).
         stop: set it (e.g. from a signal handler) to end the episode at the next tick.
         subscribers: more subscribers; they are called after the counters and the recording.
+        cameras: the camera rig that supplies the policy's image keys (started; the robot
+            supplies the rest), or None: images, if any, come from the robot's observation.
+        encoder: how the rig's frames are encoded for requests (default: a
+            :class:`~csp_client.cameras.FrameEncoder` at the spec's sizes, JPEG quality 90).
     """
 
     def __init__(
@@ -164,6 +198,8 @@ class ControlLoop:
         recorder: EpisodeRecorder | None = None,
         stop: threading.Event | None = None,
         subscribers: Iterable[Subscriber] = (),
+        cameras: CameraRig | None = None,
+        encoder: FrameEncoder | None = None,
     ) -> None:
         self.robot = robot
         self.mailbox = mailbox
@@ -203,6 +239,13 @@ class ControlLoop:
         self.subscribers.extend(subscribers)
         self._tick = Tick()
         self._wants_state = False
+        self.cameras = cameras if cameras is not None and len(cameras) else None
+        if self.cameras is not None and encoder is None:
+            from .cameras import FrameEncoder
+
+            encoder = FrameEncoder({f.key: f.shape for f in spec.observation if f.is_image})
+        self.encoder = encoder
+        self._camera_log = RateLimitedLog(log, 5.0)
 
     # ------------------------------------------------------------------ checks
     def instruction_for(self, instruction: str | None = None) -> str:
@@ -228,7 +271,8 @@ class ControlLoop:
             )
 
     def check_observation(self, obs: Mapping[str, np.ndarray]) -> None:
-        missing = [k for k in self.spec.obs_keys if k not in obs]
+        rig = self.cameras
+        missing = [k for k in self.spec.obs_keys if k not in obs and (rig is None or k not in rig)]
         if missing:
             raise LoopError(
                 f"the robot provides no observation {', '.join(map(repr, missing))} that the policy needs "
@@ -270,37 +314,98 @@ class ControlLoop:
         start = EpisodeStart(seed, instr)
         for s in self.subscribers:
             s.on_episode_start(start)
-        return _Episode(instr, max_steps, obs, EpisodeResult(seed), np.zeros(max_steps), np.zeros(max_steps))
+        ep = _Episode(instr, max_steps, obs, EpisodeResult(seed), np.zeros(max_steps), np.zeros(max_steps))
+        self._with_cameras(ep, obs)
+        return ep
+
+    # ----------------------------------------------------------------- cameras
+    def _observe(self, ep: _Episode) -> None:
+        """The robot's observation, with the cameras' frames under their keys."""
+        self._with_cameras(ep, self.robot.observe())
+
+    def _with_cameras(self, ep: _Episode, obs: Mapping[str, np.ndarray]) -> None:
+        rig = self.cameras
+        if rig is None:
+            ep.obs = obs
+            return
+        snap = rig.snapshot()
+        ep.snap = snap
+        # The rig's keys carry the rig's frames only (each checked to be its own key's): a
+        # value the robot put under such a key is never sent in its place.
+        merged = {k: v for k, v in obs.items() if k not in rig.sources}
+        for key, frame in snap.frames.items():
+            merged[key] = frame.image
+        ep.obs = merged
+
+    def _watch_cameras(self, ep: _Episode, now: float) -> None:
+        """A camera in error: drop the plan and stop (``blind``) until it is back; every frame
+        stale: decelerate as on starvation (the plan is kept). Requests wait for fresh frames."""
+        snap = ep.snap
+        if snap is None:
+            return
+        if snap.errors:
+            if ep.camera_error_since is None:
+                ep.camera_error_since = now
+                self._camera_log.warning(
+                    "camera-error", "cameras: %s: stopping, reconnecting", snap.describe_problems()
+                )
+            self.scheduler.restart()  # what was asked before must not run after the stop
+            ep.blind = True
+            return
+        if ep.camera_error_since is not None:
+            log.warning("cameras: frames again after %.2f s", now - ep.camera_error_since)
+            ep.camera_error_since = None
+        ep.blind = snap.all_stale
+
+    def _camera_problems(self, ep: _Episode) -> str:
+        snap = ep.snap
+        return "" if snap is None or snap.ok else snap.describe_problems()
 
     def _wait_first_chunk(self, ep: _Episode) -> str | None:
         """Ask for tick 0 until it is answered, or the timeout passes (returns why, then).
 
         Asked again with backoff (0.5 s, doubling to 4 s) in case a request was lost, and at
         once whenever the link comes back up (what was asked during the outage is dropped
-        as stale by the mailbox).
+        as stale by the mailbox). With cameras, tick 0 is asked for with fresh frames only:
+        until every camera has one, the observation is taken again every 10 ms.
         """
         now = time.monotonic()
-        self._request(ep)
+        requested = self._request(ep)
         deadline = now + self.config.first_chunk_timeout_s
         retry_every = 0.5
         retry_at = now + retry_every
+        poll_at = now + 0.01
         was_up = self.mailbox.connected
         while self.scheduler.action(0) is None:
             if self.stop.is_set():
                 return None
             now = time.monotonic()
             if now > deadline:
+                if not ep.ever_requested:
+                    return (
+                        f"no observation to send within {self.config.first_chunk_timeout_s:g} s: "
+                        f"cameras: {self._camera_problems(ep) or 'no fresh frames'}"
+                    )
                 return self._silence_reason(
-                    f"no action chunk from the server within {self.config.first_chunk_timeout_s:g} s"
+                    f"no action chunk from the server within {self.config.first_chunk_timeout_s:g} s", ep
                 )
             up = self.mailbox.connected
             if up and not was_up:  # back: ask now, with a fresh observation
                 self.scheduler.forget_requests()
-                self._request(ep)
+                self._observe(ep)
+                requested = self._request(ep)
                 retry_every = 0.5
                 retry_at = now + retry_every
+            elif not requested:  # the frames were not fresh: look again every 10 ms
+                if now >= poll_at:
+                    self._observe(ep)
+                    requested = self._request(ep)
+                    poll_at = now + 0.01
+                    retry_at = now + retry_every
             elif now > retry_at:  # the request may have been lost (or sent before the link was up)
-                self._request(ep)
+                if self.cameras is not None:
+                    self._observe(ep)
+                requested = self._request(ep)
                 retry_every = min(2 * retry_every, 4.0)
                 retry_at = now + retry_every
             was_up = up
@@ -308,11 +413,15 @@ class ControlLoop:
             time.sleep(0.001)
         return None
 
-    def _silence_reason(self, what: str) -> str:
+    def _silence_reason(self, what: str, ep: _Episode) -> str:
         last = self.scheduler.stats.last_error
+        cams = self._camera_problems(ep)
+        if ep.camera_error_since is not None:
+            return f"camera error for {time.monotonic() - ep.camera_error_since:.1f} s: {cams}"
         return (
             what
             + ("" if self.mailbox.connected else "; the link is down")
+            + (f"; cameras: {cams}" if cams else "")
             + (f"; it last answered {last}" if last else "")
         )
 
@@ -325,7 +434,7 @@ class ControlLoop:
             return None
         if self.safety.cmd[:6].any():
             return None
-        return self._silence_reason(f"no action chunk from the server for {timeout:g} s")
+        return self._silence_reason(f"no action chunk from the server for {timeout:g} s", ep)
 
     def _start_clock(self, ep: _Episode) -> None:
         """Tick 0 starts now, from rest (holding the first chunk's gripper command)."""
@@ -341,6 +450,7 @@ class ControlLoop:
         ep.last_start = now
         self._drain(ep, now)
         self._watch_link(ep, now)
+        self._watch_cameras(ep, now)
         for ticket in self.scheduler.expire(now):
             for s in self.subscribers:
                 s.on_lost(ticket)
@@ -372,18 +482,32 @@ class ControlLoop:
             self.scheduler.forget_requests()  # lost with the link: ask again this tick
         ep.link_up = healthy
 
-    def _request(self, ep: _Episode) -> None:
-        ticket = self.mailbox.request(ep.obs, ep.tick, instruction=ep.instruction, coarse_first=self._coarse)
+    def _request(self, ep: _Episode) -> bool:
+        """Hand the observation to the mailbox; with cameras only when every frame is fresh
+        (else the request is held back, counted, and asked for again next tick)."""
+        images = None
+        if self.cameras is not None:
+            snap = ep.snap
+            if snap is None or not snap.ok:
+                ep.requests_held += 1
+                return False
+            assert self.encoder is not None
+            images = self.encoder.for_request({k: f.image for k, f in snap.frames.items()})
+        ticket = self.mailbox.request(
+            ep.obs, ep.tick, instruction=ep.instruction, coarse_first=self._coarse, images=images
+        )
+        ep.ever_requested = True
         self.scheduler.on_request(ticket)
         if ep.unanswered is None:
             ep.unanswered = ticket
         for s in self.subscribers:
             s.on_request(ticket)
+        return True
 
     def _act(self, ep: _Episode, now: float) -> None:
         """Plan -> safety filter -> robot; tell the subscribers; observe for the next tick."""
         robot, safety = self.robot, self.safety
-        planned = self.scheduler.action(ep.tick)
+        planned = None if ep.blind else self.scheduler.action(ep.tick)
         state = robot.state() if self._wants_state else None
         cmd = safety.step(planned, robot.eef_pos(ep.obs), now)
         self.scheduler.record_executed(ep.tick, cmd)
@@ -391,10 +515,12 @@ class ControlLoop:
         t = self._tick
         t.index, t.now, t.t_rel, t.obs, t.state = ep.tick, now, now - ep.t0, ep.obs, state
         t.planned, t.cmd, t.step = planned, cmd, ep.step
-        t.starved, t.watchdog = safety.starving, safety.watchdog_active
+        t.starved, t.watchdog, t.clamped = safety.starving, safety.watchdog_active, safety.clamped
+        t.camera_error = ep.camera_error_since is not None
+        t.cameras_stale = ep.blind and not t.camera_error
         for s in self.subscribers:
             s.on_tick(t)
-        ep.obs = robot.observe()
+        self._observe(ep)
 
     def _sleep_to_next_tick(self, ep: _Episode) -> None:
         dt = self.spec.dt
@@ -432,6 +558,7 @@ class ControlLoop:
             r.precision_error = float(step.info.get("precision_error", r.precision_error))
         if r.error is not None:
             r.success, r.failure = False, True
+        r.requests_held = ep.requests_held
         r.period_error_ms = ep.period_err[: max(0, ep.tick - 1)].copy()
         r.work_ms = ep.work[: ep.tick].copy()
         for s in self.subscribers:

@@ -19,8 +19,9 @@ client's monotonic clock (``time.monotonic``), the only clock the client trusts.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -42,12 +43,19 @@ class Ticket:
 
 @dataclass(frozen=True)
 class Request:
-    """An observation taken at ``ticket.tick``, on its way to the server."""
+    """An observation taken at ``ticket.tick``, on its way to the server.
+
+    ``images``: the camera frames already encoded for the wire (``{key: csp.v1.Image}``, sent
+    as they are), or a function returning them that the link calls on the sender thread
+    (encoding off the control thread), or None (image keys in ``obs`` are raw frames, which
+    the link encodes). ``obs`` keeps the raw frames either way.
+    """
 
     ticket: Ticket
     obs: Mapping[str, np.ndarray]
     instruction: str = ""
     coarse_first: bool = False
+    images: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None
 
     @property
     def request_id(self) -> int:

@@ -18,7 +18,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from csp_core.settings import option, section_title
+from csp_core.settings import option, option_meta, section_title
 
 from .loop import LoopConfig
 from .safety import SafetyConfig, parse_workspace
@@ -36,7 +36,16 @@ __all__ = [
 
 ROBOTS = ("sim", "panda", "mock")
 #: Help groups, in the order ``csp-client --help`` shows them.
-GROUPS = ("run", "chunks", "safety", "network", "fault injection (tests, benchmarks)", "panda (real Franka)")
+GROUPS = (
+    "run",
+    "cameras",
+    "chunks",
+    "safety",
+    "network",
+    "fault injection (tests, benchmarks)",
+    "panda (real Franka)",
+)
+RECORD_FORMATS = ("hdf5", "lerobot")
 
 
 def default_session_id() -> str:
@@ -87,6 +96,14 @@ def parse_home(text: str) -> tuple[float, ...]:
 def record_path(text: str) -> str:
     if not Path(text).resolve().parent.exists():
         raise ValueError(f"directory {Path(text).parent} does not exist")
+    return text
+
+
+def camera_arg(text: str) -> str:
+    """``--camera KEY=SOURCE``: checked here (a usage error naming the value), kept as text."""
+    from .cameras.spec import parse_camera_arg
+
+    parse_camera_arg(text)
     return text
 
 
@@ -171,20 +188,56 @@ class ClientOptions:
     record: str | None = option(
         None,
         parse=record_path,
-        metavar="FILE",
-        help="write the rollouts to this HDF5 file (dataset layout)",
+        metavar="OUT",
+        help="write the rollouts here: an HDF5 file (dataset layout), or with --format lerobot a new"
+        " LeRobotDataset v3.0 directory",
+        group="run",
+    )
+    record_format: str = option(
+        "hdf5", flag="--format", choices=RECORD_FORMATS, help="--record's format", group="run"
+    )
+    #: None: off; "" (the flag alone): spawn a viewer; else an address or a FILE.rrd.
+    rerun: str | None = option(
+        None,
+        metavar="ADDR|FILE.rrd",
+        help="log actions, chunks, merge seams, starvation, clamps and camera frames to Rerun: a"
+        " viewer (no value), its address, or a .rrd file",
         group="run",
     )
     video: str | None = option(
         None, metavar="MP4", help="sim: episode video; '{episode}' in the name is replaced", group="run"
     )
     video_size: int = option(256, minimum=16, help="sim: video frame side in pixels", group="run")
+    #: ``KEY=SOURCE`` values: which camera feeds which image key of the policy.
+    camera: list[str] = field(
+        default_factory=list,
+        metadata=option_meta(
+            help="a camera for the policy's image KEY (repeatable): SOURCE is uvc:INDEX, uvc:/dev/videoN,"
+            " realsense:SERIAL or file:PATH (options after commas: size=WxH, fps=N, fourcc=MJPG);"
+            " --robot panda needs one per image key, the sim and the mock render theirs",
+            parse=camera_arg,
+            metavar="KEY=SOURCE",
+            group="cameras",
+        ),
+    )
+    max_frame_age_ms: float = option(
+        200.0,
+        above=0,
+        help="a frame older than this is stale: not sent; all stale: the robot decelerates",
+        group="cameras",
+    )
+    jpeg_quality: int = option(
+        90, minimum=1, maximum=100, help="JPEG quality of the frames sent (resized to the policy's size)",
+        group="cameras",
+    )  # fmt: skip
     #: None: the cameras the spec's image keys need.
     cameras: tuple[str, ...] | None = option(
-        None, help="sim: comma-separated cameras (default: what the policy observes)", group="run"
+        None,
+        help="sim: comma-separated cameras to render (default: what the policy observes)",
+        group="cameras",
     )
     image_size: int | None = option(
-        None, minimum=1, help="sim: camera image side (default: the policy's)", group="run"
+        None, minimum=1, help="sim: rendered image side (default: the policy's)", group="cameras"
     )
     safety: SafetyLimits = field(default_factory=SafetyLimits, metadata=section_title("safety"))
     session_id: str = option(
@@ -266,6 +319,11 @@ class ClientOptions:
         parse_servers(self.server)
         if self.robot == "sim" and not self.task:
             raise ValueError("--robot sim needs --task")
+        from .cameras.spec import parse_camera_args
+
+        parse_camera_args(self.camera)  # a key given twice, one device under two keys
+        if self.record and self.record_format == "lerobot" and Path(self.record).exists():
+            raise ValueError(f"--record {self.record}: already exists (a LeRobot dataset is a new directory)")
         if self.video and self.episodes > 1 and "{episode}" not in self.video:
             stem = Path(self.video)
             self.video = str(stem.with_name(f"{stem.stem}_{{episode}}{stem.suffix or '.mp4'}"))

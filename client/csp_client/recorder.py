@@ -14,8 +14,9 @@ group ``data/demo_<i>/client`` that demonstration readers ignore:
 ``chunk_received_tick (N,)``, ``chunk_latency_ms (N,)``, ``chunk_accepted (N,)``
 
 Rows are written into preallocated arrays that double when full, so recording costs a few
-row copies per tick and no per-tick allocation once warmed up. Files are written through
-:class:`csp_core.dataset.DatasetWriter` (atomic: nothing half-written is ever published).
+row copies per tick and no per-tick allocation once warmed up. :class:`RolloutWriter` writes
+them as an HDF5 file or a LeRobotDataset v3.0 directory (``csp-client --record OUT --format
+hdf5|lerobot``), atomically: nothing half-written is ever published.
 """
 
 from __future__ import annotations
@@ -25,11 +26,10 @@ import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from csp_core.dataset import DatasetWriter
 
 from .messages import Chunk
 
@@ -198,8 +198,15 @@ def _attr(v: Any) -> Any:
     return v
 
 
-class RolloutWriter(DatasetWriter):
-    """:class:`DatasetWriter` plus the rollout-only ``client`` group in each demo."""
+class RolloutWriter:
+    """Rollouts as demos: an HDF5 file (``format="hdf5"``) or a LeRobotDataset v3.0 directory
+    (``format="lerobot"``), both through :func:`csp_core.formats.convert.open_writer`, with
+    the rollout-only ``client`` group in each demo (LeRobot: ``client.*`` columns for the
+    per-tick arrays, the received chunks in ``meta/csp_extras.npz``).
+
+    Nothing is published until :meth:`commit`; leaving the ``with`` block without it (an
+    error, Ctrl-C) leaves no file or directory behind.
+    """
 
     def __init__(
         self,
@@ -208,16 +215,32 @@ class RolloutWriter(DatasetWriter):
         env_args: Mapping[str, Any],
         instruction: str,
         attrs: Mapping[str, Any] | None = None,
+        format: str = "hdf5",
     ) -> None:
-        super().__init__(
-            out, env_args=env_args, problem_info={"language_instruction": instruction}, attrs=attrs
+        from csp_core.formats.convert import open_writer
+
+        self.format = format
+        self._w = open_writer(
+            out,
+            format=format,
+            env_args=env_args,
+            problem_info={"language_instruction": instruction},
+            attrs=attrs,
         )
+
+    @property
+    def out(self) -> Path:
+        return Path(self._w.out)
+
+    @property
+    def count(self) -> int:
+        return int(self._w.count)
 
     def add_rollout(self, record: EpisodeRecord) -> str | None:
         """Append one episode as ``demo_<i>``; an empty episode (0 ticks) is skipped."""
         if len(record) == 0:
             return None
-        name = self.add(
+        return self._w.add(
             actions=record.actions,
             states=record.states,
             obs=record.obs,
@@ -226,4 +249,16 @@ class RolloutWriter(DatasetWriter):
             attrs={k: _attr(v) for k, v in record.attrs.items()},
             groups={"client": record.client},
         )
-        return name
+
+    def commit(self) -> Path:
+        """Publish the file (or directory); returns its path."""
+        return Path(self._w.commit())
+
+    def abort(self) -> None:
+        self._w.abort()
+
+    def __enter__(self) -> RolloutWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._w.__exit__(*exc)

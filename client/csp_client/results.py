@@ -38,6 +38,11 @@ class EpisodeResult:
     requests: int = 0
     retries: int = 0
     precision_error: float = math.nan
+    #: Ticks with every camera frame stale (decelerating), with a camera in error (stopped),
+    #: and requests that were due but held back because a frame was not fresh.
+    stale_ticks: int = 0
+    camera_error_ticks: int = 0
+    requests_held: int = 0
     #: Why the episode ended early without an outcome (the server did not answer), else None.
     error: str | None = None
     record: EpisodeRecord | None = None
@@ -58,6 +63,9 @@ class EpisodeResult:
             "requests": self.requests,
             "retries": self.retries,
             "loop_jitter_p99_ms": float(np.percentile(pe, 99)) if pe.size else None,
+            "stale_ticks": self.stale_ticks,
+            "camera_error_ticks": self.camera_error_ticks,
+            "requests_held": self.requests_held,
             "precision_error": self.precision_error if math.isfinite(self.precision_error) else None,
             "error": self.error,
         }
@@ -121,6 +129,9 @@ def summarize(results: list[EpisodeResult], spec: PolicySpec, **extra: Any) -> R
             "steps": int(sum(r.steps for r in results)),
             "interrupted": any(r.interrupted for r in results),
             "episode_errors": sum(r.error is not None for r in results),
+            "stale_ticks": int(sum(r.stale_ticks for r in results)),
+            "camera_error_ticks": int(sum(r.camera_error_ticks for r in results)),
+            "requests_held": int(sum(r.requests_held for r in results)),
             **extra,
         },
     )

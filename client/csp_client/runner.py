@@ -1,8 +1,15 @@
-"""Assemble a run from options: link (+ fault injection) in a mailbox, robot, loop, recorder.
+"""Assemble a run from options: link (+ fault injection) in a mailbox, robot, cameras, loop,
+recorder, Rerun.
 
 The CLI (:mod:`csp_client.cli`), the demo (:mod:`csp_client.demo`) and the benchmark all go
 through :func:`run_client`, so there is one place that decides how a ``--server`` URL, a
-``--robot`` and the safety/merge flags become a running control loop.
+``--robot``, the ``--camera`` list and the safety/merge flags become a running control loop.
+
+Who supplies what: the robot the proprioception, a :class:`~csp_client.cameras.CameraRig`
+the policy's image keys (:func:`build_cameras`). On ``--robot panda`` every image key needs
+a ``--camera`` (exactly those keys: a usage error names the missing and the extra ones); on
+the sim each key is its renderer's camera unless a ``--camera`` replaces it, and on the mock
+its constant frame, so neither needs flags.
 """
 
 from __future__ import annotations
@@ -11,6 +18,9 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
+
+from csp_core.cli import UsageError
 
 from .faults import FaultyLink
 from .link import Link, LinkError, chain
@@ -25,7 +35,7 @@ from .safety import SafetyConfig
 from .transports.factory import open_link
 from .transports.urls import parse_server_url
 
-__all__ = ["ClientOptions", "RunOutcome", "build_robot", "default_session_id", "run_client"]
+__all__ = ["ClientOptions", "RunOutcome", "build_cameras", "build_robot", "default_session_id", "run_client"]
 
 ACTION_NAMES = ["vx", "vy", "vz", "wx", "wy", "wz", "gripper"]
 
@@ -40,6 +50,37 @@ class RunOutcome:
 
 
 _SIM_CAMERA_FOR_KEY = {"agentview_image": "agentview", "robot0_eye_in_hand_image": "eye_in_hand"}
+
+
+def image_shapes(spec: PolicySpec) -> dict[str, tuple[int, ...]]:
+    """``{key: (H, W, 3)}`` of the policy's image inputs (the sizes frames are sent at)."""
+    return {f.key: tuple(int(v) for v in f.shape) for f in spec.observation if f.is_image}
+
+
+def _camera_flags(opts: ClientOptions, spec: PolicySpec) -> dict[str, Any]:
+    """The ``--camera`` specs by key; a key that is not an image input is a usage error, and on
+    the real arm so is an image input without one (all of them named)."""
+    from .cameras.spec import parse_camera_args
+
+    shapes = image_shapes(spec)
+    given = parse_camera_args(opts.camera)
+    extra = [k for k in given if k not in shapes]
+    missing = [k for k in shapes if k not in given] if opts.robot == "panda" else []
+    problems = []
+    if missing:
+        problems.append(
+            f"the policy needs camera images {missing}: add "
+            + " ".join(f"--camera {k}=SOURCE" for k in missing)
+            + " (SOURCE: uvc:INDEX, uvc:/dev/videoN, realsense:SERIAL or file:PATH)"
+        )
+    if extra:
+        problems.append(
+            f"--camera {', '.join(given[k].arg for k in extra)}: not an image input of the policy "
+            f"(its image inputs: {sorted(shapes) or 'none'})"
+        )
+    if problems:
+        raise UsageError("; ".join(problems))
+    return given
 
 
 def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = False) -> Robot:
@@ -58,14 +99,22 @@ def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = F
             raise ValueError("--robot sim needs --task (see csp-sim tasks)")
         from .robots.sim import SimRobot
 
+        given = _camera_flags(opts, spec)
+        rendered = [k for k in spec.image_keys if k not in given]  # keys the sim's renderer feeds
         if opts.cameras is not None:
             cameras = opts.cameras
         else:
-            cameras = tuple(_SIM_CAMERA_FOR_KEY[k] for k in spec.image_keys if k in _SIM_CAMERA_FOR_KEY)
+            unknown = [k for k in rendered if k not in _SIM_CAMERA_FOR_KEY]
+            if unknown:
+                raise UsageError(
+                    f"the sim has no camera for the policy's image inputs {unknown} (it renders "
+                    f"{sorted(_SIM_CAMERA_FOR_KEY)}); give each one a --camera KEY=SOURCE"
+                )
+            cameras = tuple(_SIM_CAMERA_FOR_KEY[k] for k in rendered)
         size = opts.image_size
-        if size is None:
-            shapes = [f.shape for f in spec.observation if f.is_image]
-            size = int(shapes[0][0]) if shapes else 96
+        if size is None:  # the largest the policy wants; smaller inputs are resized from it
+            shapes = image_shapes(spec)
+            size = max((max(shapes[k][:2]) for k in rendered), default=96)
         return SimRobot(
             opts.task,
             opts.variant,
@@ -90,6 +139,50 @@ def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = F
             max_stop_distance=opts.max_stop_distance,
         )
     raise ValueError(f"unknown robot {opts.robot!r} (sim, panda, mock)")
+
+
+def build_cameras(opts: ClientOptions, spec: PolicySpec, robot: Robot) -> Any:
+    """The :class:`~csp_client.cameras.CameraRig` for the policy's image keys (not started),
+    or None when it has none. ``--camera`` sources resize on their capture threads; the
+    robot's own frames (sim renderer, mock) are read inline, resized when their size differs."""
+    shapes = image_shapes(spec)
+    given = _camera_flags(opts, spec)
+    if not shapes:
+        return None
+    from .cameras import CameraRig, RobotCameraSource, SimCameraSource
+
+    rig = CameraRig.from_args(
+        [given[k].arg for k in given], sizes=shapes, max_frame_age_ms=opts.max_frame_age_ms
+    )
+    own = []
+    for key, shape in shapes.items():
+        if key in given:
+            continue
+        cls = SimCameraSource if opts.robot == "sim" else RobotCameraSource
+        own.append(cls(key, robot, size=tuple(shape[:2])))
+    rig = CameraRig([*rig.sources.values(), *own])
+    rig.check_keys(shapes)
+    return rig
+
+
+def _encoder(opts: ClientOptions, spec: PolicySpec) -> Any:
+    from .cameras import FrameEncoder
+
+    return FrameEncoder(image_shapes(spec), encoding=opts.image_encoding, jpeg_quality=opts.jpeg_quality)
+
+
+def _rerun(opts: ClientOptions, spec: PolicySpec) -> Any:
+    """``--rerun``: the subscriber that logs the run, or None."""
+    if opts.rerun is None:
+        return None
+    from csp_core.formats.rerun_log import open_rerun
+
+    from .subscribers import RerunLogging
+
+    names = list(spec.action_names) or ACTION_NAMES[: spec.action_dim]
+    title = f"csp-client {opts.robot}{'/' + opts.task if opts.task else ''}"
+    log = open_rerun(opts.rerun, app_id="csp-client", recording_name=title, action_names=names)
+    return RerunLogging(log, spec.image_keys)
 
 
 def _fake_policy(opts: ClientOptions) -> Callable[[], tuple[Callable, PolicySpec]]:
@@ -119,6 +212,7 @@ def _one_link(opts: ClientOptions, url: str) -> Link:
         session_id=opts.session_id,
         token=opts.token,
         image_encoding=opts.image_encoding,
+        jpeg_quality=opts.jpeg_quality,
         zenoh_mode=opts.zenoh_mode,
         zenoh_config=opts.zenoh_config,
         zenoh_prefix=opts.zenoh_prefix,
@@ -172,6 +266,7 @@ def _writer(opts: ClientOptions, spec: PolicySpec, loop: ControlLoop) -> Rollout
         return None
     return RolloutWriter(
         opts.record,
+        format=opts.record_format,
         env_args={
             "env_name": opts.task or opts.robot,
             "type": "csp-client-rollout",
@@ -231,9 +326,18 @@ def _outcome(
     results: list[EpisodeResult],
     record: Path | None,
     videos: list[Path],
+    rerun: Any = None,
 ) -> RunOutcome:
     fixed = loop.scheduler.fixed_threshold
     stats = mailbox.stats
+    cams: dict[str, Any] = {}
+    if loop.cameras is not None:
+        cams["cameras"] = {
+            k: {**v, "source": loop.cameras[k].describe} for k, v in loop.cameras.stats().items()
+        }
+        cams["images"] = loop.encoder.summary() if loop.encoder is not None else None
+    if rerun is not None:
+        cams["rerun"] = rerun.log.summary()
     summary = summarize(
         results,
         spec,
@@ -247,6 +351,7 @@ def _outcome(
         unverified_replies=stats.unverified,
         unmatched_replies=stats.unmatched,
         failovers=failovers(mailbox.link),
+        **cams,
         per_episode=[r.as_dict() for r in results],
     )
     return RunOutcome(summary, results, spec, record, videos)
@@ -264,15 +369,37 @@ def run_client(
     with Mailbox(link or _link(opts)) as mailbox:
         spec = _connect(opts, mailbox)
         fake = link is None and parse_server_url(opts.servers[0]).scheme == "fake"
+        _camera_flags(opts, spec)  # before anything moves or opens
         robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim")
         recorder = EpisodeRecorder(spec.action_dim, spec.chunk) if opts.record else None
-        with robot:
-            if opts.instruction:
-                opts.loop.instruction = opts.instruction
-            loop = ControlLoop(
-                robot, mailbox, spec, opts.loop, safety=_safety(opts, robot), recorder=recorder, stop=stop
-            )
-            results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
-            videos = list(getattr(robot, "video_paths", []))
+        rig = None
+        rerun = None
+        try:
+            with robot:
+                rig = build_cameras(opts, spec, robot)
+                if rig is not None:
+                    rig.start(wait_s=5.0)  # CameraError naming each camera without a first frame
+                rerun = _rerun(opts, spec)
+                if opts.instruction:
+                    opts.loop.instruction = opts.instruction
+                loop = ControlLoop(
+                    robot,
+                    mailbox,
+                    spec,
+                    opts.loop,
+                    safety=_safety(opts, robot),
+                    recorder=recorder,
+                    stop=stop,
+                    subscribers=[rerun] if rerun is not None else (),
+                    cameras=rig,
+                    encoder=_encoder(opts, spec) if rig is not None else None,
+                )
+                results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
+                videos = list(getattr(robot, "video_paths", []))
+        finally:
+            if rig is not None:
+                rig.close()
+            if rerun is not None:
+                rerun.close()
         # after the robot is closed: its videos are written then
-        return _outcome(opts, spec, loop, mailbox, results, record, [v for v in videos if v.exists()])
+        return _outcome(opts, spec, loop, mailbox, results, record, [v for v in videos if v.exists()], rerun)

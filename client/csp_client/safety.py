@@ -13,7 +13,8 @@ nothing for it: starvation) into the command actually sent, in this order:
 6. gripper command clipped to its range.
 
 All work is in preallocated arrays; :meth:`SafetyFilter.step` returns the same buffer
-every tick (copy it to keep it).
+every tick (copy it to keep it). After each step, ``starving``, ``watchdog_active`` and
+``clamped`` (a twist, acceleration or workspace limit changed a valid action) say what it did.
 """
 
 from __future__ import annotations
@@ -118,6 +119,7 @@ class SafetyFilter:
         self._last_valid = now
         self.watchdog_active = False
         self.starving = False
+        self.clamped = False
 
     @property
     def last_valid_at(self) -> float:
@@ -132,6 +134,7 @@ class SafetyFilter:
     def step(self, planned: np.ndarray | None, eef_pos: np.ndarray | None, now: float) -> np.ndarray:
         st = self.stats
         tgt, prev, cmd = self._target, self._prev, self.cmd
+        self.clamped = False
         valid = planned is not None
         if valid and not np.isfinite(planned).all():  # type: ignore[union-attr]
             st.rejected += 1
@@ -162,12 +165,14 @@ class SafetyFilter:
         tw = tgt[:_TWIST]
         if np.any(np.abs(tw) > self._vmax):
             st.twist_clamped += 1
+            self.clamped = True
             np.clip(tw, -self._vmax, self._vmax, out=tw)
         d = self._tmp
         np.subtract(tw, prev[:_TWIST], out=d)
         if np.any(np.abs(d) > dv + 1e-12):
             if valid:
                 st.accel_limited += 1
+                self.clamped = True
             np.clip(d, -dv, dv, out=d)
         np.add(prev[:_TWIST], d, out=cmd[:_TWIST])
         # 5. workspace box on the linear part.
@@ -192,3 +197,4 @@ class SafetyFilter:
                 limited = True
         if limited:
             self.stats.workspace_limited += 1
+            self.clamped = True

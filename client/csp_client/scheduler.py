@@ -39,7 +39,7 @@ class Verdict(enum.Enum):
 
     MERGED = "merged"
     UNUSED = "unused"  # a COARSE chunk while coarse-first is off
-    FOREIGN = "foreign"  # an answer to a previous episode (or to nothing we asked)
+    FOREIGN = "foreign"  # an answer to a previous episode, to nothing we asked, or from before restart()
     STALE = "stale"  # entirely for ticks already executed
     OUT_OF_ORDER = "out_of_order"  # older than what was merged (reordered by the network)
     INVALID = "invalid"  # wrong shape, NaN/inf, or a start tick far in the future
@@ -181,6 +181,7 @@ class ChunkScheduler:
         self._snap_len = 0
         self._inflight: dict[int, Ticket] = {}  # the mailbox's tickets, by request id
         self._first_rid: int | None = None  # replies to requests of earlier episodes are stale
+        self._blind = False  # restart(): refuse every chunk until the next request
         self._hist_tick[:] = -1
         self.last_chunk_at = -math.inf
 
@@ -189,6 +190,14 @@ class ChunkScheduler:
         self._len = 0
         self._coarse_rid = -1
         self._inflight.clear()
+
+    def restart(self) -> None:
+        """Forget the plan and refuse every chunk for a request made before the next one.
+
+        For when the loop went blind (a camera failed): what it asked for before must not be
+        executed after it has stopped, so those chunks are refused as ``FOREIGN``."""
+        self.clear()
+        self._blind = True
 
     def forget_requests(self) -> None:
         """Stop waiting for the requests in flight (the link came back: they were lost), so the
@@ -244,8 +253,9 @@ class ChunkScheduler:
         return len(self._inflight) < self.MAX_IN_FLIGHT and covered - tick <= self.threshold
 
     def on_request(self, ticket: Ticket) -> None:
-        if self._first_rid is None:
+        if self._first_rid is None or self._blind:
             self._first_rid = ticket.request_id
+            self._blind = False
         self._inflight[ticket.request_id] = ticket
 
     @property
@@ -266,7 +276,7 @@ class ChunkScheduler:
             self._inflight.pop(reply.request_id, None)
             return Verdict.ERROR
         chunk = reply
-        if self._first_rid is not None and chunk.request_id < self._first_rid:
+        if self._blind or (self._first_rid is not None and chunk.request_id < self._first_rid):
             return Verdict.FOREIGN
         coarse = chunk.stage == Stage.COARSE
         lat = chunk.latency_s

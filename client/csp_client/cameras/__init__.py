@@ -31,14 +31,18 @@ Pieces:
   640x480 @ 30 by default, buffer size 1), :class:`RealSenseSource` (``realsense:SERIAL``,
   pyrealsense2 from the ``[realsense]`` extra, imported lazily), :class:`FileSource`
   (``file:PATH``, looped at the file's fps), :class:`CallableSource` (any
-  ``fn() -> RGB array``, on its own thread or inline) and :class:`SimCameraSource` (the
-  ``SimRobot``'s rendered camera, inline on the control thread:
+  ``fn() -> RGB array``, on its own thread or inline), :class:`RobotCameraSource` (an image
+  the robot puts in its own observation, inline on the control thread, never stale by the
+  clock) and :class:`SimCameraSource` (the ``SimRobot``'s rendered camera:
   ``SimCameraSource.for_camera(robot, "agentview")``).
 * :func:`parse_camera_arg` / :func:`parse_camera_args` (``spec``): ``KEY=SOURCE[,opt=v]``
   strings -> :class:`CameraSpec`; malformed values are ValueErrors naming the value.
 * :func:`fit_to` / :func:`encode_frame` / :func:`encode_frames` (``image``): resize to the
   policy's ``(H, W)`` (centre crop to its aspect, ``INTER_AREA``) and encode at
   ``jpeg_quality``; sources given ``size=`` already resize on their capture thread.
+* :class:`FrameEncoder` (``encoder``): what the control loop encodes each request's frames
+  with, timed and counted (bytes per request); on the control thread while that costs under
+  1 ms (measured: ~0.04 ms per 96 px JPEG), else on the mailbox's sender thread.
 
 The package imports numpy only; OpenCV when a UVC / file source opens or a frame is
 resized; pyrealsense2 when a RealSense source is created; mujoco never (the sim source reads
@@ -48,10 +52,11 @@ the robot's observation).
 from __future__ import annotations
 
 from .base import CameraError, CameraSource, CameraState, CameraStats, Frame
+from .encoder import FrameEncoder
 from .image import encode_frame, encode_frames, fit_to
 from .realsense import RealSenseSource
 from .rig import CameraRig, CameraSnapshot
-from .sources import CallableSource, FileSource, SimCameraSource, UvcSource
+from .sources import CallableSource, FileSource, RobotCameraSource, SimCameraSource, UvcSource
 from .spec import SOURCE_KINDS, CameraSpec, parse_camera_arg, parse_camera_args
 
 __all__ = [
@@ -66,7 +71,9 @@ __all__ = [
     "CameraStats",
     "FileSource",
     "Frame",
+    "FrameEncoder",
     "RealSenseSource",
+    "RobotCameraSource",
     "SimCameraSource",
     "UvcSource",
     "encode_frame",

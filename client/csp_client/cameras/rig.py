@@ -115,29 +115,39 @@ class CameraRig:
 
     # ----------------------------------------------------------------- setup
     def check_keys(self, image_keys: Iterable[str], flag: str = "--camera") -> None:
-        """ValueError unless the rig has exactly the policy's image keys."""
+        """ValueError unless the rig has exactly the policy's image keys (naming every missing
+        and every extra one)."""
         want = list(image_keys)
         missing = [k for k in want if k not in self.sources]
         extra = [k for k in self.sources if k not in want]
+        problems = []
         if missing:
-            raise ValueError(
+            problems.append(
                 f"the policy needs images {missing} but no {flag} gives them "
-                f"(add {flag} {missing[0]}=SOURCE; given: {sorted(self.sources)})"
+                f"(add {' '.join(f'{flag} {k}=SOURCE' for k in missing)}; given: {sorted(self.sources)})"
             )
         if extra:
-            raise ValueError(
-                f"{flag} key {extra[0]!r} is not an image input of the policy (its image keys: {want})"
+            many = len(extra) > 1
+            problems.append(
+                f"{flag} key{'s' if many else ''} {', '.join(map(repr, extra))} "
+                f"{'are' if many else 'is'} not an image input of the policy (its image keys: {want})"
             )
+        if problems:
+            raise ValueError("; ".join(problems))
 
     def start(self, wait_s: float | None = None) -> CameraRig:
-        """Start every source; with ``wait_s``, block until each has a first frame and raise
-        CameraError naming every camera that has none (with its error) after ``wait_s``."""
+        """Start every source; with ``wait_s``, block until each threaded source has a first
+        frame and raise CameraError naming every camera that has none (with its error) after
+        ``wait_s``. Inline sources (a robot's own renderer) make their frames when read, so
+        they are not waited for."""
         for s in self.sources.values():
             s.start()
         if wait_s is not None:
             end = time.monotonic() + wait_s
             problems = []
             for key, s in self.sources.items():
+                if not s.threaded:
+                    continue
                 try:
                     s.wait_first(max(0.0, end - time.monotonic()))
                 except CameraError:

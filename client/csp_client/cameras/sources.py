@@ -1,4 +1,4 @@
-"""Camera sources: UVC webcams (OpenCV/V4L2), video files, and callables (the sim's renderer).
+"""Camera sources: UVC webcams (OpenCV/V4L2), video files, callables, and robots' own renderers.
 
 Each is a :class:`~csp_client.cameras.base.CameraSource`: ``start()``, ``latest()``,
 ``is_stale()``, ``close()``. RealSense lives in :mod:`csp_client.cameras.realsense`.
@@ -15,7 +15,7 @@ import numpy as np
 
 from .base import CameraError, CameraSource, CameraState, Frame
 
-__all__ = ["CallableSource", "FileSource", "SimCameraSource", "UvcSource"]
+__all__ = ["CallableSource", "FileSource", "RobotCameraSource", "SimCameraSource", "UvcSource"]
 
 
 def _cv2() -> Any:
@@ -306,33 +306,51 @@ class CallableSource(CameraSource):
         return super().latest()
 
 
-class SimCameraSource(CallableSource):
-    """The sim robot's camera as a source (inline: frames from the control thread).
+class RobotCameraSource(CallableSource):
+    """A camera the robot renders itself, read from its observation (inline, on the control thread).
 
-    ``SimRobot`` renders its cameras into each observation right after the physics step;
-    this source hands out that image, taken from ``robot.observe()[obs_key]`` on the thread
-    that calls :meth:`latest` (the control loop's), so MuJoCo is never touched from another
-    thread. Build it with :meth:`for_camera` from a sim camera name.
+    The robot puts the image into each observation (``robot.observe()[obs_key]``) when it
+    steps; this source hands that image out from the thread that calls :meth:`latest` (the
+    control loop's), so a renderer bound to that thread (MuJoCo) is never touched from
+    another one. A new observation array is a new frame; the same one is a repeat. Such a
+    frame is exactly as old as the robot state it was rendered from, so it is never stale
+    by the wall clock (``max_frame_age_ms`` is ignored): a robot that stops stepping stops
+    the loop itself.
     """
 
-    kind = "sim"
+    kind = "robot"
+    #: What to tell the user when the observation has no such image.
+    hint = "the robot does not render it"
 
     def __init__(self, key: str, robot: Any, *, obs_key: str | None = None, **kwargs: Any) -> None:
         self.robot = robot
         self.obs_key = obs_key or key
 
         def grab() -> np.ndarray:
-            obs = robot.observe()
-            img = obs.get(self.obs_key)
+            img = robot.observe().get(self.obs_key)
             if img is None:
-                raise CameraError(
-                    f"the sim robot's observation has no {self.obs_key!r} "
-                    "(create SimRobot with cameras=... including this camera)"
-                )
+                raise CameraError(f"the robot's observation has no {self.obs_key!r} ({self.hint})")
             return img
 
-        kwargs.setdefault("name", f"sim:{self.obs_key}")
+        kwargs.setdefault("name", f"{getattr(robot, 'name', 'robot')}:{self.obs_key}")
+        kwargs["max_frame_age_ms"] = None
         super().__init__(key, grab, threaded=False, **kwargs)
+
+
+class SimCameraSource(RobotCameraSource):
+    """The sim robot's camera as a source (inline: frames from the control thread).
+
+    ``SimRobot`` renders its cameras into each observation right after the physics step;
+    this source hands out that image (see :class:`RobotCameraSource`). Build it with
+    :meth:`for_camera` from a sim camera name.
+    """
+
+    kind = "sim"
+    hint = "create SimRobot with cameras=... including this camera"
+
+    def __init__(self, key: str, robot: Any, *, obs_key: str | None = None, **kwargs: Any) -> None:
+        kwargs.setdefault("name", f"sim:{obs_key or key}")
+        super().__init__(key, robot, obs_key=obs_key, **kwargs)
 
     @classmethod
     def for_camera(cls, robot: Any, camera: str, *, key: str | None = None, **kwargs: Any) -> SimCameraSource:

@@ -17,6 +17,7 @@ def open_link(
     session_id: str = "robot0",
     token: str | None = None,
     image_encoding: str = "jpeg",
+    jpeg_quality: int = 90,
     zenoh_mode: str = "pubsub",
     zenoh_config: str | None = None,
     zenoh_prefix: str = "csp",
@@ -40,6 +41,7 @@ def open_link(
             session_id=session_id,
             token=token,
             image_encoding=image_encoding,
+            jpeg_quality=jpeg_quality,
             silence_s=link_timeout_s,
         )
     if u.scheme == "zenoh":
@@ -50,6 +52,7 @@ def open_link(
             robot_id=session_id,
             token=token,
             image_encoding=image_encoding,
+            jpeg_quality=jpeg_quality,
             mode=zenoh_mode,
             prefix=zenoh_prefix,
             config_file=zenoh_config,

@@ -57,7 +57,9 @@ class GrpcLink:
         target: ``HOST:PORT``.
         session_id: robot/session id the server keeps state under.
         token: bearer token (``--token-file``), or None.
-        image_encoding: ``jpeg``, ``png`` or ``raw`` for camera frames.
+        image_encoding: ``jpeg``, ``png`` or ``raw`` for raw camera frames (frames the
+            client's cameras encoded already go out as they are).
+        jpeg_quality: JPEG quality of raw frames encoded here.
         keepalive_ms: HTTP/2 keepalive ping period (servers refuse less than 5 s).
         silence_s: the server is hung after this long without a reply or a probe answer (0: off).
     """
@@ -69,6 +71,7 @@ class GrpcLink:
         session_id: str = "csp-client",
         token: str | None = None,
         image_encoding: str = "jpeg",
+        jpeg_quality: int = 90,
         keepalive_ms: int = 10_000,
         silence_s: float = 1.0,
     ) -> None:
@@ -77,6 +80,7 @@ class GrpcLink:
         self.target = target
         self.session_id = session_id
         self.image_encoding = image_encoding
+        self.jpeg_quality = jpeg_quality
         self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self._options = [
             # Keepalive only keeps NATs and proxies from dropping us; hangs are found by the probes.
@@ -134,7 +138,15 @@ class GrpcLink:
         q, spec = self._outq, self.spec
         if q is None or spec is None:
             raise LinkError(f"gRPC {self.target}: no stream")
-        q.put(encode_request(request, spec, self.session_id, image_encoding=self.image_encoding))
+        q.put(
+            encode_request(
+                request,
+                spec,
+                self.session_id,
+                image_encoding=self.image_encoding,
+                jpeg_quality=self.jpeg_quality,
+            )
+        )
 
     def close(self) -> None:
         self._closed.set()

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from csp_protos.codec import CodecError, decode_chunk, make_observation, pb
+from csp_protos.codec import CodecError, decode_chunk, encode_image, make_observation, pb
 
 from ..messages import Chunk, PolicySpec, Reply, ReplyError, Request
 
@@ -22,19 +22,39 @@ __all__ = ["encode_request", "reply_from_chunk", "reply_from_error", "reply_from
 
 
 def encode_request(
-    req: Request, spec: PolicySpec, session_id: str, *, image_encoding: str = "jpeg"
+    req: Request,
+    spec: PolicySpec,
+    session_id: str,
+    *,
+    image_encoding: str = "jpeg",
+    jpeg_quality: int = 90,
 ) -> pb.Observation:
     """One request -> ``Observation`` with exactly the spec's keys, in the spec's dtypes.
 
-    A key the robot does not provide is left out: the server names it in its error reply.
+    Camera images: the request's already encoded ``csp.v1.Image`` messages go out as they
+    are, never decoded or re-encoded (``req.images``, or one called here, on the sender
+    thread, when the loop left the encoding to it); a raw frame in ``req.obs`` (a robot that
+    renders its own images, no camera rig) is encoded here with ``image_encoding`` at
+    ``jpeg_quality``. A key the robot does not provide is left out: the server names it in
+    its error reply.
     """
+    encoded = req.images() if callable(req.images) else (req.images or {})
     state: dict[str, np.ndarray] = {}
-    images: dict[str, np.ndarray] = {}
+    images: dict[str, np.ndarray | pb.Image] = {}
     obs = req.obs
     for f in spec.observation:
+        if f.is_image:
+            img = encoded.get(f.key)
+            if img is None:
+                img = obs.get(f.key)
+            if isinstance(img, pb.Image):
+                images[f.key] = img
+            elif img is not None:
+                images[f.key] = encode_image(np.asarray(img, dtype=np.uint8), image_encoding, jpeg_quality)
+            continue
         value = obs.get(f.key)
         if value is not None:
-            (images if f.is_image else state)[f.key] = np.asarray(value, dtype=f.np_dtype)
+            state[f.key] = np.asarray(value, dtype=f.np_dtype)
     return make_observation(
         state,
         images,

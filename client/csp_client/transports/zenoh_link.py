@@ -101,6 +101,7 @@ class ZenohLink:
         mode: str = "pubsub",
         token: str | None = None,
         image_encoding: str = "jpeg",
+        jpeg_quality: int = 90,
         query_timeout_s: float = 5.0,
         config_file: str | None = None,
         silence_s: float = 1.0,
@@ -112,6 +113,7 @@ class ZenohLink:
         self.endpoint = endpoint
         self.mode = mode
         self.image_encoding = image_encoding
+        self.jpeg_quality = jpeg_quality
         self.query_timeout_s = query_timeout_s
         self.config_file = config_file
         self.spec: PolicySpec | None = None
@@ -156,7 +158,7 @@ class ZenohLink:
         if session is None or spec is None:
             raise LinkError("zenoh session is not open")
         data = encode_request(
-            request, spec, self.robot_id, image_encoding=self.image_encoding
+            request, spec, self.robot_id, image_encoding=self.image_encoding, jpeg_quality=self.jpeg_quality
         ).SerializeToString()
         try:
             if self.mode == "pubsub":
