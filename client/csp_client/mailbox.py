@@ -34,8 +34,9 @@ import logging
 import secrets
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -103,15 +104,22 @@ class Mailbox:
         return spec
 
     def request(
-        self, obs: Mapping[str, np.ndarray], tick: int, *, instruction: str = "", coarse_first: bool = False
+        self,
+        obs: Mapping[str, np.ndarray],
+        tick: int,
+        *,
+        instruction: str = "",
+        coarse_first: bool = False,
+        images: Mapping[str, Any] | Callable[[], Mapping[str, Any]] | None = None,
     ) -> Ticket:
-        """Queue an observation taken at ``tick``; never blocks."""
+        """Queue an observation taken at ``tick``; never blocks. ``images``: see
+        :class:`~csp_client.messages.Request` (encoded camera frames, or how to encode them)."""
         with self._cv:
             ticket = Ticket(self._next_id, int(tick), time.monotonic())
             self._next_id += 1
             if self._slot is not None:
                 self.stats.replaced_unsent += 1
-            self._slot = Request(ticket, obs, instruction, coarse_first)
+            self._slot = Request(ticket, obs, instruction, coarse_first, images)
             self.stats.requests += 1
             self._pending[ticket.request_id] = ticket
             while len(self._pending) > self.MAX_PENDING:
