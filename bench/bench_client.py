@@ -20,6 +20,17 @@
    change of velocity per tick against the acceleration limit, and the time from the
    server being ready again (its ``ready`` line; SIGCONT for the hang) to the first chunk
    merged; for the failover, the kill to the first chunk merged from the second server.
+6. The image path (issue 9), ``--parts images``: two cameras at the trained size (64 and 96
+   px, synthetic bundles with two camera inputs, served by ``csp-server`` over gRPC) against
+   a state-only bundle. Per camera (interleaved batches, median of per-frame means): capture
+   (a 640x480 mp4v file source: decode + RGB) and the sim's render, the resize to the
+   bundle's size, the JPEG encode (q90), its bytes, the server's decode; per request: the
+   observation's bytes on the wire, the server's model and total time (unary ``Infer``),
+   and the round trip p50/p99 through the client's own mailbox and gRPC link, encoding
+   included, interleaved over the three servers (goal: image p99 at most twice the state
+   request's). Then the control loop at 20 Hz on the mock arm with its image keys from two
+   file cameras: its per-tick work p50/p99 (snapshot, encode on request ticks), chunk
+   latency, starvation and stale ticks.
 
 Everything is loopback; the machine is shared, so timing figures carry its load.
 """
@@ -620,12 +631,303 @@ def part_alloc() -> dict:
     }
 
 
+# ------------------------------------------------------------------------ 6. the image path
+IMAGE_SIZES = (64, 96)
+CAMERA_KEYS = ("agentview_image", "robot0_eye_in_hand_image")
+
+
+def _webcam_clip(path: str, frames: int = 30, size: tuple[int, int] = (480, 640)) -> str:
+    """A 640x480 clip at 30 fps with texture and motion (what a UVC webcam hands over)."""
+    import cv2
+
+    h, w = size
+    rng = np.random.default_rng(0)
+    base = cv2.resize(rng.integers(0, 255, (h // 16, w // 16, 3), dtype=np.uint8), (w + 64, h))
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (w, h))
+    for i in range(frames):
+        vw.write(np.ascontiguousarray(base[:, 2 * i : 2 * i + w]))
+    vw.release()
+    return path
+
+
+def _interleaved(fns: dict, batches: int, per: int) -> dict:
+    """Median over batches of each fn's per-call mean (ms); round robin so load hits all alike."""
+    out: dict = {k: [] for k in fns}
+    for _ in range(batches):
+        for k, fn in fns.items():
+            t = time.perf_counter()
+            for _ in range(per):
+                fn()
+            out[k].append(1000.0 * (time.perf_counter() - t) / per)
+    return {k: statistics.median(v) for k, v in out.items()}
+
+
+def _stage_costs(clip: str, quick: bool) -> dict:
+    """Client and server CPU per frame, per size: capture, resize, encode, bytes, decode."""
+    import cv2
+
+    from csp_client.cameras import fit_to
+    from csp_protos.codec import decode_image, encode_image, jpeg_backend
+
+    cv2.setNumThreads(1)
+    cap = cv2.VideoCapture(clip, cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+
+    def grab():  # what FileSource does per frame before the resize: decode, BGR -> RGB
+        ok, bgr = cap.read()
+        if not ok:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            ok, bgr = cap.read()
+        cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=bgr)
+        return bgr
+
+    frame = grab()
+    batches, per = (5, 20) if quick else (15, 40)
+    out: dict = {"jpeg_backend": jpeg_backend(), "capture_file_640x480_ms": None, "sizes": {}}
+    fns: dict = {"capture": grab}
+    small: dict[int, np.ndarray] = {}
+    enc: dict[int, object] = {}
+    for s in IMAGE_SIZES:
+        small[s] = fit_to(frame, (s, s))
+        enc[s] = encode_image(small[s], "jpeg", 90)
+        fns[f"resize_{s}"] = lambda s=s: fit_to(frame, (s, s))
+        fns[f"encode_{s}"] = lambda s=s: encode_image(small[s], "jpeg", 90)
+        fns[f"decode_{s}"] = lambda s=s: decode_image(enc[s], "images.cam", (s, s, 3))
+    try:
+        from csp_sim.env import PandaEnv
+
+        envs = {
+            s: PandaEnv("peg_insert", cameras=("agentview", "eye_in_hand"), image_size=s) for s in IMAGE_SIZES
+        }
+        for s, env in envs.items():
+            env.reset(0)
+            fns[f"render_{s}"] = lambda env=env: env.render("agentview")
+    except Exception:  # no sim or no GL: file capture only
+        envs = {}
+    t = _interleaved(fns, batches, per)
+    cap.release()
+    for env in envs.values():
+        env.close()
+    out["capture_file_640x480_ms"] = t["capture"]
+    for s in IMAGE_SIZES:
+        out["sizes"][s] = {
+            "resize_from_640x480_ms": t[f"resize_{s}"],
+            "encode_ms": t[f"encode_{s}"],
+            "jpeg_bytes": len(enc[s].data),
+            "server_decode_ms": t[f"decode_{s}"],
+            "sim_render_ms": t.get(f"render_{s}"),
+        }
+    return out
+
+
+def _round_trips(mailboxes: dict, inputs: dict, n: int) -> dict:
+    """Round trips through the client's own mailbox and gRPC link, interleaved over the
+    conditions: encode (on this thread, as the loop does) -> send -> server -> chunk back."""
+    from csp_client.cameras import FrameEncoder
+
+    lat: dict = {k: [] for k in mailboxes}
+    encoders = {
+        k: FrameEncoder(inp["shapes"], where="loop") if inp["frames"] else None for k, inp in inputs.items()
+    }
+    for i in range(n):
+        for k, mb in mailboxes.items():
+            inp = inputs[k]
+            t0 = time.monotonic()
+            images = encoders[k].for_request(inp["frames"]) if encoders[k] else None
+            mb.request(inp["state"], i, instruction=inp["instruction"], images=images)
+            deadline = t0 + 10.0
+            while time.monotonic() < deadline:
+                r = mb.poll()
+                if r is not None:
+                    if getattr(r, "stage", None) is not None and int(r.stage) == 2:
+                        lat[k].append(1000.0 * (r.received_at - t0))
+                        break
+                else:
+                    time.sleep(0.0002)
+    return {
+        k: {"round_trip_ms_p50": pct(v, 50), "round_trip_ms_p99": pct(v, 99), "n": len(v)}
+        for k, v in lat.items()
+    }
+
+
+def _server_timings(port: int, inputs: dict, n: int) -> dict:
+    """The server's own timings of a unary Infer (queue, model, total) and the wire size."""
+    import grpc
+
+    from csp_protos.codec import encode_image, make_observation
+    from csp_protos.v1 import policy_pb2_grpc as pb_grpc
+
+    ch = grpc.insecure_channel(f"127.0.0.1:{port}")
+    stub = pb_grpc.PolicyServiceStub(ch)
+    images = {k: encode_image(v, "jpeg", 90) for k, v in inputs["frames"].items()}
+    state = {k: np.asarray(v, np.float32) for k, v in inputs["state"].items() if k in inputs["state_keys"]}
+    msg = make_observation(state, images, instruction=inputs["instruction"], session_id="bench-timing")
+    infer, total = [], []
+    for i in range(n):
+        msg.tick = i
+        rep = stub.Infer(msg, timeout=10)
+        infer.append(rep.timings.infer_ms)
+        total.append(rep.timings.total_ms)
+    ch.close()
+    return {
+        "observation_bytes": len(msg.SerializeToString()),
+        "server_model_ms_p50": pct(infer, 50),
+        "server_total_ms_p50": pct(total, 50),
+        "server_total_ms_p99": pct(total, 99),
+    }
+
+
+def _loop_with_cameras(mb: Mailbox, spec, clip: str | None, ticks: int) -> dict:
+    """The control loop at 20 Hz on the mock arm, its image keys from two file cameras."""
+    from csp_client.cameras import CameraRig
+
+    shapes = {f.key: f.shape for f in spec.observation if f.is_image}
+    rig = None
+    if shapes:
+        rig = CameraRig.from_args([f"{k}=file:{clip}" for k in shapes], sizes=shapes, max_frame_age_ms=200)
+        rig.start(wait_s=10.0)
+    robot = MockRobot(spec.control_hz, max_steps=ticks, tolerance=0.0, observation=spec.observation,
+                      instruction=None)  # fmt: skip
+    try:
+        loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=ticks), cameras=rig)
+        res = loop.run_episode(0)
+        enc = loop.encoder.summary() if loop.encoder is not None else {}
+        cams = rig.stats() if rig is not None else {}
+    finally:
+        if rig is not None:
+            rig.close()
+    pe = np.abs(res.period_error_ms)
+    return {
+        "ticks": res.steps,
+        "work_ms_p50": pct(res.work_ms, 50),
+        "work_ms_p99": pct(res.work_ms, 99),
+        "period_err_ms_p99": pct(pe, 99),
+        "chunk_latency_ms_p50": pct(res.latencies_ms, 50),
+        "chunk_latency_ms_p99": pct(res.latencies_ms, 99),
+        "starvation_ticks": res.starvation_ticks,
+        "stale_ticks": res.stale_ticks,
+        "requests_held": res.requests_held,
+        "image_bytes_per_request": enc.get("bytes_per_request_mean"),
+        "encode_ms_p50": enc.get("encode_ms_p50"),
+        "encode_ms_p99": enc.get("encode_ms_p99"),
+        "encoded_on": enc.get("encoded_on"),
+        "camera_frames": {k: v["frames"] for k, v in cams.items()},
+        "camera_stale": {k: v["stale"] for k, v in cams.items()},
+    }
+
+
+def part_images(quick: bool) -> dict:
+    """Issue 9's image-path figures: two cameras at 64 and at 96 px against state only."""
+    try:
+        from support import FixtureConfig, build_bundle, free_port
+    except ImportError:
+        return {}
+    from csp_client.transports.grpc_link import GrpcLink
+
+    tmp = tempfile.mkdtemp(prefix="bench_client_images_")
+    clip = _webcam_clip(os.path.join(tmp, "webcam.mp4"))
+    bundles = {"state": os.path.join(tmp, "state")}
+    build_bundle(bundles["state"], FixtureConfig(hidden=64))
+    for s in IMAGE_SIZES:
+        bundles[s] = os.path.join(tmp, f"img{s}")
+        build_bundle(bundles[s], FixtureConfig(hidden=64, images={k: (s, s) for k in CAMERA_KEYS}))
+    out: dict = {"stages": _stage_costs(clip, quick)}
+    ports = {k: free_port() for k in bundles}
+    procs = {k: _server(b, ports[k]) for k, b in bundles.items()}
+    if any(p is None for p in procs.values()):
+        return out
+    try:
+        mbs = {k: Mailbox(GrpcLink(f"127.0.0.1:{ports[k]}", session_id=f"bench-img-{k}")) for k in bundles}
+        specs = {k: mb.connect(90.0) for k, mb in mbs.items()}
+        import cv2
+
+        cap = cv2.VideoCapture(clip)
+        _, bgr = cap.read()
+        cap.release()
+        from csp_client.cameras import fit_to
+
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        inputs = {}
+        for k, spec in specs.items():
+            shapes = {f.key: f.shape for f in spec.observation if f.is_image}
+            robot = MockRobot(spec.control_hz, observation=spec.observation)
+            state = robot.reset(0)
+            inputs[k] = {
+                "state": {f.key: state[f.key] for f in spec.observation if not f.is_image},
+                "state_keys": [f.key for f in spec.observation if not f.is_image],
+                "frames": {key: fit_to(rgb, shp[:2]) for key, shp in shapes.items()},
+                "shapes": shapes,
+                "instruction": spec.instructions[0] if spec.instructions else "",
+            }
+        n = 60 if quick else 300
+        _round_trips(mbs, inputs, 10)  # warm-up
+        out["round_trip"] = _round_trips(mbs, inputs, n)
+        out["server"] = {k: _server_timings(ports[k], inputs[k], 20 if quick else 100) for k in bundles}
+        ticks = 100 if quick else 300
+        out["loop"] = {}
+        for k in bundles:
+            out["loop"][k] = _loop_with_cameras(mbs[k], specs[k], clip, ticks)
+        for mb in mbs.values():
+            mb.close()
+    finally:
+        for p in procs.values():
+            p.kill()
+            p.wait(10)
+        shutil.rmtree(tmp, ignore_errors=True)
+    rt = out["round_trip"]
+    state99 = rt["state"]["round_trip_ms_p99"]
+    out["goal_p99_at_most_twice_state"] = {
+        s: {"ratio": rt[s]["round_trip_ms_p99"] / state99, "met": rt[s]["round_trip_ms_p99"] <= 2 * state99}
+        for s in IMAGE_SIZES
+    }
+    return out
+
+
+def report_images(img: dict) -> None:
+    st = img["stages"]
+    print(f"\nImage path, two cameras per request, JPEG q90 ({st['jpeg_backend']}), one run, medians")
+    print(f"  capture, file source (640x480 mp4v decode + RGB): {st['capture_file_640x480_ms']:.3f} ms/frame")
+    print(f"  {'':24s}" + "".join(f"{f'{s} px':>12s}" for s in IMAGE_SIZES))
+
+    def row(name, vals, fmt="{:.3f}"):
+        print(f"  {name:24s}" + "".join(f"{('-' if v is None else fmt.format(v)):>12s}" for v in vals))
+
+    sz = st["sizes"]
+    row("sim render ms/camera", [sz[s]["sim_render_ms"] for s in IMAGE_SIZES])
+    row("resize ms/camera", [sz[s]["resize_from_640x480_ms"] for s in IMAGE_SIZES])
+    row("encode ms/camera", [sz[s]["encode_ms"] for s in IMAGE_SIZES])
+    row("JPEG bytes/camera", [sz[s]["jpeg_bytes"] for s in IMAGE_SIZES], "{:d}")
+    row("server decode ms/camera", [sz[s]["server_decode_ms"] for s in IMAGE_SIZES])
+    if "server" not in img:
+        return
+    sv, rt, lp = img["server"], img["round_trip"], img["loop"]
+    conds = ["state", *IMAGE_SIZES]
+    print(f"  {'':24s}" + "".join(f"{('state' if c == 'state' else f'{c} px x2'):>12s}" for c in conds))
+    row("observation bytes", [sv[c]["observation_bytes"] for c in conds], "{:d}")
+    row("server model ms", [sv[c]["server_model_ms_p50"] for c in conds], "{:.2f}")
+    row("server total ms", [sv[c]["server_total_ms_p50"] for c in conds], "{:.2f}")
+    row("round trip p50 ms", [rt[c]["round_trip_ms_p50"] for c in conds], "{:.2f}")
+    row("round trip p99 ms", [rt[c]["round_trip_ms_p99"] for c in conds], "{:.2f}")
+    row("loop work p50 ms", [lp[c]["work_ms_p50"] for c in conds], "{:.3f}")
+    row("loop work p99 ms", [lp[c]["work_ms_p99"] for c in conds], "{:.3f}")
+    row("loop chunk lat p99 ms", [lp[c]["chunk_latency_ms_p99"] for c in conds], "{:.2f}")
+    row("loop encode p50 ms", [lp[c]["encode_ms_p50"] for c in conds], "{:.3f}")
+    for c in conds:
+        print(
+            f"    {c}: {lp[c]['starvation_ticks']} starved and {lp[c]['stale_ticks']} stale"
+            f" of {lp[c]['ticks']} ticks"
+        )
+    for s, g in img["goal_p99_at_most_twice_state"].items():
+        print(
+            f"  goal p99 <= 2 x state ({s} px): ratio {g['ratio']:.2f} -> {'met' if g['met'] else 'NOT met'}"
+        )
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer episodes (a smoke run)")
     ap.add_argument("--out", help="also write the JSON results here")
     ap.add_argument(
-        "--parts", default="timing,merges,kill,alloc,recovery", help="comma-separated subset to run"
+        "--parts", default="timing,merges,kill,alloc,recovery,images", help="comma-separated subset to run"
     )
     ap.add_argument("--conditions", help="comma-separated merge-table conditions to run (default all)")
     args = ap.parse_args()
@@ -639,16 +941,18 @@ def main() -> int:
     parts = set(args.parts.split(","))
     only = set(args.conditions.split(",")) if args.conditions else None
     empty: dict = {}
-    print("1/5 loop timing", file=sys.stderr, flush=True)
+    print("1/6 loop timing", file=sys.stderr, flush=True)
     timing = part_loop_timing(args.quick) if "timing" in parts else empty
-    print("2/5 merges x latency/loss", file=sys.stderr, flush=True)
+    print("2/6 merges x latency/loss", file=sys.stderr, flush=True)
     merges = part_merges(args.quick, only) if "merges" in parts else []
-    print("3/5 server kill", file=sys.stderr, flush=True)
+    print("3/6 server kill", file=sys.stderr, flush=True)
     kill = part_kill(args.quick) if "kill" in parts else empty
-    print("4/5 allocation", file=sys.stderr, flush=True)
+    print("4/6 allocation", file=sys.stderr, flush=True)
     alloc = part_alloc() if "alloc" in parts else empty
-    print("5/5 recovery (kill, hang, failover)", file=sys.stderr, flush=True)
+    print("5/6 recovery (kill, hang, failover)", file=sys.stderr, flush=True)
     recovery = part_recovery(args.quick) if "recovery" in parts else empty
+    print("6/6 image path (two cameras at 64 and 96 px against state only)", file=sys.stderr, flush=True)
+    images = part_images(args.quick) if "images" in parts else empty
     results = {
         "machine": {"cpus": os.cpu_count(), "loadavg_1min_at_start": load},
         "timing": timing,
@@ -656,6 +960,7 @@ def main() -> int:
         "kill": kill,
         "alloc": alloc,
         "recovery": recovery,
+        "images": images,
         "wall_s": time.monotonic() - t0,
     }
 
@@ -669,6 +974,8 @@ def main() -> int:
         report_alloc(alloc)
     if recovery:
         report_recovery(recovery)
+    if images:
+        report_images(images)
     text = json.dumps(results, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     if args.out:
         with open(args.out, "w") as f:

@@ -33,8 +33,8 @@ itself): the plan is dropped, chunks for earlier requests are refused, the robot
 zero twist and stays there (``camera_error_ticks``) until the camera is back, and a
 camera still in error after ``first_chunk_timeout_s`` ends the episode failed, naming it.
 Frames are encoded when the request is made (:class:`~csp_client.cameras.FrameEncoder`: on
-this thread, ~0.04 ms per 96 px JPEG, or on the sender thread above 1 ms), and the link
-sends the encoded messages as they are.
+this thread, 0.24 ms p50 for two 96 px JPEGs measured in the loop, or on the sender
+thread above 1 ms), and the link sends the encoded messages as they are.
 
 The loop counts and records nothing itself: it reports requests, replies (with the
 scheduler's :class:`~csp_client.scheduler.Verdict`), lost requests, link drops and ticks to

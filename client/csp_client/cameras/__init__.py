@@ -42,7 +42,7 @@ Pieces:
   ``jpeg_quality``; sources given ``size=`` already resize on their capture thread.
 * :class:`FrameEncoder` (``encoder``): what the control loop encodes each request's frames
   with, timed and counted (bytes per request); on the control thread while that costs under
-  1 ms (measured: ~0.04 ms per 96 px JPEG), else on the mailbox's sender thread.
+  1 ms (measured in the loop: 0.24 ms p50 for two 96 px JPEGs), else on the sender thread.
 
 The package imports numpy only; OpenCV when a UVC / file source opens or a frame is
 resized; pyrealsense2 when a RealSense source is created; mujoco never (the sim source reads

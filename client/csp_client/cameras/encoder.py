@@ -11,12 +11,15 @@ about to send. Where the encoding runs is decided by measurement:
   ``calibrate`` requests are encoded there and timed; if their median exceeds
   ``budget_ms`` (1 ms), every later request is encoded on the sender thread.
 
-Measured (``bench/bench_client.py --parts images``, simplejpeg at quality 90, one core):
-about 0.02 ms per 64 px frame and 0.04 ms per 96 px frame (0.2 ms at 224 px), so two
-cameras at a trained size stay on the control thread, a small fraction of a 50 ms tick,
-and the frame sent is exactly the one the tick saw. Frames are immutable (sources publish
-read-only arrays and never write into them), so handing them to the sender thread needs no
-copy either.
+Measured (``bench/bench_client.py --parts images``, simplejpeg at quality 90, 2 shared
+cores): 0.023 ms per 64 px and 0.035 ms per 96 px frame in a tight loop; inside the 20 Hz
+control loop (cold caches after each tick's sleep) a request's two cameras cost 0.20 ms p50
+/ 0.30 ms p99 at 64 px and 0.24 / 0.32 ms at 96 px, on request ticks only (about one in
+twelve). That is well under the 1 ms budget, so encoding stays on the control thread and
+the frame sent is exactly the one the tick saw; ``auto`` moves it off only for inputs much
+larger than a policy's (a 224 px frame is 0.2 ms in a tight loop). Frames are immutable
+(sources publish read-only arrays and never write into them), so handing them to the sender
+thread needs no copy either.
 
 An encoding failure on the control thread is not raised there: the request then carries a
 function that raises it on the sender thread, which the mailbox answers like a server would
