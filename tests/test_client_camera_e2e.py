@@ -134,6 +134,7 @@ def test_the_real_arm_path_with_file_cameras_over_grpc_and_identical_actions_eve
     for key, path in clips.items():
         cam = s["cameras"][key]
         assert cam["source"] == f"file:{path}" and cam["frames"] >= 30 and cam["errors"] == 0
+        assert cam["state"] == "ok" and cam["last_error"] is None  # as the run left it
     img = s["images"]
     assert img["requests"] == s["requests"] and img["encoded_on"] == "control thread"
     raw = sum(h * w * 3 for h, w in SIZES.values())

@@ -165,6 +165,11 @@ def build_cameras(opts: ClientOptions, spec: PolicySpec, robot: Robot) -> Any:
     return rig
 
 
+def camera_summary(rig: Any) -> dict[str, Any]:
+    """Per key: the source as given, its counters, its state and its last error."""
+    return {k: {"source": rig[k].describe, **v} for k, v in rig.stats().items()}
+
+
 def _encoder(opts: ClientOptions, spec: PolicySpec) -> Any:
     from .cameras import FrameEncoder
 
@@ -327,14 +332,13 @@ def _outcome(
     record: Path | None,
     videos: list[Path],
     rerun: Any = None,
+    camera_stats: dict[str, Any] | None = None,
 ) -> RunOutcome:
     fixed = loop.scheduler.fixed_threshold
     stats = mailbox.stats
     cams: dict[str, Any] = {}
     if loop.cameras is not None:
-        cams["cameras"] = {
-            k: {**v, "source": loop.cameras[k].describe} for k, v in loop.cameras.stats().items()
-        }
+        cams["cameras"] = camera_stats
         cams["images"] = loop.encoder.summary() if loop.encoder is not None else None
     if rerun is not None:
         cams["rerun"] = rerun.log.summary()
@@ -395,6 +399,7 @@ def run_client(
                     encoder=_encoder(opts, spec) if rig is not None else None,
                 )
                 results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
+                cam_stats = None if rig is None else camera_summary(rig)  # as the run left them
                 videos = list(getattr(robot, "video_paths", []))
         finally:
             if rig is not None:
@@ -402,4 +407,5 @@ def run_client(
             if rerun is not None:
                 rerun.close()
         # after the robot is closed: its videos are written then
-        return _outcome(opts, spec, loop, mailbox, results, record, [v for v in videos if v.exists()], rerun)
+        videos = [v for v in videos if v.exists()]
+        return _outcome(opts, spec, loop, mailbox, results, record, videos, rerun, cam_stats)
