@@ -95,6 +95,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             image_size=args.image_size,
             workers=args.workers,
             on_episode=tick,
+            format=args.format,
         )
     finally:
         bar.close()
@@ -220,7 +221,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--noise", choices=NOISE_CHOICES, default="none")
-    r.add_argument("--out", required=True, help="output .hdf5 (written atomically)")
+    r.add_argument(
+        "--out", required=True, help="output .hdf5 file, or the LeRobot directory with --format lerobot"
+    )
+    r.add_argument(
+        "--format",
+        choices=("hdf5", "lerobot"),
+        default="hdf5",
+        help="robomimic/LIBERO HDF5 (default) or a LeRobotDataset v3.0 directory",
+    )
     cams = ", ".join(CAMERA_NAMES)
     r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {cams}")
     r.add_argument("--image-size", type=_positive, default=96)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from csp_core.dataset import DatasetWriter
+from csp_core.formats.convert import open_writer
 from csp_core.noise import TeleopNoise, noise_regime
 
 __all__ = ["EpisodeRecord", "RecordSummary", "env_args_for", "noise_seed", "record_dataset", "record_episode"]
@@ -201,8 +201,13 @@ def record_dataset(
     image_size: int = 96,
     workers: int = 1,
     on_episode: Callable[[EpisodeRecord], None] | None = None,
+    format: str = "hdf5",
 ) -> RecordSummary:
-    """Record ``episodes`` attempts; write the successful ones to ``out`` atomically."""
+    """Record ``episodes`` attempts; write the successful ones to ``out`` atomically.
+
+    ``format`` ``hdf5`` writes the robomimic/LIBERO file; ``lerobot`` a LeRobotDataset v3.0
+    directory (``csp_core.formats``), cameras as H.264 videos.
+    """
     noise_regime(noise)  # validate before any work
     env_kwargs = {"task": task, "variant": variant, "cameras": tuple(cameras), "image_size": image_size}
     probe = _make_env(env_kwargs)  # validates task/variant/cameras with the env's own errors
@@ -213,8 +218,9 @@ def record_dataset(
     kept_lengths: list[int] = []
     errors: list[float] = []
     failed: list[int] = []
-    with DatasetWriter(
+    with open_writer(
         out,
+        format=format,
         env_args=env_args,
         problem_info={"language_instruction": instruction, "task": task, "variant": probe.variant},
         attrs={"noise": noise, "seed": seed, "episodes_attempted": episodes, "generator": "csp-sim record"},

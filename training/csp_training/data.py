@@ -24,6 +24,7 @@ import numpy as np
 
 from csp_core.contract import IMAGE_SUFFIX, ObservationField
 from csp_core.dataset import DatasetError, DatasetFile
+from csp_core.formats.convert import open_dataset
 from csp_core.spectral import chunk_actions
 
 PROPRIO_KEYS: tuple[str, ...] = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -163,7 +164,7 @@ def load_demos(
     instructions: list[str] = []
     env_args: dict[str, Any] = {}
     for p in paths:
-        with DatasetFile(p) as f:
+        with open_dataset(p) as f:  # an HDF5 file or a LeRobot v3 directory
             where = str(f.path)
             a_dim = f.action_dim()
             if action_dim is None:
