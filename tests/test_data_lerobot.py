@@ -455,3 +455,34 @@ def test_writer_refuses_bad_episodes(tmp_path):
         LeRobotWriter(tmp_path / "x", fps=12.5, features=feats)
     with pytest.raises(LeRobotFormatError, match="may not contain '/'"):
         LeRobotWriter(tmp_path / "x", fps=10, features={"a/b": {"dtype": "float32", "shape": [1]}})
+
+
+def test_per_frame_groups_are_declared_not_guessed_from_the_first_demo(tmp_path):
+    """A per-chunk array that has one row per tick in the first demo must not become a column."""
+    from csp_core.dataset import DatasetError
+    from csp_core.formats.convert import LeRobotDemoWriter, open_dataset
+
+    def demo(t, n_chunks):
+        rng = np.random.default_rng(t)
+        client = {"planned": rng.normal(size=(t, 7)), "chunk_start_tick": np.arange(n_chunks)}
+        obs = {"pos": rng.normal(size=(t, 3))}
+        return dict(actions=rng.normal(size=(t, 7)), states=None, obs=obs), client
+
+    env = {"control_hz": 20, "robot": "panda"}
+    frames = {"client": ["planned"]}
+    w = LeRobotDemoWriter(tmp_path / "ok", env_args=env, problem_info={}, frame_groups=frames)
+    for t, n in ((6, 6), (9, 2)):
+        kw, client = demo(t, n)
+        w.add(**kw, groups={"client": client})
+    w.commit()
+    with open_dataset(tmp_path / "ok") as f:  # the per-chunk array is kept per episode, not as a column
+        assert f.groups("demo_0")["client"]["chunk_start_tick"].tolist() == list(range(6))
+        assert f.groups("demo_1")["client"]["chunk_start_tick"].tolist() == [0, 1]
+        assert f.groups("demo_1")["client"]["planned"].shape == (9, 7)
+    guess = LeRobotDemoWriter(tmp_path / "guess", env_args=env, problem_info={})
+    kw, client = demo(6, 6)
+    guess.add(**kw, groups={"client": client})
+    kw, client = demo(9, 2)
+    with pytest.raises(DatasetError, match=r"client/chunk_start_tick has 2 rows, not one per frame \(9\)"):
+        guess.add(**kw, groups={"client": client})
+    guess.abort()

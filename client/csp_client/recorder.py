@@ -35,6 +35,9 @@ from .messages import Chunk
 
 __all__ = ["EpisodeRecord", "EpisodeRecorder", "RolloutWriter"]
 
+#: The client group's arrays with one row per tick (the chunk_* arrays have one per chunk).
+FRAME_KEYS = ("planned", "starved", "tick_time_s")
+
 
 class _Rows:
     """A growable (T, ...) array written row by row."""
@@ -220,12 +223,16 @@ class RolloutWriter:
         from csp_core.formats.convert import open_writer
 
         self.format = format
+        # LeRobot columns are per frame: say which client arrays are, so a per-chunk array
+        # never becomes a column because one episode had as many chunks as ticks.
+        extra = {"frame_groups": {"client": FRAME_KEYS}} if format == "lerobot" else {}
         self._w = open_writer(
             out,
             format=format,
             env_args=env_args,
             problem_info={"language_instruction": instruction},
             attrs=attrs,
+            **extra,
         )
 
     @property

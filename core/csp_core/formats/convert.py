@@ -127,8 +127,13 @@ class LeRobotDemoWriter:
         threads: int = 1,
         state: bool = True,
         overwrite: bool = False,
+        frame_groups: Mapping[str, Sequence[str]] | None = None,
         **limits: Any,
     ) -> None:
+        """``frame_groups`` names, per extra group, the arrays that have one row per frame
+        (columns of the dataset); the group's other arrays go to ``meta/csp_extras.npz``.
+        Without it the first demo decides by length, which a per-chunk array that happens to
+        have one row per tick in that demo would fool."""
         self.out = Path(out)
         if not self.out.parent.exists():
             raise DatasetError(f"{self.out}: directory {self.out.parent} does not exist")
@@ -142,6 +147,7 @@ class LeRobotDemoWriter:
             raise DatasetError(f"{self.out}: control_hz {hz} is not an integer; LeRobot v3 needs integer fps")
         self.fps = int(hz)
         self._opts = {"codec": codec, "crf": crf, "threads": threads, "overwrite": overwrite, **limits}
+        self._frame_groups = None if frame_groups is None else {g: set(k) for g, k in frame_groups.items()}
         self.state = state
         self._w: LeRobotWriter | None = None
         self._map: dict[str, dict[str, Any]] = {}
@@ -228,8 +234,14 @@ class LeRobotDemoWriter:
         for g, arrays in groups.items():
             for key, value in arrays.items():
                 arr = np.asarray(value)
-                if arr.ndim >= 1 and arr.shape[0] == t and arr.dtype.kind in "biuf":
-                    vec(f"{g}.{key}", f"{g}/{key}", arr)
+                if self._frame_groups is not None:
+                    if key not in self._frame_groups.get(g, ()):
+                        continue
+                    if arr.ndim < 1 or arr.shape[0] != t or arr.dtype.kind not in "biuf":
+                        raise DatasetError(f"{g}/{key} is declared per frame but is {arr.dtype} {arr.shape}")
+                elif not (arr.ndim >= 1 and arr.shape[0] == t and arr.dtype.kind in "biuf"):
+                    continue
+                vec(f"{g}.{key}", f"{g}/{key}", arr)
         return feats
 
     def add(
@@ -278,6 +290,11 @@ class LeRobotDemoWriter:
             if src_arr is None:
                 raise DatasetError(f"demo {self.count}: {m['hdf5']} is missing (the first demo had it)")
             arr = np.asarray(src_arr)
+            if arr.shape[:1] != (t,):
+                raise DatasetError(
+                    f"demo {self.count}: {m['hdf5']} has {arr.shape[0] if arr.ndim else 0} rows, not one per"
+                    f" frame ({t}); if it is not per frame, leave it out of frame_groups"
+                )
             if list(arr.shape[1:]) != m["shape"] or arr.dtype.name != m["dtype"]:
                 raise DatasetError(
                     f"demo {self.count}: {m['hdf5']} is {arr.dtype} {list(arr.shape[1:])}, the first demo's"
