@@ -16,6 +16,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -305,6 +306,131 @@ def _dist_setup(device: torch.device) -> tuple[int, int]:
     return rank, world
 
 
+def _open_run(req: TrainRequest, out: Path) -> Any:
+    """The checkpoint to resume (checked against the request), or None for a fresh run."""
+    if not req.resume:
+        if (out / "checkpoint.json").exists():
+            raise TrainError(
+                f"{out} already holds a checkpoint (use --resume to continue it, or another --out)"
+            )
+        return None
+    try:
+        ck = read_checkpoint(out)
+    except CheckpointError as exc:
+        raise TrainError(f"--resume: {exc}") from None
+    for what, have, want in (("method", ck.meta.method, req.method), ("chunk", ck.meta.chunk, req.chunk)):
+        if have != want:
+            raise TrainError(f"--resume: {out} was trained with {what} {have!r}, not {want!r}")
+    # the run's layout is the checkpoint's, whatever the flags say
+    req.spectral_dims = list(ck.meta.spectral_dims)
+    req.obs_keys = [o.key for o in ck.meta.obs_keys]
+    return ck
+
+
+def _run_config(req: TrainRequest, ck: Any) -> TrainConfig:
+    if ck is None:
+        return load_config(req.config, {"steps": req.steps, **req.overrides})
+    cfg = ck.cfg
+    if req.steps is not None:
+        cfg.steps = req.steps
+    return cfg
+
+
+def _optimizer(policy: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW with weight decay on matrices only (not on biases, norms or language rows)."""
+    decay = [p for n, p in policy.named_parameters() if p.ndim >= 2 and "lang_embed" not in n]
+    no_decay = [p for n, p in policy.named_parameters() if p.ndim < 2 or "lang_embed" in n]
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=cfg.lr,
+        betas=(0.9, 0.95),
+    )
+
+
+def _run_info(req: TrainRequest, prep: Any, world: int) -> dict[str, Any]:
+    """What the checkpoint records about the run (data, episodes of each split, versions)."""
+
+    def names(ids: Sequence[int]) -> list[str]:
+        return [f"{prep.demos.episodes[i].file}:{prep.demos.episodes[i].name}" for i in ids]
+
+    return {
+        "datasets": [str(Path(p).resolve()) for p in req.datasets],
+        "env_args": prep.demos.env_args,
+        "split_info": prep.split_info,
+        "train_episodes": names(prep.train_ids),
+        "val_episodes": names(prep.val_ids),
+        "world_size": world,
+        "torch": torch.__version__,
+    }
+
+
+def _mean_across(value: float, world: int, device: torch.device) -> float:
+    if world == 1:
+        return value
+    t = torch.tensor([value], device=device)
+    dist.all_reduce(t)
+    return float(t) / world
+
+
+class _BatchFeed:
+    """Training batches by step, on the device.
+
+    Low-dim runs keep every sample on the device and index it there; camera runs stream
+    batches from loader workers, which gather, random-shift and hand over uint8 frames.
+    Either way batch ``step`` depends only on the seed and the step, so a resumed run and a
+    run with another worker count see the same batches.
+    """
+
+    def __init__(
+        self,
+        prep: Any,
+        batches: Any,
+        on_device: Any,
+        cfg: TrainConfig,
+        seed: int,
+        rank: int,
+        world: int,
+        device: torch.device,
+        steps: range,
+    ) -> None:
+        self.batches, self.on_device, self.rank, self.world, self.device = (
+            batches,
+            on_device,
+            rank,
+            world,
+            device,
+        )
+        self.stream = None
+        if on_device is None:
+            source = StepBatches(
+                prep.train,
+                prep.train_targets,
+                batches,
+                seed=seed,
+                rank=rank,
+                world=world,
+                shift=cfg.aug_shift,
+            )
+            self.stream = step_loader(
+                source, steps, workers=cfg.loader_workers, prefetch=cfg.prefetch, pin=device.type == "cuda"
+            )
+
+    def __call__(self, step: int) -> tuple[Any, Any, Any, Any]:
+        """``(state, images, lang_id, targets)`` of batch ``step`` (this rank's share)."""
+        if self.stream is None:
+            idx = self.batches(step)[self.rank :: self.world]
+            return _take(self.on_device, idx.to(self.device))
+        b = next(self.stream)
+        dev = self.device
+        images = [x.to(dev, non_blocking=True) for x in b["images"]]
+        targets = {k: v.to(dev, non_blocking=True) for k, v in b["targets"].items()}
+        return b["state"].to(dev, non_blocking=True), images, b["lang_id"].to(dev), targets
+
+    def close(self) -> None:
+        if self.stream is not None and hasattr(self.stream, "_shutdown_workers"):
+            self.stream._shutdown_workers()
+
+
 def train(req: TrainRequest) -> TrainResult:
     """Run (or resume) one training run; rank 0 writes the checkpoint and the JSONL log."""
     t_start = time.perf_counter()
@@ -314,45 +440,17 @@ def train(req: TrainRequest) -> TrainResult:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     out = Path(req.out)
-    ck = None
-    if req.resume:
-        try:
-            ck = read_checkpoint(out)
-        except CheckpointError as exc:
-            raise TrainError(f"--resume: {exc}") from None
-        for what, have, want in (("method", ck.meta.method, req.method), ("chunk", ck.meta.chunk, req.chunk)):
-            if have != want:
-                raise TrainError(f"--resume: {out} was trained with {what} {have!r}, not {want!r}")
-    elif (out / "checkpoint.json").exists():
-        raise TrainError(f"{out} already holds a checkpoint (use --resume to continue it, or another --out)")
-
-    if ck is not None:
-        # the run's layout is the checkpoint's, whatever the flags say
-        req.spectral_dims = list(ck.meta.spectral_dims)
-        req.obs_keys = [o.key for o in ck.meta.obs_keys]
-        cfg = ck.cfg
-        if req.steps is not None:
-            cfg.steps = req.steps
-    else:
-        cfg = load_config(req.config, {"steps": req.steps, **req.overrides})
+    ck = _open_run(req, out)
+    cfg = _run_config(req, ck)
     torch.manual_seed(req.seed)
     try:
         prep = prepare(req, cfg, resume_from=ck)
     except DatasetError as exc:
         raise TrainError(str(exc)) from None
-    if ck is not None:
-        policy, _ = load_policy(out, expect_method=req.method)
-    else:
-        policy = prep.new_policy()
+    policy = load_policy(out, expect_method=req.method)[0] if ck is not None else prep.new_policy()
     policy.to(device).train()
     step_mod = _TrainStep(policy)
-    decay = [p for n, p in policy.named_parameters() if p.ndim >= 2 and "lang_embed" not in n]
-    no_decay = [p for n, p in policy.named_parameters() if p.ndim < 2 or "lang_embed" in n]
-    opt = torch.optim.AdamW(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=cfg.lr,
-        betas=(0.9, 0.95),
-    )
+    opt = _optimizer(policy, cfg)
     start = 0
     if ck is not None:
         load_training_state(ck, opt)
@@ -373,26 +471,13 @@ def train(req: TrainRequest) -> TrainResult:
         raise TrainError(f"batch size {batches.batch} is not divisible by {world} processes")
     # Low-dim runs keep every sample on the device and index it there; camera runs stream
     # batches from loader workers, which gather, random-shift and hand over uint8 frames.
-    streamed = bool(prep.train.images)
-    train_t = None if streamed else _tensors(prep.train, prep.train_targets, device)
+    train_t = None if prep.train.images else _tensors(prep.train, prep.train_targets, device)
     val_t = _tensors(prep.val, prep.val_targets, device)
     is_main = rank == 0
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
     log = open(out / LOG_FILE, "a") if is_main else None  # noqa: SIM115 - closed in finally
-    info = {
-        "datasets": [str(Path(p).resolve()) for p in req.datasets],
-        "env_args": prep.demos.env_args,
-        "split_info": prep.split_info,
-        "train_episodes": [
-            f"{prep.demos.episodes[i].file}:{prep.demos.episodes[i].name}" for i in prep.train_ids
-        ],
-        "val_episodes": [
-            f"{prep.demos.episodes[i].file}:{prep.demos.episodes[i].name}" for i in prep.val_ids
-        ],
-        "world_size": world,
-        "torch": torch.__version__,
-    }
+    info = _run_info(req, prep, world)
 
     def write(rec: dict[str, Any]) -> None:
         if log is not None:
@@ -413,39 +498,14 @@ def train(req: TrainRequest) -> TrainResult:
     wait_seconds = 0.0
     samples = 0
     end = cfg.steps if req.stop_after is None else min(cfg.steps, start + req.stop_after)
-    stream = None
-    if streamed:
-        source = StepBatches(
-            prep.train,
-            prep.train_targets,
-            batches,
-            seed=req.seed,
-            rank=rank,
-            world=world,
-            shift=cfg.aug_shift,
-        )
-        stream = step_loader(
-            source,
-            range(start, end),
-            workers=cfg.loader_workers,
-            prefetch=cfg.prefetch,
-            pin=device.type == "cuda",
-        )
+    feed = _BatchFeed(prep, batches, train_t, cfg, req.seed, rank, world, device, range(start, end))
     bar = progress(
         range(start, end), total=end - start, desc=f"train {req.method}", enable=is_main and req.show_progress
     )
     try:
         for step in bar:
             t0 = time.perf_counter()
-            if stream is not None:
-                b = next(stream)
-                state, lang_id = b["state"].to(device, non_blocking=True), b["lang_id"].to(device)
-                images = [x.to(device, non_blocking=True) for x in b["images"]]
-                tgt = {k: v.to(device, non_blocking=True) for k, v in b["targets"].items()}
-            else:
-                assert train_t is not None
-                idx = batches(step)[rank::world]
-                state, images, lang_id, tgt = _take(train_t, idx.to(device))
+            state, images, lang_id, tgt = feed(step)
             wait_seconds += time.perf_counter() - t0
             lr = cosine_lr(step, cfg.lr, cfg.warmup_steps, cfg.steps)
             for g in opt.param_groups:
@@ -465,11 +525,7 @@ def train(req: TrainRequest) -> TrainResult:
             window = ([*window, value])[-cfg.log_every :]
             done = step + 1
             if done % cfg.log_every == 0 or done == end:
-                mean = float(np.mean(window))
-                if world > 1:
-                    t = torch.tensor([mean], device=device)
-                    dist.all_reduce(t)
-                    mean = float(t) / world
+                mean = _mean_across(float(np.mean(window)), world, device)
                 rec = {"step": done, "loss": mean, **{f"loss_{k}": float(v) for k, v in parts.items()}}
                 rec.update(
                     lr=lr,
@@ -486,11 +542,7 @@ def train(req: TrainRequest) -> TrainResult:
                     write({"step": done, **{f"val_{k}": x for k, x in v.items()}})
             if done % cfg.checkpoint_every == 0 and done != end:
                 checkpoint(done, {"final_loss": float(np.mean(window)), "val_loss": val_loss})
-        final = float(np.mean(window)) if window else float("nan")
-        if world > 1:
-            t = torch.tensor([final], device=device)
-            dist.all_reduce(t)
-            final = float(t) / world
+        final = _mean_across(float(np.mean(window)) if window else float("nan"), world, device)
         rate = samples / max(train_seconds, 1e-9)
         wait_share = wait_seconds / max(train_seconds, 1e-9)
         checkpoint(
@@ -500,8 +552,7 @@ def train(req: TrainRequest) -> TrainResult:
         if world > 1:
             dist.barrier()
     finally:
-        if stream is not None and hasattr(stream, "_shutdown_workers"):
-            stream._shutdown_workers()
+        feed.close()
         if log is not None:
             log.close()
         if hasattr(bar, "close"):
