@@ -39,3 +39,13 @@ def test_record_as_lerobot_and_train_from_the_directory(tmp_path, capsys):
     args += ["--threads", "1"]
     assert train_main(args) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["steps"] == 3
+
+
+def test_record_shows_the_demos_in_rerun(tmp_path, capsys):
+    pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed")
+    rrd = tmp_path / "demos.rrd"
+    argv = ["record", "--task", "reach", "--episodes", "2", "--cameras", "agentview", "--image-size", "32"]
+    argv += ["--out", str(tmp_path / "d.hdf5"), "--rerun", str(rrd), "--quiet", "--json"]
+    assert sim_main(argv) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rerun"] == str(rrd)
+    assert rrd.stat().st_size > 10_000  # actions, observations and frames of both demos

@@ -100,6 +100,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     s = summary.to_json()
+    if args.rerun is not None:  # the demos as recorded: actions, observations, camera frames
+        try:
+            from csp_data.view import default_target, view
+        except ImportError as exc:
+            raise cli.UsageError(f"--rerun needs the data and viz extras: {exc}") from None
+        s["rerun"] = view(out, args.rerun or default_target(out))["target"]
     human = (
         f"recorded {s['episodes_kept']}/{s['episodes_attempted']} successful episodes of {s['task']} "
         f"({s['instruction']!r}, noise {s['noise']}) -> {s['out']} "
@@ -234,6 +240,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {cams}")
     r.add_argument("--image-size", type=_positive, default=96)
     r.add_argument("--workers", type=_positive, default=1, help="parallel processes")
+    r.add_argument(
+        "--rerun",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="ADDR|FILE.rrd",
+        help="show the recorded demos in Rerun: a viewer (no value; without a display NAME.rrd),"
+        " an address, or a .rrd file",
+    )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_common_flags(r)
     r.set_defaults(handler=cmd_record)
