@@ -184,3 +184,81 @@ def test_episode_chunks_cuts_every_full_window_from_the_start():
         episode_chunks([ep], 64)
     with pytest.raises(ValueError, match=r"\(longest has 0 steps\)"):
         episode_chunks([np.zeros((0, 2))], 4)
+
+
+# -- named rules (issue 13 item 2) --------------------------------------------------------
+from csp_core.split_selection import AUTO_RULE, NAMED_RULES, parse_rule  # noqa: E402
+
+
+def _low_pass_with_white_floor(k: int, band: int, floor: float = 0.05) -> np.ndarray:
+    """A flat pass band of ``band`` coefficients (power 1) on a white-noise floor."""
+    return np.where(np.arange(k) < band, 1.0, 0.0) + floor
+
+
+@pytest.mark.parametrize(("k", "band"), [(16, 4), (64, 8)])
+def test_denoised_energy_finds_the_band_edge_where_paper_overshoots(k, band):
+    p = _low_pass_with_white_floor(k, band)
+    paper = select_split(p, rule="paper")
+    den = select_split(p, rule="energy_denoised")
+    assert den.noise_floor == pytest.approx(0.05)
+    assert den.noise_top == max(2, k // 8)
+    assert (
+        den.split == den.denoised_cutoff == band
+    )  # floor removed: 90 % of a flat band of 4 or 8 needs all of it
+    assert paper.split > band  # the floor's share of the energy drags the plain cutoff into the noise
+    assert paper.split == max(paper.energy_cutoff, paper.elbow)
+    # K=16: total 4.8, 90 % = 4.32 -> 4 band coefficients (4.2) + 3 floor ones (0.15) = 7
+    if k == 16:
+        assert paper.energy_cutoff == 7
+    # the same ingredients are reported whatever the rule
+    assert (den.energy_cutoff, den.elbow, den.denoised_cutoff) == (
+        paper.energy_cutoff,
+        paper.elbow,
+        paper.denoised_cutoff,
+    )
+
+
+def test_denoised_rule_on_sampled_chunks_of_a_low_pass_signal_plus_white_noise():
+    rng = np.random.default_rng(0)
+    k, n = 16, 3000
+    t = np.arange(k)
+    basis = np.stack([np.cos(np.pi / k * (t + 0.5) * f) for f in range(4)])  # DCT-II frequencies 0..3
+    chunks = (rng.normal(size=(n, 4)) @ basis)[:, :, None] + 0.35 * rng.normal(size=(n, k, 1))
+    p = mean_power_spectrum(chunks)
+    assert select_split(p, rule="energy_denoised").split == 4
+    assert select_split(p, rule="paper").split > 4
+
+
+def test_single_ingredient_rules_and_fractions():
+    log_p = np.concatenate([-2.0 * np.arange(6), np.full(10, -10.4)])
+    p = np.exp(log_p)
+    full = select_split(p, alpha=0.5)
+    assert select_split(p, alpha=0.5, rule="elbow").split == full.elbow == 6
+    assert select_split(p, alpha=0.5, rule="energy").split == full.energy_cutoff == 1
+    assert select_split(p, alpha=0.5, rule="paper").split == full.split == 6
+    assert select_split(p, rule="frac:0.25").split == 4
+    assert select_split(p, rule="frac:0.375").split == 6
+    assert select_split(np.exp(np.zeros(64) - np.arange(64)), rule="frac:0.125").split == 8
+    assert select_split(p, rule="frac:0.01").split == 1  # clipped to [1, K-1]
+    assert select_split(p, rule="frac:0.99").split == 15
+    assert select_split(p, rule="auto").rule == AUTO_RULE
+
+
+def test_flat_spectrum_has_nothing_above_the_floor():
+    r = select_split(np.ones(16), rule="energy_denoised")
+    assert (r.denoised_cutoff, r.split, r.noise_floor) == (1, 1, 1.0)
+    with pytest.raises(ValueError, match="noise_top"):
+        select_split(np.ones(16), noise_top=16)
+
+
+def test_parse_rule_names_and_errors():
+    assert parse_rule("auto") == AUTO_RULE
+    assert AUTO_RULE in NAMED_RULES
+    for name in NAMED_RULES:
+        assert parse_rule(name) == name
+    assert parse_rule("frac:0.250") == "frac:0.25"
+    for bad in ("frac:0", "frac:1", "frac:x", "frac:", "median", ""):
+        with pytest.raises(ValueError):
+            parse_rule(bad)
+    assert select_split([4.0, 2.0, 1.0, 1.0]).rule == "paper"  # the default is the paper's rule
+    assert "rule" in select_split([4.0, 2.0, 1.0, 1.0]).to_json()

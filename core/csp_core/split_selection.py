@@ -18,6 +18,19 @@ Two readings of the paper are fixed here and tested:
    the *decay* bends most, i.e. where the discrete second difference
    ``L[k-1] - 2 L[k] + L[k+1]`` is largest (the negative slope vanishes fastest). Index k
    is the last point of the steep part, so the elbow count is ``k + 1``.
+
+Named rules (``--split NAME`` in ``csp-train``, ``csp-sim spectrum --rule NAME``; issue 13
+item 2 studies them under high teleoperation noise):
+
+* ``paper``: max(energy cutoff, elbow), the paper's rule above;
+* ``energy``: the energy cutoff alone; ``elbow``: the elbow alone;
+* ``energy_denoised``: the energy cutoff of the spectrum minus its noise floor, the floor
+  being the mean power of the top ``noise_top`` coefficients (default ``max(2, K // 8)``),
+  negative values clipped to zero. On a low-pass spectrum with a white-noise floor the plain
+  cutoff reaches into the floor (the floor holds a share of the total energy proportional
+  to K); the denoised one stops at the band edge;
+* ``frac:F``: a fixed fraction of K, ``round(F * K)`` clipped to ``[1, K-1]``;
+* ``auto``: :data:`AUTO_RULE`, the rule the study chose.
 """
 
 from __future__ import annotations
@@ -31,13 +44,39 @@ from csp_core.spectral import dct
 
 DEFAULT_SNAP_VALUES: tuple[int, ...] = (4, 8, 16, 24, 32)
 
+#: the rules with a fixed name; ``frac:F`` (0 < F < 1) is the parametrised one
+NAMED_RULES: tuple[str, ...] = ("paper", "energy", "elbow", "energy_denoised")
+#: what ``auto`` means (issue 13 item 2 chooses it from the split study)
+AUTO_RULE = "paper"
+
 __all__ = [
+    "AUTO_RULE",
     "DEFAULT_SNAP_VALUES",
+    "NAMED_RULES",
     "SplitResult",
     "episode_chunks",
     "mean_power_spectrum",
+    "parse_rule",
     "select_split",
 ]
+
+
+def parse_rule(name: str) -> str:
+    """The canonical rule for ``name`` (``auto`` -> :data:`AUTO_RULE`); ``ValueError`` otherwise."""
+    rule = str(name).strip()
+    if rule == "auto":
+        rule = AUTO_RULE
+    if rule in NAMED_RULES:
+        return rule
+    if rule.startswith("frac:"):
+        try:
+            f = float(rule[5:])
+        except ValueError:
+            f = float("nan")
+        if not 0.0 < f < 1.0:
+            raise ValueError(f"split rule {name!r}: frac:F needs 0 < F < 1")
+        return f"frac:{f:g}"
+    raise ValueError(f"unknown split rule {name!r}: use auto, {', '.join(NAMED_RULES)} or frac:F")
 
 
 @dataclass(frozen=True)
@@ -52,6 +91,10 @@ class SplitResult:
     elbow: int
     split: int
     alpha: float
+    rule: str = "paper"
+    denoised_cutoff: int = 0  # the energy cutoff of the spectrum minus its noise floor
+    noise_floor: float = 0.0  # mean power of the top ``noise_top`` coefficients
+    noise_top: int = 0
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -123,14 +166,18 @@ def select_split(
     elbow_range: tuple[int, int] | None = None,
     snap: Sequence[int] | None = None,
     eps: float = 1e-12,
+    rule: str = "paper",
+    noise_top: int | None = None,
 ) -> SplitResult:
     """Choose the split from a ``(K,)`` mean power spectrum.
 
     ``elbow_range`` is the inclusive range of indices searched for the elbow (default
     ``[1, K-2]``, where the second difference exists). ``snap`` optionally snaps the final
     split to the nearest of a set of architecture-friendly values below ``K``
-    (e.g. :data:`DEFAULT_SNAP_VALUES`).
+    (e.g. :data:`DEFAULT_SNAP_VALUES`). ``rule`` picks the split (module docstring; the
+    default is the paper's); every rule's ingredients are computed and reported either way.
     """
+    rule = parse_rule(rule)
     p = np.asarray(power, dtype=np.float64)
     if p.ndim != 1 or p.shape[0] < 3:
         raise ValueError(f"power spectrum must be 1-D with K >= 3, got shape {p.shape}")
@@ -156,7 +203,28 @@ def select_split(
     idx = np.arange(lo, hi + 1)
     elbow = int(idx[np.argmax(second[idx - 1])] + 1)
 
-    split = int(np.clip(max(energy_cutoff, elbow), 1, k - 1))
+    top = max(2, k // 8) if noise_top is None else int(noise_top)
+    if not 1 <= top < k:
+        raise ValueError(f"noise_top must be in [1, K-1] for K={k}, got {top}")
+    floor = float(np.mean(sm[-top:]))
+    clean = np.clip(sm - floor, 0.0, None)
+    if clean.sum() > 0:
+        cum_clean = np.cumsum(clean) / clean.sum()
+        denoised_cutoff = int(np.searchsorted(cum_clean, alpha - 1e-12) + 1)
+    else:  # a flat spectrum: nothing stands above the floor
+        denoised_cutoff = 1
+
+    if rule == "paper":
+        raw = max(energy_cutoff, elbow)
+    elif rule == "energy":
+        raw = energy_cutoff
+    elif rule == "elbow":
+        raw = elbow
+    elif rule == "energy_denoised":
+        raw = denoised_cutoff
+    else:  # frac:F
+        raw = round(float(rule[5:]) * k)
+    split = int(np.clip(raw, 1, k - 1))
     if snap:
         split = _snap(split, k, snap)
     return SplitResult(
@@ -168,4 +236,8 @@ def select_split(
         elbow=elbow,
         split=split,
         alpha=alpha,
+        rule=rule,
+        denoised_cutoff=denoised_cutoff,
+        noise_floor=floor,
+        noise_top=top,
     )

@@ -13,7 +13,13 @@ import numpy as np
 from csp_core import cli
 from csp_core.dataset import DatasetError, DatasetFile
 from csp_core.noise import NOISE_CHOICES
-from csp_core.split_selection import DEFAULT_SNAP_VALUES, episode_chunks, mean_power_spectrum, select_split
+from csp_core.split_selection import (
+    DEFAULT_SNAP_VALUES,
+    episode_chunks,
+    mean_power_spectrum,
+    parse_rule,
+    select_split,
+)
 from csp_sim.cameras import CAMERA_NAMES
 
 
@@ -135,9 +141,14 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
     dims = cli.parse_int_list(args.dims, "--dims") if args.dims else list(range(a_dim - 1))
     if any(not 0 <= d < a_dim for d in dims):
         raise cli.UsageError(f"--dims {dims} out of range for {a_dim}-D actions")
+    try:
+        rule = parse_rule(args.rule)
+    except ValueError as exc:
+        raise cli.UsageError(f"--rule: {exc}") from None
     chunks = episode_chunks(episodes, args.chunk, dims=dims, stride=args.stride)
     result = select_split(
         mean_power_spectrum(chunks),
+        rule=rule,
         alpha=args.alpha,
         smooth=args.smooth,
         snap=DEFAULT_SNAP_VALUES if args.snap else None,
@@ -154,8 +165,8 @@ def cmd_spectrum(args: argparse.Namespace) -> int:
         summary["plot"] = str(plot_spectrum(result, _writable_out(args.plot, "--plot")))
     human = (
         f"K={result.chunk} over {chunks.shape[0]} chunks: energy cutoff {result.energy_cutoff} "
-        f"(alpha {result.alpha}), elbow {result.elbow} -> split {result.split}"
-        + (f"; plot {summary['plot']}" if args.plot else "")
+        f"(alpha {result.alpha}), elbow {result.elbow}, denoised energy cutoff {result.denoised_cutoff} "
+        f"-> split {result.split} (rule {result.rule})" + (f"; plot {summary['plot']}" if args.plot else "")
     )
     cli.emit(summary, args.json, human)
     return 0
@@ -257,6 +268,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dataset", nargs="+", required=True)
     s.add_argument("--chunk", type=_positive, required=True)
     s.add_argument("--alpha", type=float, default=0.9)
+    s.add_argument(
+        "--rule",
+        default="auto",
+        help="split rule: auto, paper, energy, elbow, energy_denoised or frac:F (csp_core.split_selection)",
+    )
     s.add_argument("--smooth", type=_positive, default=1, help="moving-average window (odd)")
     s.add_argument("--snap", action="store_true", help=f"snap the split to {DEFAULT_SNAP_VALUES}")
     s.add_argument("--dims", default=None, help="action dims through the DCT (default: all but the last)")

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parse_int_list, parser, run
 from csp_core.dataset import DatasetError
+from csp_core.split_selection import parse_rule
 from csp_training.config import PRESETS, ConfigError
 from csp_training.data import OBS_PRESETS, obs_preset
 from csp_training.language import CHOICES
@@ -26,7 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", nargs="+", required=True, metavar="FILE", help="HDF5 files, one per task")
     p.add_argument("--method", choices=list(METHODS), default="csp")
     p.add_argument("--chunk", type=int, required=True, metavar="K", help="action chunk length")
-    p.add_argument("--split", default="auto", help="low/high split: 'auto' (the paper's heuristic) or N")
+    p.add_argument(
+        "--split",
+        default="auto",
+        help="low/high split: N, or a rule: 'auto' (the default rule), 'paper', 'energy', 'elbow', "
+        "'energy_denoised', 'frac:F' (csp_core.split_selection)",
+    )
     p.add_argument("--config", default="small", help=f"{'|'.join(PRESETS)} or a JSON file")
     p.add_argument("--steps", type=int, default=None, help="total optimisation steps (default: the config's)")
     p.add_argument("--out", required=True, metavar="DIR", help="checkpoint directory")
@@ -91,13 +97,13 @@ def _handler(args: argparse.Namespace) -> int:
     from csp_training.checkpoint import CheckpointError
     from csp_training.trainer import TrainError, TrainRequest, train
 
-    if args.split != "auto":
+    try:
+        split: str | int = int(args.split)
+    except ValueError:
         try:
-            split: str | int = int(args.split)
-        except ValueError:
-            raise UsageError(f"--split must be 'auto' or an integer, got {args.split!r}") from None
-    else:
-        split = "auto"
+            split = args.split if args.split == "auto" else parse_rule(args.split)
+        except ValueError as exc:
+            raise UsageError(f"--split must be 'auto' or an integer or a split rule: {exc}") from None
     if args.steps is not None and args.steps < 1:
         raise UsageError("--steps must be >= 1")
     if args.stop_after is not None and args.stop_after < 1:

@@ -26,7 +26,7 @@ import torch
 import torch.distributed as dist
 
 from csp_core.dataset import DatasetError
-from csp_core.split_selection import episode_chunks, mean_power_spectrum, select_split
+from csp_core.split_selection import episode_chunks, mean_power_spectrum, parse_rule, select_split
 from csp_training.checkpoint import (
     CheckpointError,
     load_policy,
@@ -130,13 +130,16 @@ def _targets(meta: PolicyMeta, norm: Normalization, chunks: np.ndarray) -> dict[
     return out
 
 
-def _auto_split(demos: DemoSet, ids: list[int], k: int, dims: list[int]) -> tuple[int, dict[str, Any]]:
-    """The paper's heuristic on the *training* episodes (validation stays unseen)."""
+def _auto_split(
+    demos: DemoSet, ids: list[int], k: int, dims: list[int], rule: str = "auto"
+) -> tuple[int, dict[str, Any]]:
+    """A named split rule (``auto``: the default one) on the *training* episodes (validation
+    stays unseen)."""
     try:
         chunks = episode_chunks([demos.episodes[i].actions for i in ids], k, dims=dims)
-        res = select_split(mean_power_spectrum(chunks))
+        res = select_split(mean_power_spectrum(chunks), rule=parse_rule(rule))
     except ValueError as exc:
-        raise TrainError(f"--split auto failed on the training episodes: {exc}") from None
+        raise TrainError(f"--split {rule} failed on the training episodes: {exc}") from None
     return res.split, {
         k_: v for k_, v in res.to_json().items() if k_ not in ("smoothed", "cumulative_energy")
     }
@@ -172,8 +175,8 @@ def prepare(req: TrainRequest, cfg: TrainConfig | None = None, resume_from: Any 
     else:
         split = None
         if spec.spectral:
-            if req.split == "auto":
-                split, split_info = _auto_split(demos, train_ids, req.chunk, dims)
+            if isinstance(req.split, str) and not req.split.strip().isdigit():
+                split, split_info = _auto_split(demos, train_ids, req.chunk, dims, req.split)
             else:
                 split = int(req.split)
                 if not 0 < split < req.chunk:
