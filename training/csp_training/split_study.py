@@ -28,6 +28,7 @@ from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
 from csp_training.eval import evaluate
+from csp_training.paired_stats import paired_difference
 from csp_training.paper_table import _record, _trained
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
@@ -51,6 +52,11 @@ def rule_splits(data: Path, k: int, rules: Sequence[str], config: str, seed: int
 def _label(cell: str) -> str:
     task, k = cell.rsplit("_k", 1)
     return f"{task} K={k}"
+
+
+def _diff(rule: list[int], ref: list[int]) -> str:
+    d = paired_difference([rule], [ref])
+    return f"{100 * d.mean:+.0f}{'*' if d.significant else ''} [{100 * d.lo:+.0f}, {100 * d.hi:+.0f}]"
 
 
 def _pct(r: dict[str, Any]) -> str:
@@ -81,6 +87,29 @@ def markdown_table(rules_doc: dict[str, dict[str, int]], results: dict[str, dict
             k = int(c.rsplit("_k", 1)[1])
             r = results.get(f"{c}_split{s}")
             cells.append(f"{s} ({s / k:.2f}): " + (_pct(r) if r else "–"))
+        lines.append(f"| {rule} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Each rule minus `paper`, in points, paired by evaluation episode (95% bootstrap over episodes;",
+        "one training seed, so training-seed variance is not in the interval); * = interval excludes 0.",
+        "",
+        "| rule − paper | " + " | ".join(_label(c) for c in cols) + " | pooled over the cells both ran |",
+        "|---|" + "---|" * (len(cols) + 1),
+    ]
+    for rule in rules:
+        if rule == "paper":
+            continue
+        cells, pool_r, pool_ref = [], [], []
+        for c in cols:
+            ref = results.get(f"{c}_split{rules_doc[c].get('paper')}")
+            r = results.get(f"{c}_split{rules_doc[c].get(rule)}")
+            if ref is None or r is None:
+                cells.append("–")
+                continue
+            pool_r += r["outcomes"]
+            pool_ref += ref["outcomes"]  # episode i of a cell stays paired with episode i
+            cells.append(_diff(r["outcomes"], ref["outcomes"]))
+        cells.append(_diff(pool_r, pool_ref) if pool_r else "–")
         lines.append(f"| {rule} | " + " | ".join(cells) + " |")
     done = [r for r in results.values()]
     if done:
@@ -136,7 +165,8 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
 
 
 def _load(out: Path) -> tuple[dict[str, dict[str, int]], dict[str, dict[str, Any]]]:
-    doc = {p.stem: json.loads(p.read_text()) for p in sorted((out / "rules").glob("*.json"))}
+    files = sorted((out / "rules").glob("*.json"), key=lambda p: (int(p.stem.rsplit("_k", 1)[1]), p.stem))
+    doc = {p.stem: json.loads(p.read_text()) for p in files}  # K=16 columns first
     res = {p.stem: json.loads(p.read_text()) for p in sorted((out / "results").glob("*.json"))}
     return doc, res
 
