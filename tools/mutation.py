@@ -9,10 +9,11 @@ subset against every mutant, one at a time (``--max-children 1``). The last line
 Why a staging directory per target: mutmut names mutants by file path (``csp_core/x.py`` ->
 module ``csp_core.x``) and puts ``mutants/`` first on ``sys.path``, which only works when the
 package sits at the top of the directory it runs in. Our packages live one level down
-(``core/csp_core``, ``protos/csp_protos``, ``server/csp_server``), so each target gets a
-directory under ``--work`` holding a copy of its package, ``tests/``, ``pyproject.toml`` (for
-pytest's settings) and a ``setup.cfg`` with the ``[mutmut]`` section. Nothing in the checkout
-is written. The other packages are imported from the editable install as usual.
+(``core/csp_core``, ``protos/csp_protos``, ``server/csp_server``, ``client/csp_client``), so
+each target gets a directory under ``--work`` holding a copy of its package, ``tests/``,
+``pyproject.toml`` (for pytest's settings) and a ``setup.cfg`` with the ``[mutmut]`` section.
+Nothing in the checkout is written. The other packages are imported from the editable install
+as usual.
 
 Focused targets (the server's auth checks, the codec's validation) mutate only the named
 functions; ``create_app.denied`` style names select the lines of a nested function (mutmut
@@ -70,6 +71,7 @@ class Target:
 
 
 CORE = "core/csp_core"
+CLIENT = "client/csp_client"
 TARGETS: dict[str, Target] = {
     "spectral": Target(CORE, "csp_core/spectral.py", ("tests/test_spectral.py",)),
     "split_selection": Target(CORE, "csp_core/split_selection.py", ("tests/test_split_selection.py",)),
@@ -140,6 +142,11 @@ TARGETS: dict[str, Target] = {
         ),
         forkserver=True,
     ),
+    # the robot client: what the arm is commanded (safety), when and what it executes (scheduler),
+    # and how overlapping chunks are combined (merges)
+    "safety": Target(CLIENT, "csp_client/safety.py", ("tests/test_client_safety.py",)),
+    "scheduler": Target(CLIENT, "csp_client/scheduler.py", ("tests/test_client_scheduler.py",)),
+    "merges": Target(CLIENT, "csp_client/merges.py", ("tests/test_client_merges.py",)),
 }
 
 SEP = "ǁ"  # mutmut's class separator in mangled names: xǁClassǁmethod
