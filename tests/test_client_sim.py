@@ -3,6 +3,8 @@
 Skipped cleanly when the simulator (mujoco, csp_sim) is not importable.
 """
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,47 @@ from csp_client.recorder import EpisodeRecorder, RolloutWriter  # noqa: E402
 from csp_client.robots.sim import SimRobot  # noqa: E402
 from csp_client.transports.inprocess import InProcessLink  # noqa: E402
 from csp_core.dataset import DatasetFile  # noqa: E402
+
+
+def _gl_errors():
+    """What failing to get an offscreen GL context raises: no PyOpenGL or EGL platform
+    (ImportError), no EGL device display or context (ImportError, RuntimeError), a GL library
+    missing (PyOpenGL's errors), a backend without GL, e.g. GLFW with no display (MuJoCo's
+    FatalError)."""
+    import mujoco
+
+    errors = (ImportError, RuntimeError, mujoco.FatalError)
+    try:
+        from OpenGL.error import Error as PyOpenGLError
+    except ImportError:
+        return errors
+    return (*errors, PyOpenGLError)
+
+
+@functools.cache
+def _no_offscreen_gl():
+    """Why this process cannot render offscreen (None when it can): one 8 px frame of an empty
+    scene through the sim's own renderer, with the GL backend MuJoCo picked at its import."""
+    import mujoco
+
+    from csp_sim.cameras import CameraRenderer
+
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><camera name="agentview"/></worldbody></mujoco>'
+    )
+    renderer = CameraRenderer(model, 8)
+    try:
+        renderer.render(mujoco.MjData(model), "agentview")
+    except _gl_errors() as exc:
+        return f"{type(exc).__name__}: {exc}"
+    finally:
+        renderer.close()
+    return None
+
+
+def _require_offscreen_gl():
+    if why := _no_offscreen_gl():
+        pytest.skip(f"offscreen rendering unavailable: {why}")
 
 
 def _oracle(task, hz=20.0):
@@ -58,14 +101,10 @@ def test_sim_video_is_browser_playable_h264(tmp_path):
     tr, spec = _oracle("reach")
     spec = tr.connect(5.0)
     video = tmp_path / "ep_{episode}.mp4"
-    try:
-        robot = SimRobot("reach", control_hz=20.0, expose_state=True, video=video, video_size=64)
-        with robot, tr:
-            ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
-    except Exception as exc:  # no offscreen GL here
-        if "gl" in str(exc).lower() or "egl" in str(exc).lower():
-            pytest.skip(f"offscreen rendering unavailable: {exc}")
-        raise
+    _require_offscreen_gl()  # only a missing GL skips; any error of the test itself fails it
+    robot = SimRobot("reach", control_hz=20.0, expose_state=True, video=video, video_size=64)
+    with robot, tr:
+        ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
     path = tmp_path / "ep_0.mp4"
     assert robot.video_paths == [path] and path.exists()
     assert not list(tmp_path.glob(".*tmp*"))  # written under a temporary name, renamed at the end
@@ -114,12 +153,8 @@ def test_sim_cameras_are_sources_behind_the_camera_interface_without_flags(tmp_p
     link = _image_link()
     opts = ClientOptions(robot="sim", task="reach", server="fake://")
     opts.loop.max_steps = 30
-    try:
-        out = run_client(opts, link=link)
-    except Exception as exc:  # no offscreen GL here
-        if "gl" in str(exc).lower():
-            pytest.skip(f"offscreen rendering unavailable: {exc}")
-        raise
+    _require_offscreen_gl()
+    out = run_client(opts, link=link)
     s = out.summary.as_dict()
     assert s["cameras"]["agentview_image"]["source"] == "sim:agentview_image"
     assert s["cameras"]["agentview_image"]["frames"] >= 30 and s["stale_ticks"] == 0

@@ -11,7 +11,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
@@ -269,16 +268,56 @@ def test_server_kill_zero_twist_then_reconnect_and_resume(bundle):
     assert tr.stats.reconnects >= 1
 
 
-def test_signal_handler_thread_safety_smoke():
-    """The stop event is a plain threading.Event: setting it from another thread ends the loop."""
-    spec = fake_spec(16, 50.0)
-    tr = Mailbox(InProcessLink(GoalPolicy(spec), spec))
-    spec = tr.connect()
-    loop = ControlLoop(MockRobot(50.0, max_steps=1000, tolerance=0.0), tr, spec, LoopConfig(max_steps=1000))
-    threading.Timer(0.3, loop.stop.set).start()
-    with tr:
-        res = loop.run_episode(0)
-    assert res.interrupted
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_real_signal_finishes_the_tick_zeroes_the_twist_summarises_and_exits_128_plus_it(
+    sig, monkeypatch, capsys
+):
+    """csp-client's own handler, a real signal: it arrives inside the robot's apply() of the
+    fifth tick; that tick finishes, no other starts, the twist is zeroed and the robot stopped,
+    the summary is printed, and the exit code is 128 + the signal."""
+    from csp_client.cli import main
+    from csp_client.safety import SafetyFilter
+
+    events = []
+    apply, stop, zero = MockRobot.apply, MockRobot.stop, SafetyFilter.zero
+
+    def apply_then_signal(self, action):
+        events.append(("apply", action.copy()))
+        if sum(e[0] == "apply" for e in events) == 5:
+            os.kill(os.getpid(), sig)  # Python runs the handler here, mid-tick
+            events.append(("signalled",))
+        return apply(self, action)
+
+    def recorded_stop(self):
+        events.append(("stop",))
+        stop(self)
+
+    def recorded_zero(self):
+        cmd = zero(self)
+        events.append(("zero", cmd.copy()))
+        return cmd
+
+    monkeypatch.setattr(MockRobot, "apply", apply_then_signal)
+    monkeypatch.setattr(MockRobot, "stop", recorded_stop)
+    monkeypatch.setattr(SafetyFilter, "zero", recorded_zero)
+    unhandled = []  # a net, so a client that installs no handler fails this test, not the run
+    previous = signal.signal(sig, lambda signum, frame: unhandled.append(signum))
+    try:
+        code = main(["--robot", "mock", "--server", "fake://", "--episodes", "3", "--max-steps", "400",
+                     "--json"])  # fmt: skip
+    finally:
+        signal.signal(sig, previous)
+    out, err = capsys.readouterr()
+    assert not unhandled and code == 128 + sig, err
+    kinds = [e[0] for e in events]
+    # no tick after it; the filter's twist zeroed, the robot told to stop (Robot.stop: zero
+    # twist now), and again when the robot is closed
+    assert kinds == ["apply"] * 5 + ["signalled", "zero", "stop", "stop"]
+    assert np.all(events[6][1][:6] == 0.0)
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["interrupted"] is True and summary["episodes"] == 1 and summary["steps"] == 5
+    assert summary["per_episode"][0]["interrupted"] is True
+    assert "episode 1/3: interrupted, 5 steps" in err
 
 
 def test_mock_robot_observes_what_any_bundle_needs(tmp_path, capsys):

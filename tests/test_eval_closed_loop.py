@@ -59,9 +59,12 @@ def test_success_rate_measures_the_policy_and_horizon_sets_the_replanning(bundle
     assert good.ci95[0] <= good.success_rate <= good.ci95[1]
     for ep in good.per_episode:
         assert ep.queries == math.ceil(ep.steps / 4)
-    # the int8 graph's closed-loop success is measured, not assumed
+    # the int8 graph's closed-loop success is measured, not assumed: on the same 12 seeds it
+    # keeps the fp32 graph's success (one episode's slack) and precision, and it is not fp32
     q = evaluate(bundles["trained"], "point_reach", episodes=12, seed=500, horizon=4, graph="fused_int8")
-    assert q.graph == "fused_int8" and 0.0 <= q.success_rate <= 1.0
+    assert q.graph == "fused_int8" and q.successes >= good.successes - 1 and q.success_rate >= 0.75
+    assert q.mean_precision_error <= 1.25 * good.mean_precision_error
+    assert [e.precision_error for e in q.per_episode] != [e.precision_error for e in good.per_episode]
 
 
 def test_cli_json_and_video(bundles, tmp_path, capsys):
@@ -100,8 +103,12 @@ def test_cli_runs_in_the_mujoco_sim(bundles, capsys):
     argv = ["--bundle", str(bundles["sim_keys"]), "--task", "reach", "--episodes", "2", "--horizon", "8"]
     assert main([*argv, "--quiet", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["task"] == "reach" and summary["episodes"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
-    assert summary["mean_steps"] > 0
+    # three training steps, and blind to the marker: it must not reach it within 1 cm, so every
+    # episode runs the task's 100 steps, replanning every 8 (13 queries)
+    assert summary["task"] == "reach" and summary["episodes"] == 2
+    assert summary["success_rate"] == 0.0 and summary["ci95"] == pytest.approx(wilson_interval(0, 2))
+    assert summary["mean_steps"] == 100 and summary["mean_precision_error"] > 0.01
+    assert [(e["steps"], e["queries"]) for e in summary["per_episode"]] == [(100, 13), (100, 13)]
 
 
 SPELLINGS = [

@@ -8,7 +8,8 @@ import h5py
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
+# csp_sim first: it sets MUJOCO_GL=egl (headless) before MuJoCo is imported and picks its GL backend
+pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
 
 from csp_core.dataset import DatasetFile, DatasetWriter
 from csp_sim.cli import main
@@ -91,7 +92,98 @@ def test_truncate_replays_exactly_at_cut_zero(capsys, reach_file, tmp_path):
     )
     assert s["chunk"] == 8 and [r["cut"] for r in s["results"]] == [0, 7]
     assert s["results"][0]["success_rate"] == 1.0 and s["results"][0]["episodes"] == 3
-    assert s["replay_exact"] is True and png.exists()
+    assert s["replay_exact"] is True and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _by_cut(s):
+    return {r["cut"]: r for r in s["results"]}
+
+
+def test_truncation_costs_precision_but_the_coarse_motion_survives(capsys, reach_file):
+    """The paper's truncation experiment on the reach demos (K = 16): the high half of the
+    coefficients carries nothing the reach needs; keeping only each chunk's mean (cut 15)
+    loses precision, yet the arm still arrives within 2 cm of a marker 25-40 cm away."""
+    r = _by_cut(
+        run_json(capsys, "truncate", "--dataset", str(reach_file), "--chunk", "16", "--cut", "0,8,15")
+    )
+    exact = r[0]["precision_error_median"]
+    assert r[0]["success_rate"] == 1.0 and exact < 0.01  # the recorded demos, within the 1 cm tolerance
+    assert r[8]["success_rate"] == 1.0 and r[8]["precision_error_median"] == pytest.approx(exact, rel=0.1)
+    assert r[15]["precision_error_median"] > 2 * exact  # precision is in the high coefficients
+    with DatasetFile(reach_file) as f:  # object = (marker, marker - fingertip) at the start
+        start = [float(np.linalg.norm(f.load(n).obs["object"][0][3:6])) for n in f.demo_names]
+    assert r[15]["precision_error_mean"] < 0.02 < 0.1 * min(start)  # the coarse motion: in the low ones
+
+
+def test_truncation_breaks_a_precision_task(capsys, tmp_path):
+    """stack_thin (a thin block on a small base): with only each 8-step chunk's mean the
+    placement fails, with half the coefficients it still succeeds."""
+    out = tmp_path / "stack.hdf5"
+    assert (
+        main(
+            ["record", "--task", "stack_thin", "--episodes", "3", "--seed", "5", "--out", str(out), "--quiet"]
+        )
+        == 0
+    )
+    r = _by_cut(
+        run_json(capsys, "truncate", "--dataset", str(out), "--chunk", "8", "--cut", "0,4,7", "--quiet")
+    )
+    assert r[0]["success_rate"] == 1.0 and r[4]["success_rate"] == 1.0
+    assert (
+        r[7]["successes"] < 3 and r[7]["precision_error_median"] > 0.05 > 100 * r[0]["precision_error_median"]
+    )
+
+
+def test_spectrum_smooth_and_snap_reach_the_split(capsys, reach_file):
+    spectrum = ["spectrum", "--dataset", str(reach_file), "--chunk", "16"]
+    base = run_json(capsys, *spectrum)
+    assert base["smoothed"] == base["power"]  # the default window of 1 smooths nothing
+    p = np.array(base["power"])
+    sm = run_json(capsys, *spectrum, "--smooth", "3")
+    want = np.convolve(np.pad(p, 1, mode="edge"), np.ones(3) / 3, mode="valid")  # edge-padded 3-tap mean
+    assert sm["power"] == base["power"]
+    np.testing.assert_allclose(sm["smoothed"], want, rtol=1e-12)
+    np.testing.assert_allclose(sm["cumulative_energy"], np.cumsum(want) / want.sum(), rtol=1e-12)
+    # decided on the smoothed spectrum: on these demos the elbow moves out by one
+    assert (base["elbow"], base["split"]) == (3, 3) and (sm["elbow"], sm["split"]) == (4, 4)
+    snap = run_json(capsys, *spectrum, "--snap")
+    assert (snap["energy_cutoff"], snap["elbow"]) == (base["energy_cutoff"], base["elbow"])
+    assert snap["split"] == 4  # 3 -> the nearest architecture-friendly value below K (4, 8)
+    both = run_json(capsys, *spectrum, "--smooth", "5", "--snap")
+    assert both["elbow"] == 5 and both["split"] == 4  # 5 -> 4, not 8
+
+
+def _h5_items(path):
+    """Every dataset's bytes and every attribute of an HDF5 file, by name."""
+    items = {}
+    with h5py.File(path) as f:
+        items["/"] = {k: np.asarray(v).tolist() for k, v in f.attrs.items()}
+
+        def visit(name, obj):
+            attrs = {k: np.asarray(v).tolist() for k, v in obj.attrs.items()}
+            items[name] = (
+                (obj[()].tobytes(), obj.dtype.str, obj.shape, attrs)
+                if isinstance(obj, h5py.Dataset)
+                else attrs
+            )
+
+        f.visititems(visit)
+    return items
+
+
+def test_record_with_two_workers_writes_the_same_demos_as_one(capsys, tmp_path):
+    """make demo records with --workers 2: the same episodes, noise and order as one process."""
+    runs = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.hdf5"
+        argv = ["record", "--task", "peg_insert", "--episodes", "4", "--seed", "3", "--noise", "low"]
+        s = run_json(capsys, *argv, "--out", str(out), "--workers", str(workers), "--quiet")
+        runs[workers] = (s, _h5_items(out))
+    (s1, one), (s2, two) = runs[1], runs[2]
+    assert s1["episodes_kept"] == s2["episodes_kept"] >= 2 and s1["failed_seeds"] == s2["failed_seeds"]
+    assert one.keys() == two.keys() and "data/demo_1/actions" in one
+    for name in one:
+        assert one[name] == two[name], name
 
 
 @pytest.mark.parametrize(
