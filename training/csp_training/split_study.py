@@ -135,16 +135,15 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for c, rmap in rules_doc.items():
         k = int(c.rsplit("_k", 1)[1])
-        pts = sorted(
-            {
-                (s / k, results[f"{c}_split{s}"]["success_rate"])
-                for s in rmap.values()
-                if f"{c}_split{s}" in results
-            }
-        )
-        if not pts:
+        splits = sorted({s for s in rmap.values() if f"{c}_split{s}" in results})
+        if not splits:
             continue
-        (line,) = ax.plot([p[0] for p in pts], [p[1] for p in pts], "-o", ms=3, label=_label(c))
+        rs = [results[f"{c}_split{s}"] for s in splits]
+        x, y = [s / k for s in splits], [r["success_rate"] for r in rs]
+        err = [[r["success_rate"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["success_rate"] for r in rs]]
+        line = ax.errorbar(
+            x, y, yerr=err, fmt="-o" if k <= 16 else "--o", ms=3, capsize=2, elinewidth=0.6, label=_label(c)
+        ).lines[0]
         for rule, m in markers.items():
             s = rmap.get(rule)
             r = results.get(f"{c}_split{s}")
