@@ -46,7 +46,8 @@ DEFAULT_SNAP_VALUES: tuple[int, ...] = (4, 8, 16, 24, 32)
 
 #: the rules with a fixed name; ``frac:F`` (0 < F < 1) is the parametrised one
 NAMED_RULES: tuple[str, ...] = ("paper", "energy", "elbow", "energy_denoised")
-#: what ``auto`` means (issue 13 item 2 chooses it from the split study)
+#: what ``auto`` means; the high-noise split study (README, "Split heuristic choices") kept
+#: the paper's rule: no other rule was better in every cell, and one seed could not rank them
 AUTO_RULE = "paper"
 
 __all__ = [
