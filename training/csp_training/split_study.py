@@ -133,7 +133,8 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
 
     markers = {"paper": "s", "energy": "^", "elbow": "v", "energy_denoised": "*"}
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for c, rmap in rules_doc.items():
+    colours = plt.get_cmap("tab10").colors  # fixed per cell: the rule markers must not shift the cycle
+    for i, (c, rmap) in enumerate(rules_doc.items()):
         k = int(c.rsplit("_k", 1)[1])
         splits = sorted({s for s in rmap.values() if f"{c}_split{s}" in results})
         if not splits:
@@ -142,7 +143,15 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
         x, y = [s / k for s in splits], [r["success_rate"] for r in rs]
         err = [[r["success_rate"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["success_rate"] for r in rs]]
         line = ax.errorbar(
-            x, y, yerr=err, fmt="-o" if k <= 16 else "--o", ms=3, capsize=2, elinewidth=0.6, label=_label(c)
+            x,
+            y,
+            yerr=err,
+            fmt="-o" if k <= 16 else "--o",
+            color=colours[i % len(colours)],
+            ms=3,
+            capsize=2,
+            elinewidth=0.6,
+            label=_label(c),
         ).lines[0]
         for rule, m in markers.items():
             s = rmap.get(rule)
