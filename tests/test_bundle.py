@@ -258,3 +258,13 @@ def test_from_json_reads_model_version_and_extra_back():
     m.extra = {"action_names": ["vx"], "trained_on": "peg_insert"}
     back = Manifest.from_json(json.loads(json.dumps(m.to_json())))
     assert back.model_version == "v9" and back.extra == m.extra and back.schema_version == 1
+
+
+def test_a_language_table_of_integers_is_refused(tmp_path):
+    from csp_core.bundle import load_language_table
+
+    m = manifest()
+    write_manifest(tmp_path, m)
+    np.save(tmp_path / "language.npy", np.ones((1, 8), np.int64))
+    with pytest.raises(BundleError, match=r"language\.npy: expected a float array of embeddings"):
+        load_language_table(tmp_path, m)

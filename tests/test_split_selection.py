@@ -262,3 +262,28 @@ def test_parse_rule_names_and_errors():
             parse_rule(bad)
     assert select_split([4.0, 2.0, 1.0, 1.0]).rule == "paper"  # the default is the paper's rule
     assert "rule" in select_split([4.0, 2.0, 1.0, 1.0]).to_json()
+
+
+def test_rule_names_parse_to_one_canonical_form_and_refusals_say_what_is_allowed():
+    from csp_core.split_selection import parse_rule
+
+    assert parse_rule("auto") == "paper" and parse_rule(" energy_denoised ") == "energy_denoised"
+    assert parse_rule("frac:5e-1") == "frac:0.5"
+    for bad in ("frac:abc", "frac:1.5", "frac:0"):
+        with pytest.raises(ValueError, match=r"frac:F needs 0 < F < 1"):
+            parse_rule(bad)
+    with pytest.raises(ValueError) as info:
+        parse_rule("bogus")
+    assert (
+        str(info.value)
+        == "unknown split rule 'bogus': use auto, paper, energy, elbow, energy_denoised or frac:F"
+    )
+
+
+def test_the_result_names_the_rule_that_chose_and_fractions_round_to_coefficients():
+    from csp_core.split_selection import select_split
+
+    power = 1.0 / (1.0 + np.arange(16.0)) ** 3 + 1e-4
+    res = select_split(power, rule="energy_denoised")
+    assert res.rule == "energy_denoised" and res.to_json()["rule"] == "energy_denoised"
+    assert select_split(power, rule="frac:5e-1").split == 8
