@@ -219,6 +219,7 @@ def throughput(target: str, bundle: Path, clients: int, seconds: float) -> dict[
                 "rps": round(count / seconds, 1),
                 "p50_ms": med_ms(lat),
                 "p90_ms": p90_ms(lat),
+                "p99_ms": round(float(np.percentile(lat, 99)) * 1000.0, 3),
                 "mean_batch": round(float(np.mean(batch)), 2),
             }
 

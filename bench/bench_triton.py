@@ -24,7 +24,6 @@ written from that bundle): figures 1 and 2, not the failover (the script cannot 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
 import signal
@@ -46,6 +45,9 @@ from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # test support: synthetic bundles
 
 from support import FixtureConfig, build_bundle, free_port, sample_inputs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the local-engine bench's client loop
+from bench_server import throughput
 
 from csp_core.bundle import load_language_table, read_manifest
 from csp_server.triton.launcher import TritonProcess, find_install, make_stub_env
@@ -127,39 +129,6 @@ def triton_direct(url: str, bundle: Path, n: int) -> list[float]:
             out.append(time.perf_counter() - t0)
     client.close()
     return out
-
-
-def throughput(target: str, bundle: Path, clients: int, seconds: float) -> dict[str, float]:
-    """Closed-loop clients (each awaits its chunk, then sends again), one session each."""
-    msgs = [observation(bundle, session=f"client-{i}") for i in range(clients)]
-
-    async def run() -> dict[str, float]:
-        async with grpc.aio.insecure_channel(target) as ch:
-            stub = pb_grpc.PolicyServiceStub(ch)
-            count = 0
-            lat: list[float] = []
-            batch: list[int] = []
-            stop = time.perf_counter() + seconds + 0.5
-            warm_until = time.perf_counter() + 0.5
-
-            async def client(msg: pb.Observation) -> None:
-                nonlocal count
-                while (now := time.perf_counter()) < stop:
-                    r = await stub.Infer(msg)
-                    if now > warm_until:
-                        count += 1
-                        lat.append(time.perf_counter() - now)
-                        batch.append(r.timings.batch_size)
-
-            await asyncio.gather(*(client(m) for m in msgs))
-            return {
-                "rps": round(count / seconds, 1),
-                "p50_ms": pct(lat, 50),
-                "p99_ms": pct(lat, 99),
-                "mean_batch": round(float(np.mean(batch)), 2),
-            }
-
-    return asyncio.run(run())
 
 
 def failover(target: str, bundle: Path, victim: TritonProcess, how: str) -> dict[str, float]:
