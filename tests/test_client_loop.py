@@ -214,6 +214,17 @@ def test_missing_observation_is_reported_before_anything_moves():
     assert robot.n_commands == 0
 
 
+def test_unknown_instructions_are_refused_unless_the_spec_accepts_free_text():
+    spec = dataclasses.replace(fake_spec(16, HZ), instructions=("press the C key",))
+    robot = MockRobot(HZ, max_steps=10)
+    strict = ControlLoop(robot, None, spec, LoopConfig())
+    strict.check_instruction("Press the C key.")  # the server's spelling rule
+    with pytest.raises(LoopError, match="does not know the instruction 'push the C key'"):
+        strict.check_instruction("push the C key")
+    free = ControlLoop(robot, None, dataclasses.replace(spec, free_text=True), LoopConfig())
+    free.check_instruction("push the C key")  # the server embeds it
+
+
 @pytest.mark.parametrize("merge", ["replace", "crossfade", "ensemble", "spectral"])
 def test_every_merge_reaches_the_goal(merge):
     tr, _, robot, loop, _ = setup(latency=0.03, steps=60, merge=merge)

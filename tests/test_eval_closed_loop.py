@@ -141,3 +141,31 @@ def test_eval_and_the_server_accept_and_refuse_the_same_instruction_spellings(bu
         else:
             assert err.strip().splitlines()[-1].startswith("error: unknown instruction")
     assert [t for t in SPELLINGS if engine.sessions.language.normalize(t) == SPELLINGS[0]] == SPELLINGS[:2]
+
+
+def test_eval_runs_any_instruction_on_a_free_text_bundle(bundles, tmp_path, capsys):
+    """With a sentence encoder in the bundle, csp-eval --instruction takes unseen text."""
+    import shutil
+
+    from support.text_encoders import build_text_encoder
+
+    free = tmp_path / "free"
+    shutil.copytree(bundles["trained"], free)
+    manifest = json.loads((free / "manifest.json").read_text())
+    build_text_encoder(free / "language", manifest["language"]["dim"], ["reach", "red", "target"])
+    manifest["language"].update(
+        free_text=True,
+        encoder_file="language/encoder.onnx",
+        tokenizer_file="language/tokenizer.json",
+        max_tokens=16,
+    )
+    (free / "manifest.json").write_text(json.dumps(manifest))
+    text = "fly to the red thing"
+    for bundle, code in ((free, 0), (bundles["trained"], 1)):
+        argv = ["--bundle", str(bundle), "--task", "point_reach", "--episodes", "1", "--quiet"]
+        assert main([*argv, "--json", "--instruction", text]) == code
+        out, err = capsys.readouterr()
+        if code == 0:
+            assert json.loads(out.strip().splitlines()[-1])["instruction"] == text
+        else:
+            assert err.strip().splitlines()[-1].startswith("error: unknown instruction")

@@ -259,9 +259,12 @@ class ControlLoop:
         )
 
     def check_instruction(self, instruction: str) -> None:
-        """Refuse, before anything moves, an instruction the policy does not know."""
+        """Refuse, before anything moves, an instruction the policy does not know.
+
+        A policy whose spec says ``free_text`` embeds any text, so nothing is refused here.
+        """
         known = self.spec.instructions
-        if not known or not instruction:
+        if not known or not instruction or self.spec.free_text:
             return
         norm = InstructionTable.normalize  # the server's rule
         if norm(instruction) not in {norm(k) for k in known}:

@@ -7,6 +7,9 @@ A bundle is a directory::
     high.onnx          stage graph: observation + language + low coefficients -> high coefficients
     policy.onnx        fused graph: both stages + de-normalization + inverse DCT -> actions
     language.npy       (L, D) float32 embeddings of the known instructions, row i = instructions[i]
+    language/          optional, bundles of a frozen sentence encoder: encoder.onnx + tokenizer.json,
+                       named by the manifest's language section (free_text, encoder_file,
+                       tokenizer_file, max_tokens); then any instruction text can be embedded
 
 Graph I/O names are fixed here so the exporter and the server agree without importing each
 other (the server has no torch):
@@ -39,12 +42,23 @@ from csp_core.spectral import idct, merge_coefficients
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 LANGUAGE_FILE = "language.npy"
+#: Where csp-export puts a sentence encoder (``language/encoder.onnx``, ``language/tokenizer.json``).
+LANGUAGE_DIR = "language"
+TEXT_ENCODER_FILE = "encoder.onnx"
+TOKENIZER_FILE = "tokenizer.json"
+#: The manifest ``language`` fields that a free-text bundle must have.
+FREE_TEXT_FIELDS = ("encoder_file", "tokenizer_file", "max_tokens")
 
 __all__ = [
+    "FREE_TEXT_FIELDS",
+    "LANGUAGE_DIR",
     "SCHEMA_VERSION",
+    "TEXT_ENCODER_FILE",
+    "TOKENIZER_FILE",
     "BundleError",
     "Manifest",
     "load_language_table",
+    "load_text_encoder",
     "read_manifest",
     "write_manifest",
 ]
@@ -66,7 +80,7 @@ class Manifest:
     control_hz: float
     observation: list[ObservationField]
     normalization: dict[str, Any]  # coeff_mean/coeff_std (K, S); gripper_mean/gripper_std (G,); obs stats
-    language: dict[str, Any]  # encoder, dim, instructions (list[str]), file
+    language: dict[str, Any]  # encoder, dim, instructions (list[str]), file[, free_text fields]
     graphs: dict[str, str]  # role ("fused", "low", "high") -> file name
     model_version: str = "0"
     schema_version: int = SCHEMA_VERSION
@@ -80,6 +94,11 @@ class Manifest:
     @property
     def instructions(self) -> list[str]:
         return list(self.language.get("instructions", []))
+
+    @property
+    def free_text(self) -> bool:
+        """The bundle ships its sentence encoder: instructions outside the list are embedded."""
+        return bool(self.language.get("free_text", False))
 
     @property
     def has_stages(self) -> bool:
@@ -102,6 +121,7 @@ class Manifest:
             model_version=self.model_version,
             coarse_available=self.has_stages,
             max_batch=max_batch,
+            free_text=self.free_text,
             action_names=tuple(str(n) for n in names) if isinstance(names, list) else (),
         )
 
@@ -162,6 +182,24 @@ class Manifest:
             )
         if not self.graphs:
             raise BundleError(f"{where}: no graphs listed")
+        if self.free_text:
+            for key in FREE_TEXT_FIELDS:
+                if key not in self.language:
+                    raise BundleError(f"{where}: language.free_text is set but language.{key} is missing")
+            for key in ("encoder_file", "tokenizer_file"):
+                name = self.language[key]
+                if (
+                    not isinstance(name, str)
+                    or not name
+                    or Path(name).is_absolute()
+                    or ".." in Path(name).parts
+                ):
+                    raise BundleError(
+                        f"{where}: language.{key} must be a path inside the bundle, got {name!r}"
+                    )
+            n = self.language["max_tokens"]
+            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+                raise BundleError(f"{where}: language.max_tokens must be an integer >= 1, got {n!r}")
 
     # -- decoding -------------------------------------------------------------------------
     def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:
@@ -203,6 +241,10 @@ def read_manifest(bundle_dir: str | os.PathLike[str]) -> Manifest:
     for role, name in m.graphs.items():
         if not (root / name).is_file():
             raise BundleError(f"{root}: graph {role!r} file {name!r} is missing")
+    if m.free_text:
+        for key in ("encoder_file", "tokenizer_file"):
+            if not (root / m.language[key]).is_file():
+                raise BundleError(f"{root}: language.{key} {m.language[key]!r} is missing")
     return m
 
 
@@ -220,6 +262,30 @@ def load_language_table(bundle_dir: str | os.PathLike[str], manifest: Manifest) 
     if table.ndim != 2 or table.shape[0] != len(manifest.instructions):
         raise BundleError(f"{path}: expected ({len(manifest.instructions)}, D) embeddings, got {table.shape}")
     return table.astype(np.float32, copy=False)
+
+
+def load_text_encoder(
+    bundle_dir: str | os.PathLike[str], manifest: Manifest, *, threads: int = 0, cache_size: int = 1024
+) -> Any:
+    """The bundle's :class:`csp_core.text_encoder.TextEncoder`, or ``None`` without ``free_text``.
+
+    Reads the tokenizer now (needs the ``tokenizers`` package); the onnxruntime session
+    opens at the encoder's ``open()`` or first use. Bad files are a :class:`BundleError`.
+    """
+    if not manifest.free_text:
+        return None
+    from csp_core.text_encoder import TextEncoder
+
+    root = Path(bundle_dir)
+    lang = manifest.language
+    return TextEncoder(
+        root / lang["encoder_file"],
+        root / lang["tokenizer_file"],
+        max_tokens=int(lang["max_tokens"]),
+        dim=int(lang["dim"]) if "dim" in lang else None,
+        cache_size=cache_size,
+        threads=threads,
+    )
 
 
 def write_manifest(bundle_dir: str | os.PathLike[str], manifest: Manifest) -> Path:

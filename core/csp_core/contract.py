@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -114,6 +114,7 @@ class PolicySpec:
     coarse_available: bool = False
     max_batch: int = 0
     action_names: tuple[str, ...] = ()
+    free_text: bool = False  # instructions outside ``instructions`` are embedded, not refused
 
     def __post_init__(self) -> None:
         for name in ("spectral_dims", "gripper_dims", "observation", "instructions", "action_names"):
@@ -186,16 +187,22 @@ class InstructionError(ValueError):
 
 @dataclass
 class InstructionTable:
-    """Instruction text -> row of the bundle's language table: the one lookup rule.
+    """Instruction text -> the policy's language embedding: the one lookup rule.
 
     Lookup is on a normalized form (case, surrounding and repeated whitespace, a trailing
     full stop), so ``"Press the C key."`` finds ``"press the C key"`` wherever a policy is
     run: the server, ``csp-eval`` and library users accept and refuse the same spellings.
     Results are cached per raw string (bounded) because robots send the same text each tick.
+
+    A known instruction is always its table row. ``encoder`` (a bundle's sentence encoder,
+    :class:`csp_core.text_encoder.TextEncoder`) embeds any other text; without one, unknown
+    text is an :class:`InstructionError`, as for policies trained on learned embeddings,
+    whose rows mean nothing outside the training set.
     """
 
     instructions: Sequence[str]
     table: np.ndarray
+    encoder: Callable[[str], np.ndarray] | None = None
     _index: dict[str, int] = field(init=False, repr=False)
     _cache: dict[str, int] = field(init=False, repr=False)
 
@@ -213,40 +220,59 @@ class InstructionTable:
             self._index.setdefault(self.normalize(text), i)
         self._cache = {}
 
+    @property
+    def free_text(self) -> bool:
+        """Whether text outside :attr:`instructions` is accepted (the spec's ``free_text``)."""
+        return self.encoder is not None
+
     @staticmethod
     def normalize(text: str) -> str:
         return " ".join(text.strip().rstrip(".").lower().split())
 
+    def known(self, text: str) -> int | None:
+        """Row of ``text`` when it is one of the table's instructions, else ``None``."""
+        i = self._cache.get(text)
+        if i is None:
+            i = self._index.get(self.normalize(text))
+            if i is not None and len(self._cache) < self.CACHE_SIZE:
+                self._cache[text] = i
+        return i
+
     def index(self, text: str | None) -> int:
-        """Row of ``text``; ``None`` or ``""`` is allowed only when there is one instruction."""
+        """Row of ``text``; ``None`` or ``""`` is allowed only when there is one instruction.
+
+        Only table instructions have a row: free text is refused here even when an encoder
+        is present (use :meth:`embed`).
+        """
         if not text:
             if len(self.instructions) == 1:
                 return 0
             raise InstructionError(
                 f"required: this policy knows {len(self.instructions)} ({self.instructions})"
             )
-        i = self._cache.get(text)
+        i = self.known(text)
         if i is None:
-            i = self._index.get(self.normalize(text))
-            if i is None:
-                shown = text if len(text) <= 200 else text[:200] + f"... ({len(text)} characters)"
-                raise InstructionError(
-                    f"unknown instruction {shown!r}; this policy knows {self.instructions}"
-                )
-            if len(self._cache) < self.CACHE_SIZE:
-                self._cache[text] = i
+            shown = text if len(text) <= 200 else text[:200] + f"... ({len(text)} characters)"
+            raise InstructionError(f"unknown instruction {shown!r}; this policy knows {self.instructions}")
         return i
 
     def embed(self, text: str | None) -> np.ndarray:
-        """The ``(D,)`` embedding of one instruction (read-only view of the table)."""
+        """The ``(D,)`` embedding of one instruction (read-only: a table row or a cached vector)."""
+        if text and self.encoder is not None:
+            i = self.known(text)
+            return self.table[i] if i is not None else self.encoder(text)
         return self.table[self.index(text)]
 
     def embed_batch(self, texts: str | Iterable[str | None] | None, batch: int) -> np.ndarray:
         """``(batch, D)`` embeddings: one text for every row, or one per row."""
         if texts is None or isinstance(texts, str):
+            if self.encoder is not None and texts and self.known(texts) is None:
+                return np.repeat(self.encoder(texts)[None], batch, axis=0)
             rows = [self.index(texts)] * batch
-        else:
-            rows = [self.index(t) for t in texts]
-            if len(rows) != batch:
-                raise InstructionError(f"{len(rows)} instructions for a batch of {batch}")
-        return self.table[rows]
+            return self.table[rows]
+        texts = list(texts)
+        if len(texts) != batch:
+            raise InstructionError(f"{len(texts)} instructions for a batch of {batch}")
+        if self.encoder is None:
+            return self.table[[self.index(t) for t in texts]]
+        return np.stack([self.embed(t) for t in texts])

@@ -28,7 +28,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from csp_core.bundle import BundleError, Manifest, load_language_table, read_manifest
+from csp_core.bundle import BundleError, Manifest, load_language_table, load_text_encoder, read_manifest
 from csp_core.contract import InstructionTable, ObservationField, PolicySpec
 from csp_core.spectral import idct, merge_coefficients
 
@@ -113,7 +113,12 @@ class BundleRuntime:
         self.root = Path(bundle_dir)
         self.manifest: Manifest = read_manifest(self.root)
         m = self.manifest
-        self.instructions = InstructionTable(m.instructions, load_language_table(self.root, m))
+        n = threads if threads is not None else int(os.environ.get("CSP_ORT_THREADS", "0"))
+        # free-text bundles: known instructions stay table rows, other text goes to the encoder
+        self.text_encoder = load_text_encoder(self.root, m, threads=n)
+        self.instructions = InstructionTable(
+            m.instructions, load_language_table(self.root, m), encoder=self.text_encoder
+        )
         if graph is None:
             roles = [r for r in ("fused", "low", "high") if r in m.graphs]
             if "fused" not in roles and not m.has_stages:
@@ -131,7 +136,6 @@ class BundleRuntime:
         self._roles_wanted = roles
         self.fields: list[ObservationField] = list(m.observation)
         self.feed_names = [f"obs.{f.key}" for f in self.fields]
-        n = threads if threads is not None else int(os.environ.get("CSP_ORT_THREADS", "0"))
         self._factory = backend or _onnxruntime_factory(n)
         self.backend: ComputeBackend | None = None
         self.roles: frozenset[str] = frozenset()
@@ -156,6 +160,8 @@ class BundleRuntime:
         """
         if self.backend is not None:
             return
+        if self.text_encoder is not None:
+            self.text_encoder.open()
         backend = self._factory(self.root, self.manifest, self._roles_wanted)
         self.roles = frozenset(backend.roles())
         self.backend = backend
@@ -172,7 +178,11 @@ class BundleRuntime:
 
     def spec(self, max_batch: int = 0) -> PolicySpec:
         """The spec a server announces; coarse chunks only when the stage graphs are open."""
-        return replace(self.manifest.spec(max_batch), coarse_available=self.has_stages)
+        return replace(
+            self.manifest.spec(max_batch),
+            coarse_available=self.has_stages,
+            free_text=self.instructions.free_text,
+        )
 
     def _check_io(self) -> None:
         assert self.backend is not None
@@ -326,6 +336,8 @@ class BundleRuntime:
         return self.backend
 
     def close(self) -> None:
+        if self.text_encoder is not None:
+            self.text_encoder.close()
         if self.backend is not None:
             self.backend.close()
             self.backend = None

@@ -429,6 +429,7 @@ def spec_to_proto(spec: PolicySpec) -> pb.PolicySpec:
         coarse_available=spec.coarse_available,
         max_batch=spec.max_batch,
         action_names=spec.action_names,
+        free_text=spec.free_text,
     )
 
 
@@ -461,6 +462,7 @@ def spec_from_proto(msg: pb.PolicySpec) -> PolicySpec:
             coarse_available=bool(msg.coarse_available),
             max_batch=int(msg.max_batch),
             action_names=tuple(msg.action_names),
+            free_text=bool(msg.free_text),
         )
     except ValueError as exc:
         raise CodecError("spec", str(exc)) from None

@@ -1,9 +1,11 @@
 """Per-session state (last instruction, last tick) and the active-session estimate.
 
 Memory is bounded by construction, because session ids and instructions come from the
-network: a request is validated (id length, instruction length, known instruction) before
-any state is created for it, and at most ``max_sessions`` sessions are kept, least recently
-used evicted first. A flood of distinct or oversized ids therefore costs a bounded amount.
+network: a request is validated (id length, instruction length, an instruction the policy
+knows or, for a free-text bundle, one its sentence encoder embeds; those embeddings are
+cached and bounded by the encoder) before any state is created for it, and at most
+``max_sessions`` sessions are kept, least recently used evicted first. A flood of distinct
+or oversized ids therefore costs a bounded amount.
 """
 
 from __future__ import annotations

@@ -23,7 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from csp_core.bundle import LANGUAGE_FILE, Manifest, write_manifest
+from csp_core.bundle import (
+    LANGUAGE_DIR,
+    LANGUAGE_FILE,
+    TEXT_ENCODER_FILE,
+    TOKENIZER_FILE,
+    Manifest,
+    write_manifest,
+)
 from csp_core.contract import ObservationField
 from csp_core.spectral import dct_basis
 
@@ -47,6 +54,8 @@ class FixtureConfig:
     model_version: str = "fixture-1"
     seed: int = 0
     graphs: tuple[str, ...] = ("fused", "low", "high")  # which graph files to write
+    free_text: bool = False  # ship a tiny sentence encoder (tests/support/text_encoders.py)
+    max_tokens: int = 16
 
 
 def build_bundle(out: str | Path, cfg: FixtureConfig | None = None) -> Manifest:
@@ -248,6 +257,17 @@ def build_bundle(out: str | Path, cfg: FixtureConfig | None = None) -> Manifest:
         model_version=cfg.model_version,
         extra={"fixture": True, "action_names": [*(f"a{i}" for i in spectral), "gripper"]},
     )
+    if cfg.free_text:
+        from support.text_encoders import build_text_encoder
+
+        words = [w for text in cfg.instructions for w in text.split()]
+        build_text_encoder(root / LANGUAGE_DIR, cfg.lang_dim, words, seed=cfg.seed, max_tokens=cfg.max_tokens)
+        manifest.language.update(
+            free_text=True,
+            encoder_file=f"{LANGUAGE_DIR}/{TEXT_ENCODER_FILE}",
+            tokenizer_file=f"{LANGUAGE_DIR}/{TOKENIZER_FILE}",
+            max_tokens=cfg.max_tokens,
+        )
     write_manifest(root, manifest)
     return manifest
 

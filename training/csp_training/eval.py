@@ -216,10 +216,12 @@ def evaluate(
     factory = env_factory or make_env
     env = factory(task, variant, m.control_hz, cameras, size)
     if instruction is not None:
-        policy.instructions.index(instruction)  # refused here exactly as the server refuses it
+        # accepted (a table row, or the bundle's encoder for free text) or refused here
+        # exactly as the server would
+        policy.instructions.embed(instruction)
     else:
         try:
-            policy.instructions.index(env.instruction)
+            policy.instructions.embed(env.instruction)
             instruction = env.instruction
         except InstructionError:
             if len(m.instructions) != 1:

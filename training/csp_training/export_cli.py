@@ -19,6 +19,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="bundle directory")
     p.add_argument("--opset", type=int, default=20, help="ONNX opset (default 20)")
     p.add_argument("--int8", action="store_true", help="also write a dynamically int8-quantised fused graph")
+    p.add_argument(
+        "--free-text",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="ship the sentence encoder so the bundle embeds unseen instructions (auto: when the"
+        " checkpoint used MiniLM and the 'lang' extra is installed; on: require it; off: never)",
+    )
     add_common_flags(p)
     return p
 
@@ -31,7 +38,9 @@ def _handler(args: argparse.Namespace) -> int:
     if not 17 <= args.opset <= 23:
         raise UsageError(f"--opset must be between 17 and 23, got {args.opset}")
     try:
-        res = export_bundle(args.checkpoint, args.out, opset=args.opset, int8=args.int8)
+        res = export_bundle(
+            args.checkpoint, args.out, opset=args.opset, int8=args.int8, free_text=args.free_text
+        )
     except (CheckpointError, ExportError, BundleError) as exc:
         raise CliError(str(exc)) from None
     human = f"bundle {res.bundle}: {', '.join(res.files)} (parity max abs err {res.parity_max_abs_err:.2e})"
