@@ -250,3 +250,31 @@ def test_render_shapes() -> None:
         if "AssertionError" not in proc.stderr and any(e in proc.stderr for e in gl_errors):
             pytest.skip(f"offscreen OpenGL unavailable: {proc.stderr.strip().splitlines()[-1:]}")
         pytest.fail(proc.stderr)
+
+
+def test_stack_thin_observes_the_yaw_offsets_modulo_the_blocks_symmetry() -> None:
+    """The square blocks look the same every 90 deg, and what the task turns on is the yaw of
+    the thin block relative to the gripper (to grasp) and to the base (to place). The object
+    vector ends with those offsets as (sin 4d, cos 4d) and the thin-to-gripper position: a
+    quarter turn of a block changes nothing, a small turn shows up with its sign."""
+    import mujoco
+
+    env = PandaEnv("stack_thin")
+    env.reset(3)
+    task, sim = env.task, env.task.s
+
+    def observe_with_thin_yaw(yaw: float) -> np.ndarray:
+        sim.data.qpos[task.thin_qadr + 3 : task.thin_qadr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_forward(sim.model, sim.data)
+        return env.observe()["object"]
+
+    base = observe_with_thin_yaw(0.1)
+    assert base.shape == (task.object_dim,) == (24,)
+    np.testing.assert_allclose(base[17:20], base[0:3] - env.observe()["robot0_eef_pos"], atol=1e-9)
+    quarter = observe_with_thin_yaw(0.1 + np.pi / 2)
+    np.testing.assert_allclose(quarter[-4:], base[-4:], atol=1e-9)  # symmetric: same offsets
+    turned = observe_with_thin_yaw(0.15)  # thin block turned +0.05 rad
+    sin_base_minus_thin, sin_thin_minus_gripper = turned[-4], turned[-2]
+    assert sin_base_minus_thin < base[-4] and sin_thin_minus_gripper > base[-2]
+    np.testing.assert_allclose(turned[-4:] ** 2 @ np.ones(4), 2.0)  # two unit (sin, cos) pairs
+    env.close()

@@ -98,3 +98,23 @@ def test_bad_inputs_are_named(tmp_path, syn7):
         w.commit()
     with pytest.raises(DatasetError, match=r"nan\.hdf5: demo_0/actions has NaN or inf \(first at step 5\)"):
         load_demos([bad], KEYS)
+
+
+def test_a_barely_moving_state_feature_is_not_blown_up_into_an_episode_id():
+    """A resting block's height varies by micrometres between demos (settling noise). Scaled
+    by its own std it would become a unit-variance feature that identifies each episode, and
+    sit ~10 stds away at run time: its scale is floored at 1e-3 instead. Features that really
+    move keep their own std."""
+    rng = np.random.default_rng(0)
+    moving = rng.normal(0.5, 0.05, size=(400, 1))
+    settled = 0.015 + rng.normal(0.0, 1e-5, size=(400, 1))  # ~10 um of settling noise
+    constant = np.full((400, 1), 0.04)
+    state = np.concatenate([moving, settled, constant], axis=1)
+    chunks = rng.normal(size=(400, 4, 2))
+    norm = compute_normalization(state, chunks, [0])
+    assert norm.state_std[0] == pytest.approx(state[:, 0].std())
+    assert norm.state_std[1] == pytest.approx(1e-3) and norm.state_std[2] == pytest.approx(1e-3)
+    scaled = (state - norm.state_mean) / norm.state_std
+    assert np.abs(scaled[:, 1]).max() < 0.1  # the noise stays near zero, not +-3
+    nudged = (np.array([0.5, 0.016, 0.04]) - norm.state_mean) / norm.state_std  # the block moved 1 mm
+    assert 0.5 < abs(nudged[1]) < 2.0

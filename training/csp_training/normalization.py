@@ -35,6 +35,24 @@ def _safe_std(std: np.ndarray) -> np.ndarray:
     return np.where(std < _EPS, 1.0, std)
 
 
+STATE_STD_FLOOR = 1e-3
+
+
+def _state_std(std: np.ndarray, floor: float = STATE_STD_FLOOR) -> np.ndarray:
+    """Per-feature state scale, never below ``floor`` (in the feature's own units).
+
+    A feature that barely moves across the demonstrations (a resting block's height or tilt,
+    settled to within micrometres; a gripper that never opens) would be divided by a std of
+    ~1e-5 and become a unit-variance feature made of nothing but settling noise. That noise
+    differs per episode, so it is an episode identifier: the network memorises each demo's
+    actions through it instead of learning the task (measured on stack_thin: held-out yaw R^2
+    0.05, the block's yaw never matched), and at run time the same feature sits many "stds"
+    away whenever the object is nudged. Flooring the scale at 1e-3 (1 mm, 1 mrad, 0.001 of a
+    unit quaternion) keeps such features near zero unless they really move.
+    """
+    return np.maximum(np.asarray(std, dtype=np.float64), floor)
+
+
 @dataclass
 class Normalization:
     state_mean: np.ndarray  # (F,)
@@ -123,7 +141,7 @@ def compute_normalization(
         c_mean = c_std = np.zeros((a.shape[1], 0))
     return Normalization(
         state_mean=st.mean(axis=0) if st.shape[1] else np.zeros(0),
-        state_std=_safe_std(st.std(axis=0)) if st.shape[1] else np.zeros(0),
+        state_std=_state_std(st.std(axis=0)) if st.shape[1] else np.zeros(0),
         coeff_mean=c_mean,
         coeff_std=c_std,
         gripper_mean=flat[:, gripper].mean(axis=0),

@@ -58,7 +58,10 @@ class StackThinTask(Task):
     name = "stack_thin"
     variants = {"default": "put the thin red block on top of the blue block"}  # noqa: RUF012
     max_steps = 400
-    object_dim = 17  # thin pos (3) quat xyzw (4), base pos (3) quat xyzw (4), thin - base (3)
+    # thin pos (3) quat xyzw (4), base pos (3) quat xyzw (4), thin - base (3), thin - gripper (3),
+    # then the two yaw offsets the task turns on, mod 90 deg, as (sin 4d, cos 4d): base - thin,
+    # thin - gripper.
+    object_dim = 24
 
     def build(self, spec: mujoco.MjSpec, robot: RobotSpec) -> None:
         add_material(spec, "block_red", (0.85, 0.15, 0.12, 1.0))
@@ -160,8 +163,24 @@ class StackThinTask(Task):
         return float(np.linalg.norm(d.xpos[self.thin_body][:2] - d.xpos[self.base_body][:2]))
 
     def observe_object(self) -> np.ndarray:
+        """Poses of both blocks, their offset, and the yaw offsets that decide the task.
+
+        Both blocks are square, so what matters is yaw modulo 90 deg, and a quaternion does not
+        show that symmetry: the rotation the expert commands (turn the gripper to the nearest
+        of the thin block's four grasp yaws, later the block to the nearest of the base's) is a
+        sawtooth of the quaternion components with one sample per demonstration. Trained on
+        100 demos, every method memorised it (held-out R^2 of the yaw command 0.05) and closed
+        on the block misaligned. The offsets as ``(sin 4d, cos 4d)`` are continuous and
+        symmetric; with them the held-out R^2 is 0.87 (the relative yaws are what help: the
+        blocks' own yaws encoded the same way left it at 0.05). ``thin - gripper`` does for the
+        grasp what ``thin - base`` does for the placement: without it the policies stopped 7 cm
+        short of the block and closed on nothing.
+        """
         d = self.s.data
         p_t, p_b = d.xpos[self.thin_body], d.xpos[self.base_body]
+        r_t, r_b = d.xmat[self.thin_body].reshape(3, 3), d.xmat[self.base_body].reshape(3, 3)
+        yaw_t = body_yaw(r_t)
+        offsets = np.array([body_yaw(r_b) - yaw_t, yaw_t - gripper_yaw(self.s.eef_mat)])
         return np.concatenate(
             [
                 p_t,
@@ -169,6 +188,8 @@ class StackThinTask(Task):
                 p_b,
                 wxyz_to_xyzw(d.xquat[self.base_body]),
                 p_t - p_b,
+                p_t - self.s.eef_pos,
+                np.stack([np.sin(4.0 * offsets), np.cos(4.0 * offsets)], axis=1).reshape(-1),
             ]
         )
 
