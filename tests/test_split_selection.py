@@ -287,3 +287,31 @@ def test_the_result_names_the_rule_that_chose_and_fractions_round_to_coefficient
     res = select_split(power, rule="energy_denoised")
     assert res.rule == "energy_denoised" and res.to_json()["rule"] == "energy_denoised"
     assert select_split(power, rule="frac:5e-1").split == 8
+
+
+def test_denoised_cutoff_ignores_coefficients_below_the_floor():
+    """Coefficients under the noise floor count as zero, not as negative energy that would
+    cancel the band: [5, 5, 0, 0 | 3, 3] has floor 3 and a clean band of two equal
+    coefficients, so 90% of the clean energy needs both."""
+    r = select_split(np.array([5.0, 5.0, 0.0, 0.0, 3.0, 3.0]), rule="energy_denoised", noise_top=2)
+    assert (r.noise_floor, r.denoised_cutoff, r.split) == (3.0, 2, 2)
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-4, 1.0, 1e6])
+def test_denoised_cutoff_does_not_depend_on_the_units_of_the_actions(scale):
+    """Metres or millimetres, radians or degrees: scaling the spectrum changes no rule."""
+    p = np.array([4.0, 2.0, 1.0, 0.5, 0.1, 0.1, 0.1, 0.1])
+    ref = select_split(p, rule="energy_denoised")
+    r = select_split(scale * p, rule="energy_denoised")
+    assert (r.denoised_cutoff, r.energy_cutoff, r.elbow) == (
+        ref.denoised_cutoff,
+        ref.energy_cutoff,
+        ref.elbow,
+    )
+    assert ref.denoised_cutoff == 3  # clean [3.9, 1.9, 0.9, 0.4]: 94% in three
+
+
+def test_denoised_cutoff_stops_where_the_clean_energy_reaches_alpha_exactly():
+    """[9, 1, 0, ...] with a zero floor: the first coefficient holds exactly 90%, enough."""
+    r = select_split(np.array([9.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), rule="energy_denoised", alpha=0.9)
+    assert (r.noise_floor, r.denoised_cutoff) == (0.0, 1)
