@@ -84,3 +84,23 @@ def test_markdown_table_reports_seed_means_and_marks_significant_differences():
     assert "*" not in no_hier.split("|")[3]  # the same success rate is not
     low = next(line for line in md.splitlines() if line.startswith("| csp |")).split("|")[2]
     assert low.strip().startswith("75 [") and low.strip().endswith("(n=1)")  # one seed: said so
+
+
+def test_a_task_keeps_its_own_budget_unless_the_flags_override_it():
+    from csp_training.paper_table import SCALES, task_budget
+
+    cpu = SCALES["cpu"]
+    assert task_budget(cpu, "peg_insert", None, None) == (100, None)  # the config's steps
+    assert task_budget(cpu, "stack_thin", None, None) == (200, 6000)
+    assert task_budget(cpu, "stack_thin", 50, 1000) == (50, 1000)
+    assert task_budget(SCALES["paper"], "stack_thin", None, None) == (200, 50_000)
+
+
+def test_markdown_table_states_each_tasks_demos_and_steps():
+    rec = {"noise": "low", "chunk": 16, "episodes": 2, "method": "csp", "seed": 0, "outcomes": [1, 0]}
+    rows = [
+        {**rec, "task": "peg_insert", "demos": 100, "steps": 2000, "successes": 1},
+        {**rec, "task": "stack_thin", "demos": 200, "steps": 6000, "successes": 1},
+    ]
+    md = markdown_table(rows)
+    assert "Demos and training steps per task: peg_insert 100 / 2000, stack_thin 200 / 6000." in md

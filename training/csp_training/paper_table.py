@@ -5,13 +5,17 @@ method x chunk length x seed it trains (:func:`csp_training.trainer.train`), exp
 bundle and evaluates it closed-loop through onnxruntime (:func:`csp_training.eval.evaluate`).
 Each finished cell is a JSON file under ``OUT/results/``, so an interrupted sweep continues
 where it stopped; ``OUT/table.md`` (success % with 95% Wilson intervals) and
-``OUT/results.jsonl`` are rewritten after every cell.
+``OUT/results.jsonl`` are rewritten after every cell; the table gives each cell's mean over
+the training seeds with a bootstrap interval and each baseline's paired difference from csp.
 
     python -m csp_training.paper_table --out paper_table            # CPU: minutes per cell
     python -m csp_training.paper_table --out paper_table --scale paper   # GPU host, paper config
 
 ``--scale cpu`` uses ``configs/table_cpu.json`` (a model that trains in a few minutes on 2
-CPU cores); ``--scale paper`` the paper's hyperparameters, more demos and steps.
+CPU cores); ``--scale paper`` the paper's hyperparameters, more demos and steps. A scale may
+give a task its own demos and steps (``per_task``): at CPU scale stack_thin, five phases where
+the others have one or two, gets 200 demos and 6000 steps (README, "stack_thin: why nothing
+learned it"); the same for every method, and ``--demos`` / ``--steps`` override it.
 """
 
 from __future__ import annotations
@@ -31,9 +35,26 @@ from csp_training.config import CONFIG_DIR
 from csp_training.eval import evaluate
 
 SCALES: dict[str, dict[str, Any]] = {
-    "cpu": {"config": str(CONFIG_DIR / "table_cpu.json"), "demos": 100, "steps": None},
+    "cpu": {
+        "config": str(CONFIG_DIR / "table_cpu.json"),
+        "demos": 100,
+        "steps": None,
+        "per_task": {"stack_thin": {"demos": 200, "steps": 6000}},
+    },
     "paper": {"config": "paper", "demos": 200, "steps": 50_000},
 }
+
+
+def task_budget(
+    scale: dict[str, Any], task: str, demos: int | None, steps: int | None
+) -> tuple[int, int | None]:
+    """Demos and steps of one task: the flags, else the scale's entry for the task, else its default."""
+    own = scale.get("per_task", {}).get(task, {})
+    return (
+        demos or own.get("demos") or scale["demos"],
+        steps or own.get("steps") or scale["steps"],
+    )
+
 
 __all__ = ["main", "markdown_table"]
 
@@ -155,6 +176,11 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
         f"Evaluation episodes per cell and seed: {eps} (the same evaluation seeds for every method);"
         f" training seeds: {seeds}."
     )
+    budgets = sorted({(r["task"], r["demos"], r["steps"]) for r in results if "demos" in r and "steps" in r})
+    if budgets:
+        lines.append(
+            "Demos and training steps per task: " + ", ".join(f"{t} {d} / {s}" for t, d, s in budgets) + "."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -176,15 +202,14 @@ def _handler(args: argparse.Namespace) -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     if any(n not in ("none", "low", "high") for n in noises):
         raise UsageError(f"--noise takes none,low,high, got {args.noise}")
-    demos = args.demos or scale["demos"]
     config = args.config or scale["config"]
-    steps = args.steps or scale["steps"]
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     total = len(tasks) * len(noises) * len(methods) * len(chunks) * len(seeds)
     done = 0
     for task in tasks:
         for noise in noises:
+            demos, steps = task_budget(scale, task, args.demos, args.steps)
             data = out / "data" / f"{task}_{noise}.hdf5"
             _record(task, noise, demos, args.data_seed, data, args.quiet)
             for k in chunks:
@@ -219,6 +244,8 @@ def _handler(args: argparse.Namespace) -> int:
                             "method": method,
                             "chunk": k,
                             "seed": seed,
+                            "demos": demos,
+                            "steps": tr.get("steps", steps),
                             "split": tr.get("split"),
                             "final_loss": tr.get("final_loss"),
                             "val_loss": tr.get("val_loss"),
