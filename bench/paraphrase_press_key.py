@@ -16,6 +16,7 @@ without the encoder refuses every paraphrase, which is reported as such (no epis
 Prints a table: success % with a 95% Wilson interval per condition and key, and pooled.
 
     python bench/paraphrase_press_key.py --bundle BUNDLE [--episodes 50] [--json out.json]
+    python bench/paraphrase_press_key.py --bundle BUNDLE --report out.json   # tables again
 """
 
 from __future__ import annotations
@@ -43,6 +44,31 @@ def _cell(successes: int, n: int) -> str:
     return f"{successes}/{n} = {100 * successes / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}]"
 
 
+def print_tables(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The per-condition table and the pooled one (markdown, on stdout); returns the pooled counts."""
+    print("\n| key | condition | instruction | success [95% CI] | cos to original | nearest row |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        if "refused" in r:
+            print(f"| {r['key']} | {r['condition']} | {r['instruction']} | refused | | |")
+            continue
+        print(
+            f"| {r['key']} | {r['condition']} | {r['instruction']} | {_cell(r['successes'], r['episodes'])}"
+            f" | {r['cosine_to_original']:.3f} | {r['nearest_original']} |"
+        )
+    print("\n| condition (pooled over keys) | success [95% CI] | refused texts | nearest row is the key's |")
+    print("|---|---|---|---|")
+    pooled: dict[str, Any] = {}
+    for kind in ("original", "paraphrase", "other key"):
+        ran = [r for r in rows if r["condition"] == kind and "refused" not in r]
+        refused = sum(1 for r in rows if r["condition"] == kind and "refused" in r)
+        s, n = sum(r["successes"] for r in ran), sum(r["episodes"] for r in ran)
+        own = sum(1 for r in ran if r["nearest_original"] == r["key"])
+        pooled[kind] = {"successes": s, "episodes": n, "refused": refused, "nearest_is_own_key": own}
+        print(f"| {kind} | {_cell(s, n) if n else 'n/a'} | {refused} | {own}/{len(ran)} |")
+    return pooled
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bundle", required=True)
@@ -51,7 +77,13 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=100_000, help="episode i of every condition uses seed + i")
     p.add_argument("--keys", default="ABCDEFGH")
     p.add_argument("--json", type=Path, default=None, help="write every result here")
+    p.add_argument(
+        "--report", type=Path, default=None, help="print the tables of a saved --json run, run nothing"
+    )
     args = p.parse_args()
+    if args.report:
+        print_tables(json.loads(args.report.read_text())["rows"])
+        return 0
     spec = json.loads(args.paraphrases.read_text())
     task, originals, paraphrases = spec["task"], spec["original"], spec["paraphrases"]
     keys = [k for k in args.keys if k in originals]
@@ -91,25 +123,7 @@ def main() -> int:
             print(f"  {k} {kind:10s} {text!r}: {_cell(res.successes, res.episodes)}", file=sys.stderr)
     seconds = time.perf_counter() - t0
 
-    print("\n| key | condition | instruction | success [95% CI] | cos to original | nearest row |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        if "refused" in r:
-            print(f"| {r['key']} | {r['condition']} | {r['instruction']} | refused | | |")
-            continue
-        print(
-            f"| {r['key']} | {r['condition']} | {r['instruction']} | {_cell(r['successes'], r['episodes'])}"
-            f" | {r['cosine_to_original']:.3f} | {r['nearest_original']} |"
-        )
-    print("\n| condition (pooled over keys) | success [95% CI] | refused texts |")
-    print("|---|---|---|")
-    pooled: dict[str, Any] = {}
-    for kind in ("original", "paraphrase", "other key"):
-        ran = [r for r in rows if r["condition"] == kind and "refused" not in r]
-        refused = sum(1 for r in rows if r["condition"] == kind and "refused" in r)
-        s, n = sum(r["successes"] for r in ran), sum(r["episodes"] for r in ran)
-        pooled[kind] = {"successes": s, "episodes": n, "refused": refused}
-        print(f"| {kind} | {_cell(s, n) if n else 'n/a'} | {refused} |")
+    pooled = print_tables(rows)
     if args.json:
         args.json.write_text(
             json.dumps(
