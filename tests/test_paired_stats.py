@@ -104,3 +104,13 @@ def test_markdown_table_states_each_tasks_demos_and_steps():
     ]
     md = markdown_table(rows)
     assert "Demos and training steps per task: peg_insert 100 / 2000, stack_thin 200 / 6000." in md
+
+
+def test_a_cell_where_everything_succeeded_is_not_called_certain():
+    """150 successes out of 150 are not proof of 100%: the interval keeps Wilson's width."""
+    c = cell_stats([[1] * 50] * 3)
+    assert c.mean == 1.0 and c.hi == 1.0 and 0.96 < c.lo < 0.985
+    z = cell_stats([[0] * 50] * 3)
+    assert z.lo == 0.0 and 0.015 < z.hi < 0.04
+    mixed = cell_stats(outcomes(0.5, 3, 50, 1))  # the bootstrap, already wider, is kept
+    assert mixed.hi - mixed.lo > 0.15

@@ -10,6 +10,11 @@ initial state for every method and training seed), so a baseline's difference fr
 *paired* by episode: the bootstrap resamples episode indices once and applies them to both
 methods, which removes the variance of easy and hard initial states from the difference.
 A difference is called significant when its 95% interval excludes zero.
+
+A cell where every episode of every seed has the same outcome (all 50 x 3 succeed) gives a
+bootstrap interval of one point, which would claim certainty that 150 trials cannot give. A
+cell's interval is therefore never narrower than the Wilson interval of its pooled episodes
+(which knows the binomial limits but not the seeds): the union of the two.
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from csp_training.eval import wilson_interval
 
 __all__ = ["CellStats", "DiffStats", "cell_stats", "paired_difference"]
 
@@ -68,7 +75,8 @@ def _boot_means(m: np.ndarray, seed_idx: np.ndarray, ep_idx: np.ndarray) -> np.n
 def cell_stats(
     outcomes: Sequence[Sequence[bool | int | float]], resamples: int = DEFAULT_RESAMPLES, rng_seed: int = 0
 ) -> CellStats:
-    """Mean over seeds of per-seed success, with a seeds-then-episodes bootstrap interval."""
+    """Mean over seeds of per-seed success, with a seeds-then-episodes bootstrap interval
+    widened, where it is narrower, to the pooled episodes' Wilson interval (module docstring)."""
     m = _matrix(outcomes)
     s, e = m.shape
     rng = np.random.default_rng(rng_seed)
@@ -76,7 +84,8 @@ def cell_stats(
     ep_idx = rng.integers(0, e, size=(resamples, e))
     boots = _boot_means(m, seed_idx, ep_idx)
     lo, hi = np.quantile(boots, [0.025, 0.975])
-    return CellStats(float(m.mean()), float(lo), float(hi), s, e)
+    w_lo, w_hi = wilson_interval(round(float(m.sum())), m.size)
+    return CellStats(float(m.mean()), float(min(lo, w_lo)), float(max(hi, w_hi)), s, e)
 
 
 def paired_difference(
