@@ -315,3 +315,13 @@ def test_denoised_cutoff_stops_where_the_clean_energy_reaches_alpha_exactly():
     """[9, 1, 0, ...] with a zero floor: the first coefficient holds exactly 90%, enough."""
     r = select_split(np.array([9.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), rule="energy_denoised", alpha=0.9)
     assert (r.noise_floor, r.denoised_cutoff) == (0.0, 1)
+
+
+def test_a_flat_spectrum_gives_the_smallest_split_without_a_numpy_warning():
+    """Nothing above the noise floor: split 1, and no 0/0 'invalid value' warning on stderr."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        r = select_split(np.full(16, 0.3), rule="energy_denoised")
+    assert (r.denoised_cutoff, r.split) == (1, 1)
