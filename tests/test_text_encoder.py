@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from support import FixtureConfig, ServerThread, build_bundle, sample_inputs
+from support import FixtureConfig, ServerThread, build_bundle, loopback_config, sample_inputs
 from support.text_encoders import build_text_encoder, reference_embedding
 
 from csp_core.bundle import BundleError, load_language_table, read_manifest
@@ -23,7 +23,6 @@ from csp_core.runtime import BundleRuntime
 from csp_core.text_encoder import MAX_TEXT_CHARS, TextEncoder
 from csp_protos.codec import make_observation, pb, spec_from_proto
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
-from csp_server.config import ServerConfig
 from csp_server.errors import ServeError
 from csp_server.sessions import MAX_INSTRUCTION_BYTES, Sessions
 
@@ -145,23 +144,11 @@ def test_learned_embedding_bundles_refuse_unknown_text_as_before(learned_bundle)
     assert len(sessions) == 0  # nothing stored for a refused request
 
 
-def _config(bundle):
-    return ServerConfig.of(
-        bundle=str(bundle),
-        grpc="127.0.0.1:0",
-        http="127.0.0.1:0",
-        openpi="off",
-        no_zenoh=True,
-        warmup_iters=1,
-        global_threadpool=False,
-    )
-
-
 @pytest.mark.parametrize("kind", ["free", "learned"])
 def test_spec_reports_free_text_over_http_and_grpc(kind, free_bundle, learned_bundle):
     bundle = free_bundle if kind == "free" else learned_bundle
     expected = kind == "free"
-    with ServerThread(_config(bundle)) as srv:
+    with ServerThread(loopback_config(bundle)) as srv:
         with httpx.Client(base_url=srv.endpoints["http"], timeout=5) as http:
             assert http.get("/v1/spec").json()["free_text"] is expected
         with grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch:

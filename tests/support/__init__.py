@@ -5,6 +5,6 @@ benchmarks, which add ``tests/`` themselves.
 """
 
 from support.bundles import FixtureConfig, build_bundle, sample_inputs
-from support.servers import ServerThread, free_port
+from support.servers import ServerThread, free_port, loopback_config
 
-__all__ = ["FixtureConfig", "ServerThread", "build_bundle", "free_port", "sample_inputs"]
+__all__ = ["FixtureConfig", "ServerThread", "build_bundle", "free_port", "loopback_config", "sample_inputs"]

@@ -7,7 +7,7 @@ import socket
 import threading
 from typing import Any
 
-__all__ = ["ServerThread", "free_port"]
+__all__ = ["ServerThread", "free_port", "loopback_config"]
 
 
 class ServerThread:
@@ -79,3 +79,20 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def loopback_config(bundle: Any, **overrides: Any) -> Any:
+    """A server config for tests: gRPC and HTTP on free loopback ports, no Zenoh, no openpi,
+    one warm-up pass, its own thread pool; ``overrides`` are further flat config keys."""
+    from csp_server.config import ServerConfig
+
+    base: dict[str, Any] = {
+        "bundle": str(bundle),
+        "grpc": "127.0.0.1:0",
+        "http": "127.0.0.1:0",
+        "openpi": "off",
+        "no_zenoh": True,
+        "warmup_iters": 1,
+        "global_threadpool": False,
+    }
+    return ServerConfig.of(**{**base, **overrides})

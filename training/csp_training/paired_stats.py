@@ -1,4 +1,4 @@
-"""Seeds and paired statistics for the method comparison (pure numpy).
+"""Seeds and paired statistics for the method comparison (numpy; the Wilson interval is eval's).
 
 One training seed per cell cannot tell a real difference from luck, and pooling the episodes of
 several seeds into one Wilson interval pretends the seeds are one policy. So a cell here is the
