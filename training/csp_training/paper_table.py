@@ -60,8 +60,11 @@ __all__ = ["main", "markdown_table"]
 
 
 def _record(task: str, noise: str, demos: int, seed: int, out: Path, quiet: bool) -> None:
+    """Record the demos once; written beside ``out`` and renamed, so an interrupted or concurrent
+    run never leaves a half-written file that a later run would take for finished."""
     if out.exists():
         return
+    part = out.with_name(f"{out.stem}.{os.getpid()}.partial{out.suffix}")
     cmd = [
         sys.executable,
         "-m",
@@ -76,13 +79,15 @@ def _record(task: str, noise: str, demos: int, seed: int, out: Path, quiet: bool
         "--noise",
         noise,
         "--out",
-        str(out),
+        str(part),
         "--quiet",
     ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
+        part.unlink(missing_ok=True)
         msg = (res.stderr.strip().splitlines() or ["csp-sim record failed"])[-1]
         raise CliError(f"recording {task}/{noise}: {msg}")
+    os.replace(part, out)
     if not quiet:
         print(f"recorded {out.name}", file=sys.stderr)
 

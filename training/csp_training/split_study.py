@@ -28,10 +28,16 @@ from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
 from csp_training.eval import evaluate
-from csp_training.paired_stats import paired_difference
+from csp_training.paired_stats import cell_stats, paired_difference
 from csp_training.paper_table import _record, _trained
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
+#: cell (``TASK_kK``) -> training seed -> rule -> split it picked on that seed's training episodes
+RulesDoc = dict[str, dict[int, dict[str, int]]]
+#: result name (``TASK_kK_splitS_seedN``) -> its record
+Results = dict[str, dict[str, Any]]
+#: the rule every other is compared with: the paper's
+REFERENCE_RULE = "paper"
 
 __all__ = ["main", "markdown_table", "rule_splits"]
 
@@ -54,25 +60,61 @@ def _label(cell: str) -> str:
     return f"{task} K={k}"
 
 
-def _diff(rule: list[int], ref: list[int]) -> str:
-    d = paired_difference([rule], [ref])
+def _k(cell: str) -> int:
+    return int(cell.rsplit("_k", 1)[1])
+
+
+def _result(results: Results, cell: str, split: int | None, seed: int) -> dict[str, Any] | None:
+    return None if split is None else results.get(f"{cell}_split{split}_seed{seed}")
+
+
+def rule_outcomes(rules_doc: RulesDoc, results: Results, cell: str, rule: str) -> dict[int, list[int]]:
+    """Per training seed, the outcomes of the policy ``rule`` picked for that seed (absent: not run yet)."""
+    got = {}
+    for seed, splits in rules_doc[cell].items():
+        r = _result(results, cell, splits.get(rule), seed)
+        if r is not None:
+            got[seed] = r["outcomes"]
+    return got
+
+
+def _splits_text(rules_doc: RulesDoc, cell: str, rule: str) -> str:
+    picks = sorted({s[rule] for s in rules_doc[cell].values() if rule in s})
+    if not picks:
+        return "–"
+    k = _k(cell)
+    frac = f"{picks[0] / k:.2f}" if len(picks) == 1 else f"{picks[0] / k:.2f}–{picks[-1] / k:.2f}"
+    return f"{picks[0]}" + (f"–{picks[-1]}" if len(picks) > 1 else "") + f" ({frac})"
+
+
+def _pct(outcomes: dict[int, list[int]], n_seeds: int) -> str:
+    c = cell_stats(list(outcomes.values()))
+    short = f", {len(outcomes)}/{n_seeds} seeds" if len(outcomes) < n_seeds else ""
+    return f"{100 * c.mean:.0f} [{100 * c.lo:.0f}–{100 * c.hi:.0f}{short}]"
+
+
+def _same_policies(rules_doc: RulesDoc, cell: str, rule: str, seeds: Sequence[int]) -> bool:
+    return all(rules_doc[cell][s].get(rule) == rules_doc[cell][s].get(REFERENCE_RULE) for s in seeds)
+
+
+def _diff(rule: Sequence[Sequence[int]], ref: Sequence[Sequence[int]]) -> str:
+    d = paired_difference(rule, ref)
     return f"{100 * d.mean:+.0f}{'*' if d.significant else ''} [{100 * d.lo:+.0f}, {100 * d.hi:+.0f}]"
 
 
-def _pct(r: dict[str, Any]) -> str:
-    lo, hi = r["ci95"]
-    return f"{100 * r['success_rate']:.0f} [{100 * lo:.0f}–{100 * hi:.0f}]"
-
-
-def markdown_table(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]]) -> str:
-    """One row per rule, one column per task/K: split (fraction) and success % [Wilson 95%]."""
+def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
+    """One row per rule, one column per task/K: the split(s) it picks over the training seeds and
+    the mean success over seeds with its bootstrap 95% interval; then each rule's paired difference
+    from the paper's rule, per cell and pooled."""
     cols = list(rules_doc)
-    rules = list(dict.fromkeys(r for c in cols for r in rules_doc[c]))
+    rules = list(dict.fromkeys(r for c in cols for splits in rules_doc[c].values() for r in splits))
     lines = [
-        "# Success against the split (csp, noise high)",
+        "# Success against the split (csp)",
         "",
-        "Per rule: the split it picks (fraction of K) and closed-loop success % [95% Wilson interval];",
-        "rules that pick the same split share one trained policy. – = not run.",
+        "Per rule: the split it picks on the training episodes (fraction of K; a range when the",
+        "training seeds' episode splits disagree) and the mean closed-loop success % over training",
+        "seeds [95% bootstrap over seeds, then episodes]; rules that pick the same split for a seed",
+        "share that seed's trained policy. – = not run.",
         "",
         "| rule | " + " | ".join(_label(c) for c in cols) + " |",
         "|---|" + "---|" * len(cols),
@@ -80,52 +122,62 @@ def markdown_table(rules_doc: dict[str, dict[str, int]], results: dict[str, dict
     for rule in rules:
         cells = []
         for c in cols:
-            s = rules_doc[c].get(rule)
-            if s is None:
-                cells.append("–")
-                continue
-            k = int(c.rsplit("_k", 1)[1])
-            r = results.get(f"{c}_split{s}")
-            cells.append(f"{s} ({s / k:.2f}): " + (_pct(r) if r else "–"))
+            got = rule_outcomes(rules_doc, results, c, rule)
+            body = _pct(got, len(rules_doc[c])) if got else "–"
+            cells.append(f"{_splits_text(rules_doc, c, rule)}: {body}")
         lines.append(f"| {rule} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "Each rule minus `paper`, in points, paired by evaluation episode (95% bootstrap over episodes;",
-        "one training seed, so training-seed variance is not in the interval); * = interval excludes 0.",
+        f"Each rule minus `{REFERENCE_RULE}`, in points: paired by evaluation episode, training seeds",
+        "resampled per rule (95% bootstrap); * = interval excludes 0; = = the same trained policies.",
+        "Pooled: every seed's episodes of the cells where both rules ran that seed, concatenated.",
         "",
-        "| rule − paper | " + " | ".join(_label(c) for c in cols) + " | pooled over the cells both ran |",
+        f"| rule − {REFERENCE_RULE} | " + " | ".join(_label(c) for c in cols) + " | pooled over the cells |",
         "|---|" + "---|" * (len(cols) + 1),
     ]
     for rule in rules:
-        if rule == "paper":
+        if rule == REFERENCE_RULE:
             continue
-        cells, pool_r, pool_ref = [], [], []
+        cells: list[str] = []
+        pool_r: dict[int, list[int]] = {}
+        pool_ref: dict[int, list[int]] = {}
         for c in cols:
-            ref = results.get(f"{c}_split{rules_doc[c].get('paper')}")
-            r = results.get(f"{c}_split{rules_doc[c].get(rule)}")
-            if ref is None or r is None:
+            got, ref = (
+                rule_outcomes(rules_doc, results, c, rule),
+                rule_outcomes(rules_doc, results, c, REFERENCE_RULE),
+            )
+            seeds = sorted(set(got) & set(ref))
+            if not seeds:
                 cells.append("–")
                 continue
-            pool_r += r["outcomes"]
-            pool_ref += ref["outcomes"]  # episode i of a cell stays paired with episode i
-            cells.append(_diff(r["outcomes"], ref["outcomes"]))
-        cells.append(_diff(pool_r, pool_ref) if pool_r else "–")
+            for s in seeds:  # episode i of a cell stays paired with episode i
+                pool_r.setdefault(s, []).extend(got[s])
+                pool_ref.setdefault(s, []).extend(ref[s])
+            if _same_policies(rules_doc, c, rule, seeds):
+                cells.append("=")
+            else:
+                cells.append(_diff([got[s] for s in seeds], [ref[s] for s in seeds]))
+        common = [s for s in pool_r if len(pool_r[s]) == max(len(v) for v in pool_r.values())]
+        cells.append(_diff([pool_r[s] for s in common], [pool_ref[s] for s in common]) if common else "–")
         lines.append(f"| {rule} | " + " | ".join(cells) + " |")
-    done = [r for r in results.values()]
+    done = list(results.values())
     if done:
         eps = sorted({r["episodes"] for r in done})
+        seeds = sorted({r["seed"] for r in done})
         secs = sum(r.get("seconds", 0.0) for r in done)
+        noise = sorted({r["noise"] for r in done})
         lines += [
             "",
-            f"Evaluation episodes per split: {eps}, evaluation seed {done[0]['eval_seed']} for every"
-            f" split; training seed {done[0]['seed']}; {len(done)} trained splits,"
-            f" {secs / 60:.0f} min of train+eval in all.",
+            f"Noise {', '.join(noise)}; evaluation episodes per policy: {eps}, evaluation seed"
+            f" {done[0]['eval_seed']} for every split and training seed; training seeds {seeds};"
+            f" {len(done)} trained policies, {secs / 60:.0f} min of train+eval in all.",
         ]
     return "\n".join(lines) + "\n"
 
 
-def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Success vs split fraction, one line per task/K, the named rules' points marked."""
+def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
+    """Success vs split fraction, one line per task/K (mean over the seeds that trained each
+    split, bootstrap interval), the named rules' picks marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,36 +186,45 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
     markers = {"paper": "s", "energy": "^", "elbow": "v", "energy_denoised": "*"}
     fig, ax = plt.subplots(figsize=(7, 4.5))
     colours = plt.get_cmap("tab10").colors  # fixed per cell: the rule markers must not shift the cycle
-    for i, (c, rmap) in enumerate(rules_doc.items()):
-        k = int(c.rsplit("_k", 1)[1])
-        splits = sorted({s for s in rmap.values() if f"{c}_split{s}" in results})
-        if not splits:
+    for i, (c, by_seed) in enumerate(rules_doc.items()):
+        k = _k(c)
+        per_split: dict[int, list[list[int]]] = {}
+        for seed, splits in by_seed.items():
+            for s in set(splits.values()):
+                r = _result(results, c, s, seed)
+                if r is not None:
+                    per_split.setdefault(s, []).append(r["outcomes"])
+        if not per_split:
             continue
-        rs = [results[f"{c}_split{s}"] for s in splits]
-        x, y = [s / k for s in splits], [r["success_rate"] for r in rs]
-        err = [[r["success_rate"] - r["ci95"][0] for r in rs], [r["ci95"][1] - r["success_rate"] for r in rs]]
-        line = ax.errorbar(
-            x,
+        xs = sorted(per_split)
+        stats = [cell_stats(per_split[s]) for s in xs]
+        y = [st.mean for st in stats]
+        err = [[st.mean - st.lo for st in stats], [st.hi - st.mean for st in stats]]
+        colour = colours[i % len(colours)]
+        ax.errorbar(
+            [s / k for s in xs],
             y,
             yerr=err,
             fmt="-o" if k <= 16 else "--o",
-            color=colours[i % len(colours)],
+            color=colour,
             ms=3,
             capsize=2,
             elinewidth=0.6,
             label=_label(c),
-        ).lines[0]
+        )
         for rule, m in markers.items():
-            s = rmap.get(rule)
-            r = results.get(f"{c}_split{s}")
-            if r is not None:
-                ax.plot(s / k, r["success_rate"], m, ms=11, mfc="none", mec=line.get_color())
+            picks = {splits.get(rule) for splits in by_seed.values()}
+            for s in picks:
+                if s in per_split:
+                    ax.plot(s / k, y[xs.index(s)], m, ms=11, mfc="none", mec=colour)
     for rule, m in markers.items():
         ax.plot([], [], m, color="k", mfc="none", label=rule)
+    noise = ", ".join(sorted({r["noise"] for r in results.values()}))
+    seeds = len({r["seed"] for r in results.values()})
     ax.set_xlabel("split / K (fraction of coefficients in the coarse stage)")
-    ax.set_ylabel("closed-loop success (50 episodes)")
+    ax.set_ylabel(f"closed-loop success (mean of {seeds} training seeds)")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title("csp under high teleoperation noise: success vs split")
+    ax.set_title(f"csp under {noise} teleoperation noise: success vs split")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
@@ -172,9 +233,12 @@ def plot(rules_doc: dict[str, dict[str, int]], results: dict[str, dict[str, Any]
     return path
 
 
-def _load(out: Path) -> tuple[dict[str, dict[str, int]], dict[str, dict[str, Any]]]:
-    files = sorted((out / "rules").glob("*.json"), key=lambda p: (int(p.stem.rsplit("_k", 1)[1]), p.stem))
-    doc = {p.stem: json.loads(p.read_text()) for p in files}  # K=16 columns first
+def _load(out: Path) -> tuple[RulesDoc, Results]:
+    doc: dict[str, dict[int, dict[str, int]]] = {}
+    for p in (out / "rules").glob("*_seed*.json"):
+        cell, seed = p.stem.rsplit("_seed", 1)
+        doc.setdefault(cell, {})[int(seed)] = json.loads(p.read_text())
+    doc = {c: dict(sorted(doc[c].items())) for c in sorted(doc, key=lambda c: (_k(c), c))}  # K=16 first
     res = {p.stem: json.loads(p.read_text()) for p in sorted((out / "results").glob("*.json"))}
     return doc, res
 
@@ -183,6 +247,9 @@ def _report(out: Path) -> str:
     doc, res = _load(out)
     table = markdown_table(doc, res)
     (out / "table.md").write_text(table)
+    lines = [json.dumps({"cell": c, "seed": s, "rules": r}) for c, by in doc.items() for s, r in by.items()]
+    lines += [json.dumps(r) for r in res.values()]
+    (out / "results.jsonl").write_text("".join(x + "\n" for x in lines))
     if res:
         plot(doc, res, out / "split_study.png")
     return table
@@ -207,6 +274,10 @@ def _handler(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     tasks, chunks = args.tasks.split(","), [int(k) for k in args.chunks.split(",")]
+    try:
+        seeds = [int(x) for x in args.seeds.split(",")]
+    except ValueError:
+        raise UsageError(f"--seeds: expected comma-separated integers, got {args.seeds!r}") from None
     (out / "data").mkdir(parents=True, exist_ok=True)
     (out / "results").mkdir(exist_ok=True)
     (out / "rules").mkdir(exist_ok=True)
@@ -216,56 +287,60 @@ def _handler(args: argparse.Namespace) -> int:
             data = out / "data" / f"{task}_{args.noise}.hdf5"
             _record(task, args.noise, args.demos, args.data_seed, data, args.quiet)
             cell = f"{task}_k{k}"
-            splits = rule_splits(data, k, rules, args.config, args.seed)
-            (out / "rules" / f"{cell}.json").write_text(json.dumps(splits, indent=1))
-            for split in sorted(set(splits.values())):
-                name = f"{cell}_split{split}"
-                path = out / "results" / f"{name}.json"
-                if path.exists():
-                    continue
-                t1 = time.perf_counter()
-                ck, bundle = out / "runs" / name, out / "bundles" / name
-                by = [r for r, s in splits.items() if s == split]
-                req = TrainRequest(
-                    [str(data)],
-                    "csp",
-                    k,
-                    ck,
-                    split=split,
-                    config=args.config,
-                    steps=args.steps,
-                    seed=args.seed,
-                    show_progress=not args.quiet,
-                )
-                tr = _trained(req)
-                ex = export_bundle(ck, bundle)
-                ev = evaluate(bundle, task, episodes=args.episodes, seed=args.eval_seed, horizon=args.horizon)
-                rec = {
-                    "task": task,
-                    "noise": args.noise,
-                    "chunk": k,
-                    "split": split,
-                    "rules": by,
-                    "seed": args.seed,
-                    "final_loss": tr.get("final_loss"),
-                    "val_loss": tr.get("val_loss"),
-                    "parity_max_abs_err": ex.parity_max_abs_err,
-                    "episodes": ev.episodes,
-                    "successes": ev.successes,
-                    "outcomes": [int(e.success) for e in ev.per_episode],
-                    "eval_seed": args.eval_seed,
-                    "success_rate": ev.success_rate,
-                    "ci95": list(ev.ci95),
-                    "mean_precision_error": ev.mean_precision_error,
-                    "seconds": time.perf_counter() - t1,
-                }
-                path.write_text(json.dumps(rec))
-                _report(out)
-                if not args.quiet:
-                    print(
-                        f"{name} ({','.join(by)}): {_pct(rec)} ({time.perf_counter() - t0:.0f} s)",
-                        file=sys.stderr,
+            for seed in seeds:  # a cell's seeds together: its row fills before the next cell starts
+                splits = rule_splits(data, k, rules, args.config, seed)
+                (out / "rules" / f"{cell}_seed{seed}.json").write_text(json.dumps(splits, indent=1))
+                for split in sorted(set(splits.values())):
+                    name = f"{cell}_split{split}_seed{seed}"
+                    path = out / "results" / f"{name}.json"
+                    if path.exists():
+                        continue
+                    t1 = time.perf_counter()
+                    ck, bundle = out / "runs" / name, out / "bundles" / name
+                    by = [r for r, s in splits.items() if s == split]
+                    req = TrainRequest(
+                        [str(data)],
+                        "csp",
+                        k,
+                        ck,
+                        split=split,
+                        config=args.config,
+                        steps=args.steps,
+                        seed=seed,
+                        show_progress=not args.quiet,
                     )
+                    tr = _trained(req)
+                    ex = export_bundle(ck, bundle)
+                    ev = evaluate(
+                        bundle, task, episodes=args.episodes, seed=args.eval_seed, horizon=args.horizon
+                    )
+                    rec = {
+                        "task": task,
+                        "noise": args.noise,
+                        "chunk": k,
+                        "split": split,
+                        "rules": by,
+                        "seed": seed,
+                        "final_loss": tr.get("final_loss"),
+                        "val_loss": tr.get("val_loss"),
+                        "parity_max_abs_err": ex.parity_max_abs_err,
+                        "episodes": ev.episodes,
+                        "successes": ev.successes,
+                        "outcomes": [int(e.success) for e in ev.per_episode],
+                        "eval_seed": args.eval_seed,
+                        "success_rate": ev.success_rate,
+                        "ci95": list(ev.ci95),
+                        "mean_precision_error": ev.mean_precision_error,
+                        "seconds": time.perf_counter() - t1,
+                    }
+                    path.write_text(json.dumps(rec))
+                    _report(out)
+                    if not args.quiet:
+                        print(
+                            f"{name} ({','.join(by)}): {100 * ev.success_rate:.0f}%"
+                            f" ({time.perf_counter() - t0:.0f} s)",
+                            file=sys.stderr,
+                        )
     table = _report(out)
     emit({"table": str(out / "table.md"), "seconds": time.perf_counter() - t0}, args.json, table)
     return 0
@@ -281,7 +356,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", type=int, default=100)
     p.add_argument("--config", default=str(CONFIG_DIR / "table_cpu.json"))
     p.add_argument("--steps", type=int, default=None, help="override the config's steps (smoke tests)")
-    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument(
+        "--seeds",
+        default="0,1,2",
+        help="training seeds; a rule's cell is their mean, compared with `paper` seed for seed",
+    )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--data-seed", type=int, default=0)
