@@ -7,6 +7,7 @@ test exports the real MiniLM and is skipped when the extra is absent.
 
 import json
 import shutil
+import time
 
 import grpc
 import httpx
@@ -14,14 +15,14 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from support import FixtureConfig, ServerThread, build_bundle, loopback_config, sample_inputs
+from support import FixtureConfig, ServerThread, build_bundle, free_port, loopback_config, sample_inputs
 from support.text_encoders import build_text_encoder, reference_embedding
 
 from csp_core.bundle import BundleError, load_language_table, read_manifest
 from csp_core.contract import InstructionError, InstructionTable
 from csp_core.runtime import BundleRuntime
 from csp_core.text_encoder import MAX_TEXT_CHARS, TextEncoder
-from csp_protos.codec import make_observation, pb, spec_from_proto
+from csp_protos.codec import from_tensor, make_observation, pb, spec_from_proto
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.errors import ServeError
 from csp_server.sessions import MAX_INSTRUCTION_BYTES, Sessions
@@ -165,6 +166,51 @@ def test_spec_reports_free_text_over_http_and_grpc(kind, free_bundle, learned_bu
                     stub.Infer(obs, timeout=5)
                 assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
                 assert "unknown instruction" in err.value.details()
+
+
+# openpi-client calls websockets' connect() outside a context manager; websockets 17 warns.
+@pytest.mark.filterwarnings("ignore:connect.. must be used as a context manager:DeprecationWarning")
+def test_free_text_reaches_the_policy_the_same_over_grpc_zenoh_and_openpi(free_bundle, runtime):
+    """One paraphrase, three transports: each embeds it with the bundle's encoder and returns the
+    chunk the runtime computes for it directly; an over-long instruction is refused on each."""
+    pytest.importorskip("zenoh")
+    ws_policy = pytest.importorskip("openpi_client.websocket_client_policy")
+    from csp_client.mailbox import Mailbox
+    from csp_client.transports.factory import open_link
+
+    text = "hit the key marked C"
+    state, _ = sample_inputs(read_manifest(free_bundle))
+    direct = runtime(state, text)
+    assert not np.allclose(direct, runtime(state, INSTRUCTIONS[1]), atol=1e-4)  # the text matters
+    zport = free_port()
+    cfg = loopback_config(free_bundle, http="off", openpi="127.0.0.1:0", no_zenoh=False,
+                          zenoh_listen=[f"tcp/127.0.0.1:{zport}"])  # fmt: skip
+    got = {}
+    with ServerThread(cfg) as srv:
+        with grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch:
+            stub = pb_grpc.PolicyServiceStub(ch)
+            reply = stub.Infer(make_observation(state, instruction=text, session_id="g"), timeout=5)
+            got["grpc"] = from_tensor(reply.actions)
+        with Mailbox(open_link(f"zenoh://tcp/127.0.0.1:{zport}", session_id="z")) as tr:
+            tr.connect(10.0)
+            for tick, instruction in enumerate((text, "x" * (MAX_INSTRUCTION_BYTES + 1))):
+                tr.request(state, tick, instruction=instruction)
+                deadline, reply = time.monotonic() + 5, None
+                while reply is None and time.monotonic() < deadline:
+                    reply = tr.poll() or time.sleep(0.01)
+                assert reply is not None, "no Zenoh reply within 5 s"
+                if tick == 0:
+                    got["zenoh"] = np.asarray(reply.actions)
+                else:
+                    assert reply.code == "INVALID_ARGUMENT" and "instruction" in reply.message
+        host, port = srv.endpoints["openpi"].removeprefix("ws://").rsplit(":", 1)
+        policy = ws_policy.WebsocketClientPolicy(host, int(port))
+        got["openpi"] = policy.infer({**state, "prompt": text})["actions"]
+        with pytest.raises(RuntimeError, match="instruction"):
+            policy.infer({**state, "prompt": "x" * (MAX_INSTRUCTION_BYTES + 1)})
+        policy._ws.close()
+    for kind, actions in got.items():
+        np.testing.assert_allclose(actions.reshape(direct.shape), direct, atol=1e-5, err_msg=kind)
 
 
 def test_an_old_spec_message_reads_as_no_free_text():
