@@ -195,6 +195,7 @@ def test_record_with_two_workers_writes_the_same_demos_as_one(capsys, tmp_path):
         (["record", "--task", "reach", "--out", "/no/such/dir/x.hdf5"], 2, "does not exist"),
         (["record", "--task", "reach", "--episodes", "0", "--out", "x.hdf5"], 2, "positive integer"),
         (["spectrum", "--dataset", "/no/file.hdf5", "--chunk", "8"], 1, "no such dataset file"),
+        (["spectrum", "--dataset", "/no/file.hdf5", "--chunk", "8", "--smooth", "2"], 2, "--smooth: "),
         (["truncate", "--dataset", "/no/file.hdf5", "--chunk", "8", "--cut", "a,b"], 2, "comma-separated"),
         (["truncate", "--dataset", "/no/file.hdf5", "--chunk", "8", "--cut", "9"], 2, "out of range"),
     ],

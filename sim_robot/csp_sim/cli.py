@@ -137,6 +137,8 @@ def _load_actions(paths: Sequence[str]) -> tuple[list[np.ndarray], int]:
 
 
 def cmd_spectrum(args: argparse.Namespace) -> int:
+    if args.smooth % 2 == 0:  # a usage error (exit 2) before any file is read
+        raise cli.UsageError(f"--smooth: the moving-average window must be odd, got {args.smooth}")
     episodes, a_dim = _load_actions(args.dataset)
     dims = cli.parse_int_list(args.dims, "--dims") if args.dims else list(range(a_dim - 1))
     if any(not 0 <= d < a_dim for d in dims):
