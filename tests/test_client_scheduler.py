@@ -311,7 +311,18 @@ def test_a_chunk_may_start_up_to_k_ticks_ahead_and_lands_at_its_ticks():
     g.on_reply(chunk(0, rid=1), tick=0, now=0.0)
     assert g.on_reply(chunk(10, value=2.0, rid=2), tick=4, now=0.0)  # ticks 8, 9: nothing planned
     assert g.action(7)[0] == 7 and g.action(10)[0] == 2.0 and g.action(17)[0] == 2.0
-    assert np.all(g.action(8)[:6] == 0.0) and np.all(g.action(9)[:6] == 0.0)  # zero twist in the gap
+    assert g.action(8) is None and g.action(9) is None  # the gap is starvation, not a zero action
+    assert g.remaining(4) == 14  # the plan still reaches tick 17
+
+
+@pytest.mark.parametrize("merge", ["replace", "crossfade", "ensemble", "spectral"])
+def test_a_gap_stays_starvation_for_every_merge(merge):
+    s = ChunkScheduler(spec(), make_merge(merge, dims=range(6), split=2, chunk=K))
+    s.on_reply(chunk(0, value=1.0, rid=1), tick=0, now=0.0)  # ticks 0..7
+    assert s.on_reply(chunk(10, value=3.0, rid=3), tick=2, now=0.0)  # ticks 10..17: 8 and 9 are holes
+    assert s.action(8) is None and s.action(9) is None
+    assert s.on_reply(chunk(6, value=5.0, rid=2), tick=3, now=0.0) is Verdict.OUT_OF_ORDER  # answered last
+    assert s.action(8) is None and s.action(9) is None and s.action(10) is not None
 
 
 def test_an_ensemble_future_chunk_averages_over_the_overlap_only():

@@ -326,7 +326,9 @@ class ChunkScheduler:
         first = b - s
         m = acts.shape[0] - first
         o = b - self._start  # == b - a after compaction (>= 0)
-        if self._len < o:  # gap between the plan's end and the chunk: nothing to keep there
+        # gap between the plan's end and the chunk: holes (weight 0, see action()); no later chunk
+        # can fill them, since chunks merge in start order (an earlier start is OUT_OF_ORDER)
+        if self._len < o:
             self._plan[self._len : o] = 0.0
             self._weights[self._len : o] = 0.0
             self._len = o
@@ -368,9 +370,13 @@ class ChunkScheduler:
 
     # -------------------------------------------------------------------- ticks
     def action(self, tick: int) -> np.ndarray | None:
-        """The planned action for ``tick`` (a view; do not modify), or None (starvation)."""
+        """The planned action for ``tick`` (a view; do not modify), or None (starvation).
+
+        A hole, a tick between the plan's end and a chunk that started later (a reply lost
+        between two pipelined ones), is starvation too: the safety filter decelerates and
+        holds the gripper there, instead of executing a made-up zero action."""
         i = tick - self._start
-        if 0 <= i < self._len:
+        if 0 <= i < self._len and self._weights[i] != 0.0:
             return self._plan[i]
         return None
 
