@@ -192,6 +192,11 @@ def test_sessions_validate_before_they_store_and_stay_bounded(bundle):
             sessions.touch(bad_id, bad_text, 0)
         assert info.value.code == "INVALID_ARGUMENT" and info.value.field == field
         assert len(info.value.detail) < 300  # the bad value is not echoed in full
+    for tick in (-1, -(2**63)):  # int64 on the wire: a chunk never starts before tick 0
+        with pytest.raises(ServeError) as info:
+            sessions.touch("ok", m.instructions[0], tick)
+        assert info.value.code == "INVALID_ARGUMENT" and info.value.field == "tick"
+        assert len(info.value.detail) < 300  # the bad value is not echoed in full
     assert len(sessions) == 0  # refused requests created nothing
 
     tracemalloc.start()

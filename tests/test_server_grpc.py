@@ -107,6 +107,7 @@ def invalid_cases(bundle):
         "state.nope": lambda o: to_tensor(np.ones(1, np.float32), o.state["nope"]),
         f"images.{cam}": lambda o: o.images[cam].CopyFrom(encode_image(np.zeros((8, 8, 3), np.uint8), "png")),
         "instruction": lambda o: setattr(o, "instruction", "make coffee"),
+        "tick": lambda o: setattr(o, "tick", -1),
     }
     cases["images.missing"] = lambda o: o.images.pop(cam)
     return cases, cam

@@ -1,7 +1,7 @@
 """Per-session state (last instruction, last tick) and the active-session estimate.
 
 Memory is bounded by construction, because session ids and instructions come from the
-network: a request is validated (id length, instruction length, an instruction the policy
+network: a request is validated (id length, instruction length, a tick >= 0, an instruction the policy
 knows or, for a free-text bundle, one its sentence encoder embeds; those embeddings are
 cached and bounded by the encoder) before any state is created for it, and at most
 ``max_sessions`` sessions are kept, least recently used evicted first. A flood of distinct
@@ -68,6 +68,10 @@ class Sessions:
         """
         _check_length(session_id, MAX_SESSION_ID_BYTES, "session_id")
         _check_length(instruction, MAX_INSTRUCTION_BYTES, "instruction")
+        if tick < 0:
+            # the answering chunk starts at this tick; clients count from 0, so a negative one
+            # is a corrupt or hostile message, refused rather than echoed as a chunk's start
+            raise ServeError("INVALID_ARGUMENT", f"{tick} is negative; ticks count from 0", "tick")
         now = time.monotonic()
         st = self._states.get(session_id)
         try:
