@@ -36,6 +36,10 @@ def test_paired_difference_sees_real_gaps_and_not_luck():
     assert worse.significant and worse.hi < 0
     with pytest.raises(ValueError, match="different episodes"):
         paired_difference([[1] * 10], [[1] * 12])
+    strict = paired_difference(outcomes(0.9, rng_seed=3), outcomes(0.4, rng_seed=4), alpha=0.001)
+    assert strict.lo < better.lo and strict.hi > better.hi and strict.mean == better.mean
+    with pytest.raises(ValueError, match="alpha"):
+        paired_difference([[1] * 10], [[1] * 10], alpha=0.0)
 
 
 def test_pairing_by_episode_removes_the_variance_of_hard_initial_states():

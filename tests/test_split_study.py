@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from csp_training.split_study import _report, markdown_table
+from csp_training.split_study import _report, choose_auto, compare, markdown_table
 
 
 def _rec(task, k, split, seed, rate, episodes=40, rng_seed=0):
@@ -88,3 +88,63 @@ def test_report_writes_table_records_and_plot(tmp_path):
     assert sum("rules" in x and "cell" in x for x in lines) == 3
     assert sum("outcomes" in x for x in lines) == len(results)
     assert (tmp_path / "split_study.png").stat().st_size > 10_000
+
+
+def _two_cells(rates):
+    """press_key and peg_insert at K=16, three seeds; ``rates[cell][rule]`` is each policy's success."""
+    rules, results = {}, {}
+    splits = {"paper": 10, "elbow": 2, "frac:0.5": 8}
+    for cell, task in (("press_key_k16", "press_key"), ("peg_insert_k16", "peg_insert")):
+        rules[cell] = {seed: dict(splits) for seed in range(3)}
+        for seed in range(3):
+            for rule, split in splits.items():
+                rate = rates[cell][rule]
+                results[f"{cell}_split{split}_seed{seed}"] = _rec(
+                    task, 16, split, seed, rate, episodes=50, rng_seed=seed * 7 + split
+                )
+    return rules, results
+
+
+def test_auto_changes_only_for_a_rule_better_overall_and_worse_nowhere():
+    # elbow is far better on both tasks: it becomes auto
+    rules, results = _two_cells(
+        {c: {"paper": 0.4, "elbow": 0.95, "frac:0.5": 0.4} for c in ("press_key_k16", "peg_insert_k16")}
+    )
+    auto, why = choose_auto(rules, results)
+    assert auto == "elbow", why
+    assert "**elbow**" in markdown_table(rules, results)
+
+    # elbow wins big on press_key but loses clearly on peg_insert: pooled gain or not, paper stays
+    rules, results = _two_cells(
+        {
+            "press_key_k16": {"paper": 0.1, "elbow": 1.0, "frac:0.5": 0.1},
+            "peg_insert_k16": {"paper": 0.9, "elbow": 0.5, "frac:0.5": 0.9},
+        }
+    )
+    auto, why = choose_auto(rules, results)
+    assert auto == "paper" and "elbow: significantly worse on peg_insert K=16" in why
+
+    # the same policies as the paper's, or an unfinished seed: nothing to change to
+    rules, results = _two_cells(
+        {c: {"paper": 0.5, "elbow": 0.5, "frac:0.5": 0.5} for c in ("press_key_k16", "peg_insert_k16")}
+    )
+    assert choose_auto(rules, results)[0] == "paper"
+    rules, results = _two_cells(
+        {c: {"paper": 0.4, "elbow": 0.95, "frac:0.5": 0.4} for c in ("press_key_k16", "peg_insert_k16")}
+    )
+    del results["peg_insert_k16_split2_seed1"]
+    auto, why = choose_auto(rules, results)
+    assert auto == "paper" and "elbow: not every cell and seed ran" in why
+
+
+def test_a_small_gain_is_not_enough_when_several_rules_compete():
+    # +10 points pooled over 300 paired episodes excludes zero at 95% but not at the Bonferroni
+    # level for two candidates (97.5%): choosing the best of several must not promote luck
+    rules, results = _two_cells(
+        {c: {"paper": 0.80, "elbow": 0.92, "frac:0.5": 0.80} for c in ("press_key_k16", "peg_insert_k16")}
+    )
+    cmp95 = compare(rules, results, "elbow")
+    strict = compare(rules, results, "elbow", alpha=0.025)
+    assert cmp95.pooled.lo > 0 >= strict.pooled.lo
+    auto, why = choose_auto(rules, results)
+    assert auto == "paper" and "elbow: pooled +10 [" in why and "at 97.5%" in why

@@ -93,13 +93,18 @@ def paired_difference(
     reference: Sequence[Sequence[bool | int | float]],
     resamples: int = DEFAULT_RESAMPLES,
     rng_seed: int = 0,
+    alpha: float = 0.05,
 ) -> DiffStats:
     """``mean(baseline) - mean(reference)`` with a bootstrap that shares episode indices.
 
     Training seeds are resampled independently per method (they are different training runs);
     evaluation episodes are resampled once for both, since episode ``i`` is the same initial
-    state for both methods.
+    state for both methods. The interval is the central ``1 - alpha`` one (95% by default; a
+    caller choosing among several candidates passes ``0.05 / n`` so that picking the best of
+    ``n`` does not turn luck into a finding).
     """
+    if not 0.0 < alpha < 1.0:
+        raise ValueError(f"alpha must be in (0, 1), got {alpha}")
     b, r = _matrix(baseline), _matrix(reference)
     if b.shape[1] != r.shape[1]:
         raise ValueError(f"the methods were evaluated on different episodes ({b.shape[1]} vs {r.shape[1]})")
@@ -109,5 +114,5 @@ def paired_difference(
     boots = _boot_means(b, rng.integers(0, b.shape[0], size=(resamples, b.shape[0])), ep_idx) - _boot_means(
         r, rng.integers(0, r.shape[0], size=(resamples, r.shape[0])), ep_idx
     )
-    lo, hi = np.quantile(boots, [0.025, 0.975])
+    lo, hi = np.quantile(boots, [alpha / 2, 1.0 - alpha / 2])
     return DiffStats(float(b.mean() - r.mean()), float(lo), float(hi))

@@ -7,7 +7,8 @@ evaluation seeds for every split); rules that pick the same split share its resu
 Recording, training (with resume) and evaluation reuse :mod:`csp_training.paper_table`'s
 helpers. Every finished split is ``OUT/results/TASK_kK_splitS.json``; ``OUT/rules/TASK_kK.json``
 maps rules to splits; ``OUT/table.md`` and ``OUT/split_study.png`` are rewritten after every
-cell, and ``--report`` rebuilds them from what ran.
+cell, and ``--report`` rebuilds them from what ran. The table ends with the rule ``--split auto``
+should be, by :func:`choose_auto`'s decision, fixed before the study ran.
 
     python -m csp_training.split_study --out split_study                 # K=16 first, then 64
     python -m csp_training.split_study --out split_study --chunks 16 --tasks press_key
@@ -21,6 +22,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +30,7 @@ from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
 from csp_training.eval import evaluate
-from csp_training.paired_stats import cell_stats, paired_difference
+from csp_training.paired_stats import DiffStats, cell_stats, paired_difference
 from csp_training.paper_table import _record, _trained
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
@@ -39,7 +41,7 @@ Results = dict[str, dict[str, Any]]
 #: the rule every other is compared with: the paper's
 REFERENCE_RULE = "paper"
 
-__all__ = ["main", "markdown_table", "rule_splits"]
+__all__ = ["Comparison", "choose_auto", "compare", "main", "markdown_table", "rule_splits"]
 
 
 def rule_splits(data: Path, k: int, rules: Sequence[str], config: str, seed: int) -> dict[str, int]:
@@ -97,9 +99,91 @@ def _same_policies(rules_doc: RulesDoc, cell: str, rule: str, seeds: Sequence[in
     return all(rules_doc[cell][s].get(rule) == rules_doc[cell][s].get(REFERENCE_RULE) for s in seeds)
 
 
-def _diff(rule: Sequence[Sequence[int]], ref: Sequence[Sequence[int]]) -> str:
-    d = paired_difference(rule, ref)
+def _diff_text(d: DiffStats) -> str:
     return f"{100 * d.mean:+.0f}{'*' if d.significant else ''} [{100 * d.lo:+.0f}, {100 * d.hi:+.0f}]"
+
+
+@dataclass
+class Comparison:
+    """One rule against the paper's: per cell a difference, ``"="`` (the same trained policies
+    for every seed) or ``None`` (not run), and the difference pooled over the cells."""
+
+    cells: list[DiffStats | str | None]
+    pooled: DiffStats | None
+    complete: bool  # every cell ran every seed for both rules
+
+
+def compare(rules_doc: RulesDoc, results: Results, rule: str, alpha: float = 0.05) -> Comparison:
+    """``rule`` minus the paper's rule, paired by evaluation episode, per cell and pooled.
+
+    Pooled: each seed's episodes of every cell where both rules ran that seed, concatenated, so
+    episode ``i`` of a cell stays paired with episode ``i`` and seeds stay the unit of resampling.
+    """
+    cells: list[DiffStats | str | None] = []
+    pool_r: dict[int, list[int]] = {}
+    pool_ref: dict[int, list[int]] = {}
+    complete = True
+    for c in rules_doc:
+        got, ref = (
+            rule_outcomes(rules_doc, results, c, rule),
+            rule_outcomes(rules_doc, results, c, REFERENCE_RULE),
+        )
+        seeds = sorted(set(got) & set(ref))
+        complete &= len(seeds) == len(rules_doc[c])
+        if not seeds:
+            cells.append(None)
+            continue
+        for s in seeds:
+            pool_r.setdefault(s, []).extend(got[s])
+            pool_ref.setdefault(s, []).extend(ref[s])
+        if _same_policies(rules_doc, c, rule, seeds):
+            cells.append("=")
+        else:
+            cells.append(paired_difference([got[s] for s in seeds], [ref[s] for s in seeds], alpha=alpha))
+    pooled = None
+    if pool_r:
+        common = [s for s in pool_r if len(pool_r[s]) == max(len(v) for v in pool_r.values())]
+        pooled = paired_difference([pool_r[s] for s in common], [pool_ref[s] for s in common], alpha=alpha)
+    return Comparison(cells, pooled, complete)
+
+
+def choose_auto(rules_doc: RulesDoc, results: Results) -> tuple[str, str]:
+    """The rule ``--split auto`` should be, by the decision stated before the study ran, and why.
+
+    A rule replaces the paper's only if the study is complete for it, its pooled difference from
+    the paper's rule is positive with an interval that excludes zero at the Bonferroni level
+    (``0.05 / n`` for ``n`` candidate rules, since the best of several is picked), and no cell
+    is significantly worse (at 95%): better on average but worse on one task is not a default.
+    Of several such rules the one with the largest pooled gain wins; otherwise the paper's stays.
+    """
+    rules = list(dict.fromkeys(r for c in rules_doc for splits in rules_doc[c].values() for r in splits))
+    candidates = [r for r in rules if r != REFERENCE_RULE]
+    if not candidates:
+        return REFERENCE_RULE, "no other rule was studied"
+    alpha = 0.05 / len(candidates)
+    winners: list[tuple[float, str]] = []
+    reasons = []
+    for r in candidates:
+        strict = compare(rules_doc, results, r, alpha=alpha)
+        per_cell = compare(rules_doc, results, r)
+        worse = [
+            c for c, d in zip(rules_doc, per_cell.cells, strict=True) if isinstance(d, DiffStats) and d.hi < 0
+        ]
+        if not strict.complete or strict.pooled is None:
+            reasons.append(f"{r}: not every cell and seed ran")
+        elif strict.pooled.lo <= 0:
+            reasons.append(f"{r}: pooled {_diff_text(strict.pooled)} at {100 * (1 - alpha):.1f}%")
+        elif worse:
+            reasons.append(f"{r}: significantly worse on {', '.join(_label(c) for c in worse)}")
+        else:
+            winners.append((strict.pooled.mean, r))
+    if winners:
+        gain, best = max(winners)
+        return (
+            best,
+            f"{best}: pooled {100 * gain:+.0f} points, excludes 0 at {100 * (1 - alpha):.1f}%, no cell worse",
+        )
+    return REFERENCE_RULE, "no rule qualifies (" + "; ".join(reasons) + ")"
 
 
 def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
@@ -138,28 +222,15 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
     for rule in rules:
         if rule == REFERENCE_RULE:
             continue
-        cells: list[str] = []
-        pool_r: dict[int, list[int]] = {}
-        pool_ref: dict[int, list[int]] = {}
-        for c in cols:
-            got, ref = (
-                rule_outcomes(rules_doc, results, c, rule),
-                rule_outcomes(rules_doc, results, c, REFERENCE_RULE),
-            )
-            seeds = sorted(set(got) & set(ref))
-            if not seeds:
-                cells.append("–")
-                continue
-            for s in seeds:  # episode i of a cell stays paired with episode i
-                pool_r.setdefault(s, []).extend(got[s])
-                pool_ref.setdefault(s, []).extend(ref[s])
-            if _same_policies(rules_doc, c, rule, seeds):
-                cells.append("=")
-            else:
-                cells.append(_diff([got[s] for s in seeds], [ref[s] for s in seeds]))
-        common = [s for s in pool_r if len(pool_r[s]) == max(len(v) for v in pool_r.values())]
-        cells.append(_diff([pool_r[s] for s in common], [pool_ref[s] for s in common]) if common else "–")
-        lines.append(f"| {rule} | " + " | ".join(cells) + " |")
+        cmp = compare(rules_doc, results, rule)
+        texts = [d if isinstance(d, str) else "–" if d is None else _diff_text(d) for d in cmp.cells]
+        texts.append("–" if cmp.pooled is None else _diff_text(cmp.pooled))
+        lines.append(f"| {rule} | " + " | ".join(texts) + " |")
+    auto, why = choose_auto(rules_doc, results)
+    lines += [
+        "",
+        f"`--split auto` by the study's decision rule (`split_study.choose_auto`): **{auto}**; {why}.",
+    ]
     done = list(results.values())
     if done:
         eps = sorted({r["episodes"] for r in done})
