@@ -1,14 +1,16 @@
 """Success against the low/high split under high noise (issue 13 item 2), resumable per cell.
 
 For each task and chunk length K, every split rule of :mod:`csp_core.split_selection` picks a
-split on the training episodes; each distinct split is trained once (csp, the ``table_cpu``
-config, state observations), exported and evaluated closed loop (50 episodes, the same
-evaluation seeds for every split); rules that pick the same split share its result.
+split on each training seed's training episodes; each distinct split is trained once per seed
+(``--seeds``, default 0,1,2; csp, the ``table_cpu`` config, state observations), exported and
+evaluated closed loop (50 episodes, the same evaluation seeds for every split and seed); rules
+that pick the same split for a seed share its result.
 Recording, training (with resume) and evaluation reuse :mod:`csp_training.paper_table`'s
-helpers. Every finished split is ``OUT/results/TASK_kK_splitS.json``; ``OUT/rules/TASK_kK.json``
-maps rules to splits; ``OUT/table.md`` and ``OUT/split_study.png`` are rewritten after every
-cell, and ``--report`` rebuilds them from what ran. The table ends with the rule ``--split auto``
-should be, by :func:`choose_auto`'s decision, fixed before the study ran.
+helpers. Every finished policy is ``OUT/results/TASK_kK_splitS_seedN.json``;
+``OUT/rules/TASK_kK_seedN.json`` maps rules to splits; ``OUT/results.jsonl`` holds both;
+``OUT/table.md`` and ``OUT/split_study.png`` are rewritten after every policy, and ``--report``
+rebuilds them from what ran. The table ends with the rule ``--split auto`` should be, by
+:func:`choose_auto`'s decision, fixed before the study ran.
 
     python -m csp_training.split_study --out split_study                 # K=16 first, then 64
     python -m csp_training.split_study --out split_study --chunks 16 --tasks press_key
