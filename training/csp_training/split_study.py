@@ -306,6 +306,13 @@ def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
     return path
 
 
+def _write(path: Path, text: str) -> None:
+    """Write whole or not at all: runs for other tasks may share ``OUT`` and read it meanwhile."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _load(out: Path) -> tuple[RulesDoc, Results]:
     doc: dict[str, dict[int, dict[str, int]]] = {}
     for p in (out / "rules").glob("*_seed*.json"):
@@ -319,10 +326,10 @@ def _load(out: Path) -> tuple[RulesDoc, Results]:
 def _report(out: Path) -> str:
     doc, res = _load(out)
     table = markdown_table(doc, res)
-    (out / "table.md").write_text(table)
+    _write(out / "table.md", table)
     lines = [json.dumps({"cell": c, "seed": s, "rules": r}) for c, by in doc.items() for s, r in by.items()]
     lines += [json.dumps(r) for r in res.values()]
-    (out / "results.jsonl").write_text("".join(x + "\n" for x in lines))
+    _write(out / "results.jsonl", "".join(x + "\n" for x in lines))
     if res:
         plot(doc, res, out / "split_study.png")
     return table
@@ -362,7 +369,7 @@ def _handler(args: argparse.Namespace) -> int:
             cell = f"{task}_k{k}"
             for seed in seeds:  # a cell's seeds together: its row fills before the next cell starts
                 splits = rule_splits(data, k, rules, args.config, seed)
-                (out / "rules" / f"{cell}_seed{seed}.json").write_text(json.dumps(splits, indent=1))
+                _write(out / "rules" / f"{cell}_seed{seed}.json", json.dumps(splits, indent=1))
                 for split in sorted(set(splits.values())):
                     name = f"{cell}_split{split}_seed{seed}"
                     path = out / "results" / f"{name}.json"
@@ -406,7 +413,7 @@ def _handler(args: argparse.Namespace) -> int:
                         "mean_precision_error": ev.mean_precision_error,
                         "seconds": time.perf_counter() - t1,
                     }
-                    path.write_text(json.dumps(rec))
+                    _write(path, json.dumps(rec))
                     _report(out)
                     if not args.quiet:
                         print(
