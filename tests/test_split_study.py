@@ -57,7 +57,7 @@ def _row(table, rule, section):
 def test_shared_policies_read_as_equal_and_a_real_gap_is_starred():
     rules, results = _study()
     table = markdown_table(rules, results)
-    assert "| energy | = |" in _row(table, "energy", 1)
+    assert _row(table, "energy", 1) == "| energy | = | = |"  # per cell and pooled
     elbow = _row(table, "elbow", 1)
     assert "*" in elbow.split("|")[2]  # the per-cell difference excludes zero
     assert elbow.split("|")[2].strip().startswith("+6")  # 95% vs 30%, in points

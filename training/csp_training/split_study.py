@@ -173,6 +173,8 @@ def choose_auto(rules_doc: RulesDoc, results: Results) -> tuple[str, str]:
         ]
         if not strict.complete or strict.pooled is None:
             reasons.append(f"{r}: not every cell and seed ran")
+        elif all(d == "=" for d in strict.cells):
+            reasons.append(f"{r}: the paper's splits")
         elif strict.pooled.lo <= 0:
             reasons.append(f"{r}: pooled {_diff_text(strict.pooled)} at {100 * (1 - alpha):.1f}%")
         elif worse:
@@ -226,7 +228,10 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
             continue
         cmp = compare(rules_doc, results, rule)
         texts = [d if isinstance(d, str) else "–" if d is None else _diff_text(d) for d in cmp.cells]
-        texts.append("–" if cmp.pooled is None else _diff_text(cmp.pooled))
+        if cmp.pooled is None:
+            texts.append("–")
+        else:
+            texts.append("=" if all(d == "=" for d in cmp.cells) else _diff_text(cmp.pooled))
         lines.append(f"| {rule} | " + " | ".join(texts) + " |")
     auto, why = choose_auto(rules_doc, results)
     lines += [
