@@ -286,6 +286,43 @@ def test_sessions_embed_free_text_once_per_session(runtime):
     assert a is b is c  # one encoder result, cached per normalised text
 
 
+def test_a_flood_of_new_texts_is_rate_limited_while_every_robot_goes_on(runtime):
+    """Each text the encoder has not seen costs an encoder run on the request path: a client
+    cycling through fresh strings gets RESOURCE_EXHAUSTED past the budget, while table
+    instructions, cached texts and each session's current instruction are still answered."""
+    now = [100.0]
+    sessions = Sessions(runtime.instructions, new_text_per_s=5, clock=lambda: now[0])
+    known = runtime.instructions.instructions[0]
+    _, robot = sessions.touch("robot", "nudge the B key gently", 0)  # a robot's own free text
+    flood = [f"flood text number {i} for the budget test" for i in range(50)]
+    answered = refused = 0
+    for i, text in enumerate(flood):
+        try:
+            sessions.touch(f"attacker-{i}", text, 0)
+            answered += 1
+        except ServeError as exc:
+            assert exc.code == "RESOURCE_EXHAUSTED" and exc.field == "instruction"
+            assert "5 new instructions per second" in exc.detail
+            refused += 1
+    assert answered == 4 and refused == 46  # a one-second burst of 5, the robot took the first
+    assert sessions.new_text_refused == 46 and len(sessions) == 5  # refused ones stored nothing
+    # meanwhile nobody else notices: the robot's text, a table instruction, a cached text
+    assert sessions.touch("robot", "nudge the B key gently", 1)[1] is robot
+    assert sessions.touch("robot", "", 2)[1] is robot
+    sessions.touch("other", known, 0)
+    sessions.touch("third", flood[0], 0)  # embedded already: cached, free
+    now[0] += 1.0  # one second later the budget is back
+    for text in flood[10:15]:
+        sessions.touch("attacker", text, 0)
+    with pytest.raises(ServeError, match="new instructions per second"):
+        sessions.touch("attacker", flood[20], 0)
+    unlimited = Sessions(runtime.instructions, new_text_per_s=0, clock=lambda: now[0])
+    for text in flood[30:50]:
+        unlimited.touch("a", text, 0)  # 0: no limit
+    with pytest.raises(ValueError, match="new_text_per_s"):
+        Sessions(runtime.instructions, new_text_per_s=-1)
+
+
 def test_real_minilm_export_matches_sentence_transformers(tmp_path):
     """The real encoder: export, parity with the table, and paraphrases near their original."""
     from csp_training.language import minilm_available

@@ -212,6 +212,15 @@ class TextEncoder:
 
     __call__ = encode
 
+    def cached(self, text: str) -> bool:
+        """Whether ``encode(text)`` would be a cache hit (no encoder run). Touches nothing, so a
+        caller can budget the misses (the server limits new texts per second) before paying one."""
+        if len(text) > MAX_TEXT_CHARS:
+            return False
+        key = InstructionTable.normalize(text)
+        with self._lock:
+            return key in self._cache
+
     def __len__(self) -> int:
         """Entries in the cache."""
         return len(self._cache)

@@ -90,6 +90,12 @@ class EngineConfig:
     warmup_iters: int = option(3, minimum=0, help="warm-up runs per graph and batch size")
     session_window_s: float = 2.0  # a session counts as active this long after its last request
     max_sessions: int = 10000
+    new_instructions_per_s: float = option(
+        20.0,
+        minimum=0,
+        help="free-text bundles: instructions not embedded yet that are embedded per second (each runs"
+        " the sentence encoder, ~10 ms of a CPU core); past it RESOURCE_EXHAUSTED; 0: no limit",
+    )
     require_gpu: bool = option(
         False,
         help="stay not ready (/readyz 503, requests UNAVAILABLE) unless the graphs actually run on a GPU"
@@ -136,7 +142,12 @@ class PolicyEngine:
         )
         self.manifest: Manifest = self.runtime.manifest
         self.language = self.runtime.instructions
-        self.sessions = Sessions(self.language, self.config.session_window_s, self.config.max_sessions)
+        self.sessions = Sessions(
+            self.language,
+            self.config.session_window_s,
+            self.config.max_sessions,
+            new_text_per_s=self.config.new_instructions_per_s,
+        )
         self.metrics.track_sessions(self.sessions.active)
         self.has_stages = self.runtime.has_stages
         self.obs_keys = [f.key for f in self.runtime.fields]

@@ -6,12 +6,21 @@ knows or, for a free-text bundle, one its sentence encoder embeds; those embeddi
 cached and bounded by the encoder) before any state is created for it, and at most
 ``max_sessions`` sessions are kept, least recently used evicted first. A flood of distinct
 or oversized ids therefore costs a bounded amount.
+
+CPU is bounded too: for a free-text bundle every instruction the encoder has not embedded yet
+costs one sentence-encoder run (~10 ms of a CPU core, on the request path), so a client cycling
+through fresh strings could take the server's time from every robot. At most ``new_text_per_s``
+such embeddings run per second (a token bucket holding one second's worth); past it a new text
+is RESOURCE_EXHAUSTED on ``instruction``, to be retried, while known and cached instructions,
+and every session's current one, go on unaffected.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,10 +54,25 @@ def _check_length(value: str, limit: int, field: str) -> None:
 class Sessions:
     """Sessions by id, least recently used first; see the module doc for the bounds."""
 
-    def __init__(self, language: InstructionTable, window_s: float = 2.0, max_sessions: int = 10000) -> None:
+    def __init__(
+        self,
+        language: InstructionTable,
+        window_s: float = 2.0,
+        max_sessions: int = 10000,
+        new_text_per_s: float = 0.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if max_sessions < 1:
             raise ValueError("max_sessions must be >= 1")
+        if new_text_per_s < 0:
+            raise ValueError("new_text_per_s must be >= 0 (0: no limit)")
         self.language = language
+        self.new_text_per_s = float(new_text_per_s)
+        self._clock = clock
+        self._tokens = max(1.0, self.new_text_per_s)
+        self._refilled = clock()
+        self._bucket_lock = threading.Lock()
+        self.new_text_refused = 0
         self.window_s = window_s
         self.max_sessions = max_sessions
         self._states: OrderedDict[str, SessionState] = OrderedDict()  # least recently used first
@@ -72,15 +96,15 @@ class Sessions:
             # the answering chunk starts at this tick; clients count from 0, so a negative one
             # is a corrupt or hostile message, refused rather than echoed as a chunk's start
             raise ServeError("INVALID_ARGUMENT", f"{tick} is negative; ticks count from 0", "tick")
-        now = time.monotonic()
+        now = self._clock()
         st = self._states.get(session_id)
         try:
             if instruction:
-                lang = (
-                    st.lang
-                    if st is not None and st.lang is not None and instruction == st.instruction
-                    else self.language.embed(instruction)
-                )
+                if st is not None and st.lang is not None and instruction == st.instruction:
+                    lang = st.lang
+                else:
+                    self._budget_new_text(instruction, now)
+                    lang = self.language.embed(instruction)
             elif st is not None and st.lang is not None:
                 lang = st.lang
             else:
@@ -104,10 +128,31 @@ class Sessions:
         st.requests += 1
         return st, lang
 
+    def _budget_new_text(self, instruction: str, now: float) -> None:
+        """Take a token when ``instruction`` would run the sentence encoder; refuse when none is left."""
+        enc = self.language.encoder
+        if not self.new_text_per_s or enc is None or self.language.known(instruction) is not None:
+            return
+        cached = getattr(enc, "cached", None)
+        if cached is not None and cached(instruction):
+            return
+        with self._bucket_lock:
+            cap = max(1.0, self.new_text_per_s)
+            self._tokens = min(cap, self._tokens + (now - self._refilled) * self.new_text_per_s)
+            self._refilled = now
+            if self._tokens < 1.0:
+                self.new_text_refused += 1
+                raise ServeError(
+                    "RESOURCE_EXHAUSTED",
+                    f"more than {self.new_text_per_s:g} new instructions per second to embed; retry later",
+                    "instruction",
+                )
+            self._tokens -= 1.0
+
     def recent(self, window_s: float) -> int:
         """Distinct sessions with a request in the last ``window_s``: how many requests a batch
         can expect soon. O(result), newest first, so it is cheap on the hot path."""
-        return max(1, self._seen_since(time.monotonic() - window_s))
+        return max(1, self._seen_since(self._clock() - window_s))
 
     def _seen_since(self, cutoff: float) -> int:
         n = 0
@@ -123,7 +168,7 @@ class Sessions:
     def active(self) -> int:
         """Sessions seen within the window (recomputed at most every 50 ms: it is on the hot
         path); the LRU order lets it stop at the first stale session."""
-        now = time.monotonic()
+        now = self._clock()
         if now - self._active_at > 0.05:
             self._active = self._seen_since(now - self.window_s)
             self._active_at = now
