@@ -202,7 +202,7 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
         "Per rule: the split it picks on the training episodes (fraction of K; a range when the",
         "training seeds' episode splits disagree) and the mean closed-loop success % over training",
         "seeds [95% bootstrap over seeds, then episodes]; rules that pick the same split for a seed",
-        "share that seed's trained policy. – = not run.",
+        "share that seed's trained policy. – = not run (alone: the rule was not studied there).",
         "",
         "| rule | " + " | ".join(_label(c) for c in cols) + " |",
         "|---|" + "---|" * len(cols),
@@ -211,8 +211,12 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
         cells = []
         for c in cols:
             got = rule_outcomes(rules_doc, results, c, rule)
+            picked = _splits_text(rules_doc, c, rule)
+            if picked == "–":  # the rule was not part of this cell's study
+                cells.append("–")
+                continue
             body = _pct(got, len(rules_doc[c])) if got else "–"
-            cells.append(f"{_splits_text(rules_doc, c, rule)}: {body}")
+            cells.append(f"{picked}: {body}")
         lines.append(f"| {rule} | " + " | ".join(cells) + " |")
     lines += [
         "",
@@ -231,7 +235,8 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
         if cmp.pooled is None:
             texts.append("–")
         else:
-            texts.append("=" if all(d == "=" for d in cmp.cells) else _diff_text(cmp.pooled))
+            ran = [d for d in cmp.cells if d is not None]
+            texts.append("=" if all(d == "=" for d in ran) else _diff_text(cmp.pooled))
         lines.append(f"| {rule} | " + " | ".join(texts) + " |")
     auto, why = choose_auto(rules_doc, results)
     lines += [
