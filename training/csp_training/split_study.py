@@ -32,7 +32,7 @@ from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
 from csp_training.eval import evaluate
-from csp_training.paired_stats import DiffStats, cell_stats, paired_difference
+from csp_training.paired_stats import CellStats, DiffStats, cell_stats, paired_difference
 from csp_training.paper_table import _record, _trained
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
@@ -259,8 +259,13 @@ def markdown_table(rules_doc: RulesDoc, results: Results) -> str:
 
 
 def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
-    """Success vs split fraction, one line per task/K (mean over the seeds that trained each
-    split, bootstrap interval), the named rules' picks marked."""
+    """Success vs split fraction, one line per task/K, one point per rule as the table has it (its
+    picks averaged over the seeds, its mean success over the seeds with the bootstrap interval;
+    rules with the same picks on every seed are one point), the named rules' points marked.
+
+    Per rule rather than per distinct split: when a rule's pick differs between seeds (38 on two,
+    39 on one), a point per split would show one seed's luck as a property of the split.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -271,21 +276,25 @@ def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
     colours = plt.get_cmap("tab10").colors  # fixed per cell: the rule markers must not shift the cycle
     for i, (c, by_seed) in enumerate(rules_doc.items()):
         k = _k(c)
-        per_split: dict[int, list[list[int]]] = {}
-        for seed, splits in by_seed.items():
-            for s in set(splits.values()):
-                r = _result(results, c, s, seed)
-                if r is not None:
-                    per_split.setdefault(s, []).append(r["outcomes"])
-        if not per_split:
+        points: dict[tuple[tuple[int, int], ...], tuple[float, CellStats]] = {}
+        at: dict[str, tuple[float, float]] = {}
+        for rule in dict.fromkeys(r for splits in by_seed.values() for r in splits):
+            picks = tuple((seed, splits[rule]) for seed, splits in by_seed.items() if rule in splits)
+            got = rule_outcomes(rules_doc, results, c, rule)
+            if not got:
+                continue
+            if picks not in points:
+                points[picks] = (sum(p for _, p in picks) / len(picks) / k, cell_stats(list(got.values())))
+            at[rule] = (points[picks][0], points[picks][1].mean)
+        if not points:
             continue
-        xs = sorted(per_split)
-        stats = [cell_stats(per_split[s]) for s in xs]
+        ordered = sorted(points.values(), key=lambda p: p[0])
+        stats = [st for _, st in ordered]
         y = [st.mean for st in stats]
         err = [[st.mean - st.lo for st in stats], [st.hi - st.mean for st in stats]]
         colour = colours[i % len(colours)]
         ax.errorbar(
-            [s / k for s in xs],
+            [x for x, _ in ordered],
             y,
             yerr=err,
             fmt="-o" if k <= 16 else "--o",
@@ -296,10 +305,8 @@ def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
             label=_label(c),
         )
         for rule, m in markers.items():
-            picks = {splits.get(rule) for splits in by_seed.values()}
-            for s in picks:
-                if s in per_split:
-                    ax.plot(s / k, y[xs.index(s)], m, ms=11, mfc="none", mec=colour)
+            if rule in at:
+                ax.plot(*at[rule], m, ms=11, mfc="none", mec=colour)
     for rule, m in markers.items():
         ax.plot([], [], m, color="k", mfc="none", label=rule)
     noise = ", ".join(sorted({r["noise"] for r in results.values()}))
