@@ -118,7 +118,8 @@ def test_int8_graph_runs_close_to_fp32(bundle):
     exact, quant = f(obs, "other"), q(obs, "other")
     scale = float(np.max(np.abs(exact)))  # the largest command in this chunk
     err = float(np.max(np.abs(quant - exact)))
-    # measured 0.5% of the largest command on this fixture: 5% leaves 10x for other CPUs/kernels
+    # measured 0.5% of the largest command on this fixture (AVX2 without VNNI; full 8-bit weights
+    # saturated there at 5.3%, see export._quantize): 5% leaves 10x for other CPUs/kernels
     assert scale > 0 and 0 < err < 0.05 * scale  # quantised (not identical), yet close
 
 

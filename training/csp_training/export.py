@@ -294,11 +294,20 @@ class ExportResult:
 
 
 def _quantize(src: Path, dst: Path) -> None:
+    """Dynamic int8: signed 7-bit weights per output channel, uint8 activations.
+
+    ``reduce_range`` matters on x86 without VNNI (AVX2, AVX-512F): there onnxruntime's u8s8
+    kernels add pairs of products in int16 and saturate with full 8-bit weights. Measured on
+    the export tests' fixture on an AVX2 EPYC: full range 5.3% of the chunk's largest command
+    (median over 10 states; 7.3% per channel), reduced range 0.66%, reduced and per channel
+    0.48%. A bundle is built once and served on whatever CPU the robot or host has, so the
+    format must be accurate on all of them, not only where VNNI hides the overflow.
+    """
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     with contextlib.redirect_stdout(sys.stderr), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8)
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True)
 
 
 def export_bundle(
