@@ -105,6 +105,32 @@ def _trained(req: Any) -> dict[str, Any]:
     return train(req).to_json()
 
 
+def train_export_evaluate(
+    req: Any, bundle: Path, task: str, episodes: int, eval_seed: int, horizon: int
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One policy of a study: train ``req`` (or resume / reuse it), export it to ``bundle`` and
+    evaluate it closed loop on ``episodes`` seeded episodes. Returns the training info and the
+    record fields every study stores (losses, parity, per-episode outcomes, success, interval)."""
+    from csp_training.export import export_bundle
+
+    tr = _trained(req)
+    ex = export_bundle(req.out, bundle)
+    ev = evaluate(bundle, task, episodes=episodes, seed=eval_seed, horizon=horizon)
+    return tr, {
+        "final_loss": tr.get("final_loss"),
+        "val_loss": tr.get("val_loss"),
+        "parity_max_abs_err": ex.parity_max_abs_err,
+        "episodes": ev.episodes,
+        "successes": ev.successes,
+        "outcomes": [int(e.success) for e in ev.per_episode],
+        "eval_seed": eval_seed,
+        "success_rate": ev.success_rate,
+        "ci95": list(ev.ci95),
+        "horizon": ev.horizon,
+        "mean_precision_error": ev.mean_precision_error,
+    }
+
+
 def _cell(r: dict[str, Any]) -> str:
     lo, hi = r["ci95"]
     return f"{100 * r['success_rate']:.0f} [{100 * lo:.0f}–{100 * hi:.0f}]"
@@ -190,7 +216,6 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
 
 
 def _handler(args: argparse.Namespace) -> int:
-    from csp_training.export import export_bundle
     from csp_training.trainer import TrainRequest
 
     scale = SCALES[args.scale]
@@ -238,10 +263,8 @@ def _handler(args: argparse.Namespace) -> int:
                             language=args.language,
                             show_progress=not args.quiet,
                         )
-                        tr = _trained(req)
-                        ex = export_bundle(ck, bundle)
-                        ev = evaluate(
-                            bundle, task, episodes=args.episodes, seed=args.eval_seed, horizon=args.horizon
+                        tr, measured = train_export_evaluate(
+                            req, bundle, task, args.episodes, args.eval_seed, args.horizon
                         )
                         rec = {
                             "task": task,
@@ -252,17 +275,7 @@ def _handler(args: argparse.Namespace) -> int:
                             "demos": demos,
                             "steps": tr.get("steps", steps),
                             "split": tr.get("split"),
-                            "final_loss": tr.get("final_loss"),
-                            "val_loss": tr.get("val_loss"),
-                            "parity_max_abs_err": ex.parity_max_abs_err,
-                            "episodes": ev.episodes,
-                            "successes": ev.successes,
-                            "outcomes": [int(e.success) for e in ev.per_episode],
-                            "eval_seed": args.eval_seed,
-                            "success_rate": ev.success_rate,
-                            "ci95": list(ev.ci95),
-                            "horizon": ev.horizon,
-                            "mean_precision_error": ev.mean_precision_error,
+                            **measured,
                         }
                         path.write_text(json.dumps(rec))
                         results.append(rec)

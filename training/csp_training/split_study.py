@@ -31,9 +31,8 @@ from typing import Any
 from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
-from csp_training.eval import evaluate
 from csp_training.paired_stats import CellStats, DiffStats, cell_stats, paired_difference
-from csp_training.paper_table import _record, _trained
+from csp_training.paper_table import _record, train_export_evaluate
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
 #: cell (``TASK_kK``) -> training seed -> rule -> split it picked on that seed's training episodes
@@ -353,7 +352,6 @@ def _report(out: Path) -> str:
 
 
 def _handler(args: argparse.Namespace) -> int:
-    from csp_training.export import export_bundle
     from csp_training.trainer import TrainRequest
 
     out = Path(args.out)
@@ -406,10 +404,8 @@ def _handler(args: argparse.Namespace) -> int:
                         seed=seed,
                         show_progress=not args.quiet,
                     )
-                    tr = _trained(req)
-                    ex = export_bundle(ck, bundle)
-                    ev = evaluate(
-                        bundle, task, episodes=args.episodes, seed=args.eval_seed, horizon=args.horizon
+                    _, measured = train_export_evaluate(
+                        req, bundle, task, args.episodes, args.eval_seed, args.horizon
                     )
                     rec = {
                         "task": task,
@@ -418,23 +414,14 @@ def _handler(args: argparse.Namespace) -> int:
                         "split": split,
                         "rules": by,
                         "seed": seed,
-                        "final_loss": tr.get("final_loss"),
-                        "val_loss": tr.get("val_loss"),
-                        "parity_max_abs_err": ex.parity_max_abs_err,
-                        "episodes": ev.episodes,
-                        "successes": ev.successes,
-                        "outcomes": [int(e.success) for e in ev.per_episode],
-                        "eval_seed": args.eval_seed,
-                        "success_rate": ev.success_rate,
-                        "ci95": list(ev.ci95),
-                        "mean_precision_error": ev.mean_precision_error,
+                        **measured,
                         "seconds": time.perf_counter() - t1,
                     }
                     _write(path, json.dumps(rec))
                     _report(out)
                     if not args.quiet:
                         print(
-                            f"{name} ({','.join(by)}): {100 * ev.success_rate:.0f}%"
+                            f"{name} ({','.join(by)}): {100 * rec['success_rate']:.0f}%"
                             f" ({time.perf_counter() - t0:.0f} s)",
                             file=sys.stderr,
                         )
