@@ -69,7 +69,8 @@ class Sessions:
         self.language = language
         self.new_text_per_s = float(new_text_per_s)
         self._clock = clock
-        self._tokens = max(1.0, self.new_text_per_s)
+        self._burst = max(1.0, self.new_text_per_s)  # the bucket holds one second's worth
+        self._tokens = self._burst
         self._refilled = clock()
         self._bucket_lock = threading.Lock()
         self.new_text_refused = 0
@@ -137,8 +138,7 @@ class Sessions:
         if cached is not None and cached(instruction):
             return
         with self._bucket_lock:
-            cap = max(1.0, self.new_text_per_s)
-            self._tokens = min(cap, self._tokens + (now - self._refilled) * self.new_text_per_s)
+            self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self.new_text_per_s)
             self._refilled = now
             if self._tokens < 1.0:
                 self.new_text_refused += 1
