@@ -394,3 +394,58 @@ def test_max_message_mb_bounds_messages_and_tensors(bundle, stub):
     with pytest.raises(grpc.RpcError) as info:
         default_stub.Infer(claim, timeout=5)
     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "needs 32000" in info.value.details()
+
+
+class _StreamContext:
+    """Just what StreamInfer asks of a grpc.aio context."""
+
+    def peer(self) -> str:
+        return "ipv4:127.0.0.1:1"
+
+    def time_remaining(self) -> float | None:
+        return None
+
+    def invocation_metadata(self) -> tuple:
+        return ()
+
+
+def test_a_stream_that_sends_and_never_reads_is_held_back_by_its_window(server, bundle):
+    """An attacker (or a stuck client) that pipelines observations and never reads the replies
+    used to make the server answer everything into memory; now at most ``stream_window``
+    observations are taken off the stream until their replies are handed on, and once the
+    reader catches up every observation is answered, in the order sent, none lost."""
+    from csp_server.grpc_transport import _Servicer
+
+    window, sent = 4, 200
+    data = obs_msg(bundle, session_id="flood").SerializeToString()
+    taken = []
+
+    async def observations():
+        for i in range(sent):
+            taken.append(i)
+            yield data
+
+    async def attack():
+        import asyncio
+
+        servicer = _Servicer(server.app.service, stream_window=window)
+        replies = servicer.StreamInfer(observations(), _StreamContext())
+        first = await replies.__anext__()  # the server is answering; now stop reading
+        await asyncio.sleep(0.5)
+        held = len(taken)
+        rest = [r async for r in replies]
+        return held, [first, *rest]
+
+    held, replies = server.call(attack())
+    # the window's observations, the one whose reply was read, and the one waiting for a slot
+    assert held <= window + 2, held
+    assert len(replies) == sent and len(taken) == sent
+    assert all(r.WhichOneof("body") == "chunk" and r.chunk.stage == pb.FINAL for r in replies)
+
+
+def test_stream_window_is_a_checked_setting(bundle):
+    from csp_core.cli import UsageError
+
+    assert config(bundle, stream_window=2).limits.stream_window == 2
+    with pytest.raises(UsageError, match=r"stream.window"):
+        config(bundle, stream_window=0)

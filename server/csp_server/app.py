@@ -124,7 +124,11 @@ class ServerApp:
             if t.enabled("grpc"):
                 host, _ = t.address("grpc")
                 self._warn_exposed("gRPC", host)
-                opts = dataclasses.replace(cfg.tls, max_message_bytes=cfg.limits.max_message_bytes)
+                opts = dataclasses.replace(
+                    cfg.tls,
+                    max_message_bytes=cfg.limits.max_message_bytes,
+                    stream_window=cfg.limits.stream_window,
+                )
                 self.grpc = GrpcTransport(self.service, t.grpc, opts)
                 port = await self.grpc.start()
                 self.endpoints["grpc"] = f"grpc://{host}:{port}"

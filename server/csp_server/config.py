@@ -98,6 +98,13 @@ class MessageLimits:
 
     max_message_mb: float = option(32.0, above=0, metavar="MB", help="largest request/tensor")
     max_image_mb: float = option(8.0, above=0, metavar="MB", help="largest encoded image")
+    stream_window: int = option(
+        8,
+        minimum=1,
+        metavar="N",
+        help="observations one gRPC stream may have unanswered or unread; past it the stream is not"
+        " read (flow control holds the client back)",
+    )
 
     @property
     def max_message_bytes(self) -> int:

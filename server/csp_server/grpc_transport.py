@@ -7,7 +7,10 @@
 * TLS and mutual TLS from PEM files; message size limits and keepalive as channel options;
 * StreamInfer is pipelined: observations are read as they come, each answered when ready
   (COARSE then FINAL when asked), and a bad observation gets a ``StreamReply.error`` while
-  the stream goes on.
+  the stream goes on. At most ``stream_window`` observations of one stream are in flight,
+  counted until their last reply is handed to gRPC: past it the stream is not read, so gRPC's
+  flow control holds the sender back. Without the window a client that sends and never reads
+  made the server answer everything into memory (3100 unread replies queued in 6 s here).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ __all__ = ["GrpcOptions", "GrpcTransport"]
 
 log = logging.getLogger("csp_server.grpc")
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name  # "csp.v1.PolicyService"
+_ANSWERED = object()  # a StreamInfer observation's replies are all queued
 
 
 @dataclass
@@ -50,6 +54,7 @@ class GrpcOptions:
         None, metavar="PEM", help="require client certificates signed by this CA (mutual TLS)"
     )
     grace_s: float = 10.0  # stop() without a grace period
+    stream_window: int = 8  # csp-server: from --stream-window
 
     @property
     def security(self) -> str:
@@ -66,8 +71,11 @@ class _Servicer:
     the token be checked first and every bad message be answered as INVALID_ARGUMENT.
     """
 
-    def __init__(self, service: PolicyService) -> None:
+    def __init__(self, service: PolicyService, stream_window: int = 8) -> None:
+        if stream_window < 1:
+            raise ValueError("stream_window must be >= 1")
         self.service = service
+        self.stream_window = stream_window
         self._streams = itertools.count(1)
 
     def handler(self) -> grpc.GenericRpcHandler:
@@ -132,7 +140,10 @@ class _Servicer:
     ) -> AsyncIterator[pb.StreamReply]:
         await self._check(context)
         default_session = f"{context.peer()}#{next(self._streams)}"
-        out: asyncio.Queue[pb.StreamReply | None] = asyncio.Queue()
+        # replies in order of readiness; _ANSWERED after an observation's last reply frees its
+        # slot of the window once everything before it has been handed to gRPC
+        out: asyncio.Queue[pb.StreamReply | object | None] = asyncio.Queue()
+        window = asyncio.Semaphore(self.stream_window)
         pending: set[asyncio.Task[None]] = set()
 
         async def answer(data: bytes, arrival: float) -> None:
@@ -152,10 +163,13 @@ class _Servicer:
             except ServeError as exc:
                 err = self.service.failed("grpc_stream", exc)
                 out.put_nowait(pb.StreamReply(error=self.service.error_message(err, msg, default_session)))
+            finally:
+                out.put_nowait(_ANSWERED)
 
         async def reader() -> None:
             try:
                 async for data in request_iterator:
+                    await window.acquire()  # full: stop reading, and gRPC stops the sender
                     t = asyncio.create_task(answer(data, time.perf_counter()))
                     pending.add(t)
                     t.add_done_callback(pending.discard)
@@ -167,7 +181,10 @@ class _Servicer:
         read_task = asyncio.create_task(reader())
         try:
             while (item := await out.get()) is not None:
-                yield item
+                if item is _ANSWERED:
+                    window.release()
+                else:
+                    yield item  # type: ignore[misc]
         finally:
             read_task.cancel()
             for t in list(pending):
@@ -211,7 +228,7 @@ class GrpcTransport:
 
     async def start(self) -> int:
         server = grpc.aio.server(options=self.channel_options())
-        server.add_generic_rpc_handlers((_Servicer(self.service).handler(),))
+        server.add_generic_rpc_handlers((_Servicer(self.service, self.options.stream_window).handler(),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         o = self.options
         if o.tls_cert:
