@@ -344,3 +344,53 @@ def test_real_minilm_export_matches_sentence_transformers(tmp_path):
     np.testing.assert_allclose(enc.encode("push the B key"), ref, atol=1e-4)
     sims = table @ enc.encode("push the B key")
     assert int(np.argmax(sims)) == 1  # nearest original: its own key
+
+
+def test_a_new_instruction_is_embedded_off_the_loop_while_other_robots_are_answered(free_bundle, monkeypatch):
+    """The first embedding of a text runs the sentence encoder (~10 ms for MiniLM, 0.5 s here);
+    on the event loop it held up every robot's reply that long. In the pool, a robot with a known
+    instruction is answered meanwhile, and the new text's request still gets its chunk."""
+    slow_s = 0.5
+    state, _ = sample_inputs(read_manifest(free_bundle))
+    with ServerThread(loopback_config(free_bundle, http="off")) as srv:
+        encode = TextEncoder.encode_uncached
+
+        def slow_encode(self, text):
+            time.sleep(slow_s)  # like onnxruntime, sleeping releases the GIL
+            return encode(self, text)
+
+        monkeypatch.setattr(TextEncoder, "encode_uncached", slow_encode)
+        with grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch:
+            stub = pb_grpc.PolicyServiceStub(ch)
+            robot = make_observation(state, instruction=INSTRUCTIONS[0], session_id="robot")
+            stub.Infer(robot, timeout=5)
+            talker = make_observation(state, instruction="tap the key marked G", session_id="talker")
+            pending = stub.Infer.future(talker, timeout=10)
+            time.sleep(0.1)  # the talker's text is being embedded now
+            t0 = time.perf_counter()
+            robot.tick = 1
+            stub.Infer(robot, timeout=5)
+            robot_s = time.perf_counter() - t0
+            talker_busy = not pending.done()
+            assert from_tensor(pending.result().actions).shape[0] > 0
+    assert talker_busy, "the new text was embedded before the robot asked: the test proves nothing"
+    assert robot_s < slow_s / 2, f"the robot waited {robot_s:.3f} s for another client's new text"
+
+
+def test_the_pool_backlog_is_bounded_with_a_clear_error(free_bundle):
+    """Past ``max_offloaded`` waiting decodes/embeddings a request is RESOURCE_EXHAUSTED, and it
+    stored nothing: the same text is answered once the backlog drains."""
+    state, _ = sample_inputs(read_manifest(free_bundle))
+    with ServerThread(loopback_config(free_bundle, http="off")) as srv:
+        service = srv.app.service
+        msg = make_observation(state, instruction="hit the C key hard", session_id="s")
+        service.max_offloaded = 0
+        with pytest.raises(ServeError) as info:
+            srv.call(service.prepare_async(msg, "grpc", "peer"))
+        assert info.value.code == "RESOURCE_EXHAUSTED" and "waiting to be decoded or embedded" in str(
+            info.value
+        )
+        assert service.engine.sessions.get("s") is None
+        service.max_offloaded = 256
+        req = srv.call(service.prepare_async(msg, "grpc", "peer"))
+        assert req.lang.shape == (service.engine.sessions.language.table.shape[1],)

@@ -210,6 +210,7 @@ class ServerApp:
             if isinstance(r, Exception):
                 log.warning("transport stop failed: %s", r)
         await self.engine.close(grace)
+        self.service.close()
         if self.http is not None:
             with contextlib.suppress(Exception):
                 await self.http.stop()

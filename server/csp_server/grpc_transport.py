@@ -126,7 +126,7 @@ class _Servicer:
         self.service.received("grpc")
         try:
             msg = self.service.parse(request, "grpc")
-            req = self.service.prepare(
+            req = await self.service.prepare_async(
                 msg, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
             )
             res = await self.service.final(req, "grpc")
@@ -151,7 +151,7 @@ class _Servicer:
             self.service.received("grpc_stream")
             try:
                 msg = self.service.parse(data, "grpc_stream")
-                req = self.service.prepare(
+                req = await self.service.prepare_async(
                     msg,
                     "grpc_stream",
                     default_session,

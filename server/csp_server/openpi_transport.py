@@ -178,7 +178,7 @@ class OpenpiTransport:
                 prompt = prompt.decode("utf-8", "replace")
             if not isinstance(prompt, str):
                 raise ServeError("INVALID_ARGUMENT", "must be a string", "prompt")
-            req = self.service.prepare_mapping(obs, "openpi", session, prompt, arrival)
+            req = await self.service.prepare_mapping_async(obs, "openpi", session, prompt, arrival)
             res = await self.service.final(req, "openpi")
             return pack(self.service.openpi_reply(res))
         except ServeError as exc:

@@ -2,18 +2,29 @@
 
 Validation (through the one codec, :mod:`csp_protos.codec`), instruction -> embedding with
 per-session memory, deadlines, the token check, the spec, turning engine results into
-``ActionChunk`` messages, and the metrics for all of it. A transport calls
-:meth:`PolicyService.prepare` (or :meth:`prepare_mapping` for openpi dicts), then iterates
-:meth:`PolicyService.results`, and reports failures through :meth:`PolicyService.failed`.
+``ActionChunk`` messages, and the metrics for all of it. A transport awaits
+:meth:`PolicyService.prepare_async` (or :meth:`prepare_mapping_async` for openpi dicts), then
+iterates :meth:`PolicyService.results`, and reports failures through :meth:`PolicyService.failed`.
+
+Off the event loop: every transport and every robot share one loop, so a request's CPU work
+there delays every other robot's reply. Most of a request is cheap (a few tensors, a small
+JPEG: ~0.1 ms, less than a hop to a thread), but two things are not and go to a small pool:
+embedding an instruction the sentence encoder has not seen (~10 ms of a core for MiniLM) and
+decoding compressed images of many pixels (PNG 224 px ~2 ms, JPEG ~0.25 ms). OpenCV and
+onnxruntime release the GIL, so on a host with cores to spare the loop keeps answering
+meanwhile. The pool's backlog is bounded: past it such a request is RESOURCE_EXHAUSTED.
 """
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import math
+import os
 import time
 from collections.abc import AsyncIterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -26,15 +37,28 @@ from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError, as_serve_error
 from csp_server.requests import ChunkResult, InferRequest
 
-__all__ = ["PolicyService"]
+__all__ = ["OFFLOAD_PIXELS", "PolicyService"]
 
 log = logging.getLogger("csp_server.service")
+
+#: Compressed image pixels per request from which decoding leaves the event loop: two 128 px
+#: cameras (~0.2 ms as JPEG, ~1 ms as PNG here); below it decoding costs less than the hop.
+OFFLOAD_PIXELS = 2 * 128 * 128
 
 
 class PolicyService:
     """The transport-independent request path over one :class:`PolicyEngine`."""
 
-    def __init__(self, engine: PolicyEngine, token: str | None = None, limits: Limits | None = None) -> None:
+    def __init__(
+        self,
+        engine: PolicyEngine,
+        token: str | None = None,
+        limits: Limits | None = None,
+        *,
+        workers: int = 0,
+        max_offloaded: int = 256,
+        offload_pixels: int = OFFLOAD_PIXELS,
+    ) -> None:
         self.engine = engine
         self.metrics = engine.metrics
         self.limits = limits or Limits()
@@ -49,6 +73,15 @@ class PolicyService:
         self.reply_key = reply_key(token) if token else None
         self._bad_input_log = RateLimitedLog(log)
         self.recorder: Any = None  # csp_server.recorder.Recorder under --record DIR (set by the CLI)
+        # the pool for decoding and embedding off the loop (0 workers: up to 4, one per core)
+        self._workers = workers or min(4, os.cpu_count() or 1)
+        self._pool: ThreadPoolExecutor | None = None
+        self.max_offloaded = max_offloaded
+        self.offload_pixels = offload_pixels
+        self.offloaded = 0  # requests in or waiting for the pool now
+        self._image_pixels = {
+            k: int(f.shape[0]) * int(f.shape[1]) for k, f in self.schema.fields.items() if f.is_image
+        }
 
     # -- auth -----------------------------------------------------------------------------------
     @property
@@ -107,10 +140,15 @@ class PolicyService:
         default_session: str,
         deadline: float | None = None,
         arrival: float | None = None,
+        obs: dict[str, np.ndarray] | None = None,
     ) -> InferRequest:
-        """Validate an ``Observation`` -> a request for the engine; raises ServeError (field named)."""
+        """Validate an ``Observation`` -> a request for the engine; raises ServeError (field named).
+
+        On the calling thread; ``obs`` is the observation already decoded (by the pool).
+        """
         try:
-            obs = self.schema.decode(msg, self.limits)
+            if obs is None:
+                obs = self.schema.decode(msg, self.limits)
             _, lang = self.engine.sessions.touch(msg.session_id or default_session, msg.instruction, msg.tick)
         except Exception as exc:
             err = as_serve_error(exc)
@@ -152,6 +190,98 @@ class PolicyService:
         if self.recorder is not None:
             self.recorder.observed_mapping(req, obs, session_id, instruction, transport)
         return req
+
+    async def prepare_async(
+        self,
+        msg: pb.Observation,
+        transport: str,
+        default_session: str,
+        deadline: float | None = None,
+        arrival: float | None = None,
+    ) -> InferRequest:
+        """:meth:`prepare`, with a new instruction's embedding and large compressed images
+        decoded in the pool (module doc); the same checks, errors and recording either way."""
+        text = msg.tick >= 0 and self._new_text(msg.session_id or default_session, msg.instruction)
+        images = self._compressed_pixels(msg) >= self.offload_pixels
+        if not (text or images):
+            return self.prepare(msg, transport, default_session, deadline, arrival)
+        try:
+            obs = await self._offload(self._decode_and_embed, msg, images, text)
+        except Exception as exc:
+            err = as_serve_error(exc)
+            if self.recorder is not None:
+                self.recorder.refused(msg, err, default_session)
+            raise err from None
+        return self.prepare(msg, transport, default_session, deadline, arrival, obs=obs)
+
+    async def prepare_mapping_async(
+        self,
+        obs: Mapping[str, Any],
+        transport: str,
+        session_id: str,
+        instruction: str,
+        arrival: float | None = None,
+    ) -> InferRequest:
+        """:meth:`prepare_mapping`, with a new instruction embedded in the pool."""
+        if self._new_text(session_id, instruction):
+            try:
+                await self._offload(self._embed, instruction)
+            except Exception as exc:
+                err = as_serve_error(exc)
+                if self.recorder is not None:
+                    self.recorder.refused(None, err, session_id)
+                raise err from None
+        return self.prepare_mapping(obs, transport, session_id, instruction, arrival)
+
+    def _new_text(self, session_id: str, instruction: str) -> bool:
+        """Takes the new-text budget's token when this request would run the sentence encoder."""
+        sessions = self.engine.sessions
+        if not sessions.would_embed(session_id, instruction):
+            return False
+        sessions.take_new_text_token()  # RESOURCE_EXHAUSTED when spent: refused before any work
+        return True
+
+    def _compressed_pixels(self, msg: pb.Observation) -> int:
+        """Pixels of the JPEG/PNG images the policy expects (their size is fixed by the spec)."""
+        n = 0
+        for key, px in self._image_pixels.items():
+            img = msg.images.get(key)
+            if img is not None and img.encoding != pb.Image.RAW:
+                n += px
+        return n
+
+    async def _offload(self, fn: Any, *args: Any) -> Any:
+        if self.offloaded >= self.max_offloaded:
+            raise ServeError(
+                "RESOURCE_EXHAUSTED",
+                f"{self.offloaded} requests are waiting to be decoded or embedded; retry later",
+            )
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self._workers, thread_name_prefix="csp-decode")
+        self.offloaded += 1
+        try:
+            return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
+        finally:
+            self.offloaded -= 1
+
+    def _decode_and_embed(
+        self, msg: pb.Observation, images: bool, text: bool
+    ) -> dict[str, np.ndarray] | None:
+        # decode first: a bad image is reported before a bad instruction, as in prepare()
+        obs = self.schema.decode(msg, self.limits) if images else None
+        if text:
+            self._embed(msg.instruction)
+        return obs
+
+    def _embed(self, instruction: str) -> None:
+        self.engine.sessions.language.embed(instruction)  # fills the encoder's cache for touch()
+
+    def close(self) -> None:
+        """Stop the pool without waiting on the loop (the transports, stopped first, have
+        nothing left in it); its threads end after their current item."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
 
     async def results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
         """Submit, then yield the coarse chunk (when asked and available) and the final one."""

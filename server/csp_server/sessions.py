@@ -129,14 +129,37 @@ class Sessions:
         st.requests += 1
         return st, lang
 
+    def would_embed(self, session_id: str, instruction: str) -> bool:
+        """True when :meth:`touch` would run the sentence encoder for this request: a free-text
+        bundle, and a text that is neither the session's current one, a table instruction nor
+        cached. (Oversized texts or ids are False: touch refuses them before anything runs.)"""
+        if not instruction or self.language.encoder is None:
+            return False
+        if len(instruction) > MAX_INSTRUCTION_BYTES or len(session_id) > MAX_SESSION_ID_BYTES:
+            return False
+        st = self._states.get(session_id)
+        if st is not None and st.lang is not None and st.instruction == instruction:
+            return False
+        return self._needs_encoder(instruction)
+
+    def _needs_encoder(self, instruction: str) -> bool:
+        enc = self.language.encoder
+        if enc is None or self.language.known(instruction) is not None:
+            return False
+        cached = getattr(enc, "cached", None)
+        return not (cached is not None and cached(instruction))
+
+    def take_new_text_token(self) -> None:
+        """One sentence-encoder run from the budget; RESOURCE_EXHAUSTED (``instruction``) when spent."""
+        if self.new_text_per_s:
+            self._take_token(self._clock())
+
     def _budget_new_text(self, instruction: str, now: float) -> None:
         """Take a token when ``instruction`` would run the sentence encoder; refuse when none is left."""
-        enc = self.language.encoder
-        if not self.new_text_per_s or enc is None or self.language.known(instruction) is not None:
-            return
-        cached = getattr(enc, "cached", None)
-        if cached is not None and cached(instruction):
-            return
+        if self.new_text_per_s and self._needs_encoder(instruction):
+            self._take_token(now)
+
+    def _take_token(self, now: float) -> None:
         with self._bucket_lock:
             self._tokens = min(self._burst, self._tokens + (now - self._refilled) * self.new_text_per_s)
             self._refilled = now

@@ -162,7 +162,9 @@ class ZenohTransport:
                     msg = self.service.parse(_bytes(query.payload), "zenoh")
                     if not self.service.engine.ready:
                         raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
-                    req = self.service.prepare(msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival)
+                    req = await self.service.prepare_async(
+                        msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival
+                    )
                     async for res in self.service.results(req, "zenoh"):
                         self._reply(
                             query, self.key_infer, self.service.chunk_message(res, msg).SerializeToString()
@@ -222,7 +224,7 @@ class ZenohTransport:
                     raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
                 if not msg.session_id:
                     msg.session_id = robot
-                req = self.service.prepare(msg, "zenoh_pubsub", robot, arrival=arrival)
+                req = await self.service.prepare_async(msg, "zenoh_pubsub", robot, arrival=arrival)
                 async for res in self.service.results(req, "zenoh_pubsub"):
                     self._publish(pub, key, pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
             except ServeError as exc:
