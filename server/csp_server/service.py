@@ -201,12 +201,12 @@ class PolicyService:
     ) -> InferRequest:
         """:meth:`prepare`, with a new instruction's embedding and large compressed images
         decoded in the pool (module doc); the same checks, errors and recording either way."""
-        text = msg.tick >= 0 and self._new_text(msg.session_id or default_session, msg.instruction)
-        images = self._compressed_pixels(msg) >= self.offload_pixels
-        if not (text or images):
-            return self.prepare(msg, transport, default_session, deadline, arrival)
+        obs = None
         try:
-            obs = await self._offload(self._decode_and_embed, msg, images, text)
+            text = msg.tick >= 0 and self._new_text(msg.session_id or default_session, msg.instruction)
+            images = self._compressed_pixels(msg) >= self.offload_pixels
+            if text or images:
+                obs = await self._offload(self._decode_and_embed, msg, images, text)
         except Exception as exc:
             err = as_serve_error(exc)
             if self.recorder is not None:
@@ -223,14 +223,14 @@ class PolicyService:
         arrival: float | None = None,
     ) -> InferRequest:
         """:meth:`prepare_mapping`, with a new instruction embedded in the pool."""
-        if self._new_text(session_id, instruction):
-            try:
+        try:
+            if self._new_text(session_id, instruction):
                 await self._offload(self._embed, instruction)
-            except Exception as exc:
-                err = as_serve_error(exc)
-                if self.recorder is not None:
-                    self.recorder.refused(None, err, session_id)
-                raise err from None
+        except Exception as exc:
+            err = as_serve_error(exc)
+            if self.recorder is not None:
+                self.recorder.refused(None, err, session_id)
+            raise err from None
         return self.prepare_mapping(obs, transport, session_id, instruction, arrival)
 
     def _new_text(self, session_id: str, instruction: str) -> bool:
