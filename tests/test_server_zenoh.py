@@ -210,3 +210,76 @@ def test_zenoh_config_file_is_used_as_is(bundle, tmp_path):
     bad.write_text("{ mode: ")
     with pytest.raises(ValueError, match="not a valid Zenoh config"):
         build_config(config_file=str(bad))
+
+
+def test_a_robot_flooding_its_key_is_held_to_its_window_while_others_are_answered(served, bundle):
+    """One publisher puts thousands of observations on its key at once. It used to queue every
+    one of them (7900 tasks, 6900 engine requests for 20000 samples), delaying every robot by
+    seconds; now at most the window's 8 are in flight, the rest get RESOURCE_EXHAUSTED at once,
+    and another robot's observation is answered meanwhile."""
+    import threading
+
+    srv, session = served
+    engine = srv.app.engine
+    flood_replies: queue.Queue = queue.Queue()
+    victim_replies: queue.Queue = queue.Queue()
+    subs = [
+        session.declare_subscriber("csp/flood/actions", lambda s: flood_replies.put(s.payload.to_bytes())),
+        session.declare_subscriber("csp/victim/actions", lambda s: victim_replies.put(s.payload.to_bytes())),
+    ]
+    flood, victim = session.declare_publisher("csp/flood/obs"), session.declare_publisher("csp/victim/obs")
+    msg = obs(bundle).SerializeToString()
+    deadline = time.monotonic() + 5
+    while flood_replies.empty() and time.monotonic() < deadline:  # discovery may eat the first samples
+        flood.put(msg)
+        time.sleep(0.2)
+    time.sleep(0.3)
+    while not flood_replies.empty():
+        flood_replies.get()
+    peak, stop = [0], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            peak[0] = max(peak[0], engine._inflight)
+            time.sleep(0.0005)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        for _ in range(3000):
+            flood.put(msg)
+        victim.put(obs(bundle, tick=5).SerializeToString())
+        answer = pb.StreamReply.FromString(victim_replies.get(timeout=10))
+    finally:
+        stop.set()
+        watcher.join()
+    assert answer.WhichOneof("body") == "chunk" and answer.chunk.start_tick == 5
+    time.sleep(0.5)
+    kinds: dict[str, int] = {}
+    busy = None
+    while not flood_replies.empty():
+        r = pb.StreamReply.FromString(flood_replies.get())
+        kinds[r.WhichOneof("body")] = kinds.get(r.WhichOneof("body"), 0) + 1
+        if r.WhichOneof("body") == "error":
+            busy = r.error
+    assert peak[0] <= 8 + 1, f"{peak[0]} requests in the engine at once"  # the window, plus the victim
+    assert kinds.get("chunk", 0) >= 8 and kinds.get("error", 0) > 0, kinds
+    assert busy.code == "RESOURCE_EXHAUSTED" and "'flood' has 8 observations in flight" in busy.message
+    assert busy.session_id == "flood"
+    for d in (*subs, flood, victim):
+        d.undeclare()
+
+
+def test_queries_past_max_pending_are_refused_with_a_reply_error(served, bundle):
+    srv, session = served
+    transport = srv.app.zenoh
+    before = transport.options.max_pending
+    transport.options.max_pending = 0  # every query is one too many
+    try:
+        replies = query(session, "csp/infer", obs(bundle).SerializeToString())
+    finally:
+        transport.options.max_pending = before
+    assert len(replies) == 1 and not replies[0][0]
+    err = pb.Error.FromString(replies[0][1])
+    assert err.code == "RESOURCE_EXHAUSTED" and "in progress" in err.message
+    assert query(session, "csp/infer", obs(bundle).SerializeToString())[0][0]  # and back to normal

@@ -140,7 +140,7 @@ class ServerApp:
                 self.openpi = OpenpiTransport(self.service, host, port, cfg.limits.max_message_bytes)
                 self.endpoints["openpi"] = f"ws://{host}:{await self.openpi.start()}"
             if t.enabled("zenoh"):
-                z = cfg.zenoh
+                z = dataclasses.replace(cfg.zenoh, window=cfg.limits.stream_window)
                 self.zenoh = ZenohTransport(self.service, z)
                 await self.zenoh.start()
                 self.endpoints["zenoh"] = {

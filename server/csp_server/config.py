@@ -102,8 +102,8 @@ class MessageLimits:
         8,
         minimum=1,
         metavar="N",
-        help="observations one gRPC stream may have unanswered or unread; past it the stream is not"
-        " read (flow control holds the client back)",
+        help="observations one gRPC stream or Zenoh robot may have in flight; past it a gRPC stream"
+        " is not read (flow control holds the client back) and a Zenoh sample is refused",
     )
 
     @property

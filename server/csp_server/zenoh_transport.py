@@ -20,6 +20,14 @@ otherwise, or exactly what a ``--zenoh-config`` file says.
 
 Zenoh calls our callbacks on its own threads; they only hand the message to the event loop
 (``call_soon_threadsafe``), where validation, batching and the reply happen.
+
+Admission, before any decoding: at most ``max_pending`` queries and samples are being answered
+at once, and at most ``window`` observations of one robot (``--stream-window``, as for a gRPC
+stream); past either, a sample is answered at once with a RESOURCE_EXHAUSTED error on its
+robot's actions key (after the token check: unauthenticated samples are never answered) and a
+query with a RESOURCE_EXHAUSTED ``reply_err``. Without it one publisher flooding its key
+queued every sample: 20000 samples in 0.4 s made 7900 answer tasks and 6900 requests queued in
+the engine, seconds of delay for every other robot.
 """
 
 from __future__ import annotations
@@ -76,6 +84,14 @@ class ZenohOptions:
         " flags: how to turn on Zenoh TLS, mutual TLS and access control (the token alone encrypts"
         " nothing)",
     )
+    max_pending: int = option(
+        1024,
+        flag="--zenoh-max-pending",
+        minimum=1,
+        metavar="N",
+        help="queries and samples answered at once; past it they are refused (RESOURCE_EXHAUSTED)",
+    )
+    window: int = 8  # per robot; csp-server: from --stream-window
 
 
 def _bytes(z: Any) -> bytes | None:
@@ -97,6 +113,8 @@ class ZenohTransport:
         self._publishers: OrderedDict[str, Any] = OrderedDict()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[None]] = set()
+        self._robot_busy: dict[str, int] = {}  # observations in flight per robot (none: absent)
+        self.refused_busy = 0
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -113,14 +131,15 @@ class ZenohTransport:
         ]
 
     # -- zenoh threads ----------------------------------------------------------------------------
-    def _spawn(self, coro: Any) -> None:
+    def _spawn(self, coro: Any) -> asyncio.Task[None]:
         t = asyncio.ensure_future(coro)
         self._tasks.add(t)
         t.add_done_callback(self._tasks.discard)
+        return t
 
     def _on_query(self, query: zenoh.Query) -> None:
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._spawn, self._answer_query(query, time.perf_counter()))
+            self._loop.call_soon_threadsafe(self._admit_query, query, time.perf_counter())
 
     def _on_spec(self, query: zenoh.Query) -> None:
         if self._loop is not None:
@@ -128,7 +147,73 @@ class ZenohTransport:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._spawn, self._answer_sample(sample, time.perf_counter()))
+            self._loop.call_soon_threadsafe(self._admit_sample, sample, time.perf_counter())
+
+    # -- admission (event loop; see the module doc) ----------------------------------------------
+    def _admit_query(self, query: zenoh.Query, arrival: float) -> None:
+        if len(self._tasks) < self.options.max_pending:
+            self._spawn(self._answer_query(query, arrival))
+            return
+        self.refused_busy += 1
+        err = self.service.failed(
+            "zenoh", ServeError("RESOURCE_EXHAUSTED", f"{len(self._tasks)} requests in progress; retry later")
+        )
+        try:
+            with query:
+                self._reply_err(query, self.service.error_message(err).SerializeToString())
+        except Exception:
+            log.debug("zenoh busy reply failed", exc_info=True)
+
+    def _admit_sample(self, sample: zenoh.Sample, arrival: float) -> None:
+        robot = self.keys.robot_of(str(sample.key_expr))
+        if robot is None:
+            return  # "csp/*/obs" matches only such keys; nothing to answer otherwise
+        busy = self._robot_busy.get(robot, 0)
+        if busy < self.options.window and len(self._tasks) < self.options.max_pending:
+            self._robot_busy[robot] = busy + 1
+            self._spawn(self._answer_sample(sample, arrival)).add_done_callback(
+                lambda _t, robot=robot: self._release(robot)
+            )
+            return
+        if not self._authorized_sample(sample, robot):
+            return
+        self.refused_busy += 1
+        why = (
+            f"robot {robot!r} has {busy} observations in flight (the window); wait for their replies"
+            if busy >= self.options.window
+            else f"{len(self._tasks)} requests in progress; retry later"
+        )
+        err = self.service.failed("zenoh_pubsub", ServeError("RESOURCE_EXHAUSTED", why))
+        msg = pb.Observation()
+        with contextlib.suppress(Exception):  # only for the request id; a bad payload is fine here
+            msg.ParseFromString(_bytes(sample.payload) or b"")
+        try:
+            self._publish(
+                self._publisher(robot),
+                self.keys.actions(robot),
+                pb.StreamReply(error=self.service.error_message(err, msg, robot)),
+            )
+        except Exception:
+            log.debug("zenoh busy reply for %r failed", robot, exc_info=True)
+
+    def _release(self, robot: str) -> None:
+        n = self._robot_busy.get(robot, 0) - 1
+        if n > 0:
+            self._robot_busy[robot] = n
+        else:
+            self._robot_busy.pop(robot, None)
+
+    def _authorized_sample(self, sample: zenoh.Sample, robot: str) -> bool:
+        """The token check of a sample; an unauthenticated one is counted, logged (rate-limited)
+        and never answered: answering on the robot's key would let anyone make the server
+        publish there."""
+        try:
+            self._auth(sample.attachment)
+        except ServeError as exc:
+            self.service.failed("zenoh_pubsub", exc)
+            self._bad_sample_log.warning("auth", "zenoh: unauthenticated sample on %s ignored", robot)
+            return False
+        return True
 
     # -- event loop -------------------------------------------------------------------------------
     def _tag(self, key_expr: str, payload: bytes) -> bytes | None:
@@ -203,15 +288,7 @@ class ZenohTransport:
 
     async def _answer_sample(self, sample: zenoh.Sample, arrival: float) -> None:
         robot = self.keys.robot_of(str(sample.key_expr))
-        if robot is None:
-            return  # "csp/*/obs" matches only such keys; nothing to answer otherwise
-        try:
-            self._auth(sample.attachment)
-        except ServeError as exc:
-            # No reply to an unauthenticated peer: answering on the robot's actions key would
-            # let anyone make the server publish there. Counted and logged, rate-limited.
-            self.service.failed("zenoh_pubsub", exc)
-            self._bad_sample_log.warning("auth", "zenoh: unauthenticated sample on %s ignored", robot)
+        if robot is None or not self._authorized_sample(sample, robot):
             return
         self.service.received("zenoh_pubsub")
         msg: pb.Observation | None = None
