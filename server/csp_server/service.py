@@ -151,10 +151,7 @@ class PolicyService:
                 obs = self.schema.decode(msg, self.limits)
             _, lang = self.engine.sessions.touch(msg.session_id or default_session, msg.instruction, msg.tick)
         except Exception as exc:
-            err = as_serve_error(exc)
-            if self.recorder is not None:
-                self.recorder.refused(msg, err, default_session)
-            raise err from None
+            raise self._refused(exc, msg, default_session) from None
         if msg.timeout_ms:
             budget = time.monotonic() + msg.timeout_ms / 1000.0
             deadline = budget if deadline is None else min(deadline, budget)
@@ -182,10 +179,7 @@ class PolicyService:
             arrays = self.schema.check_mapping(obs, cast=True)
             _, lang = self.engine.sessions.touch(session_id, instruction, 0)
         except Exception as exc:
-            err = as_serve_error(exc)
-            if self.recorder is not None:
-                self.recorder.refused(None, err, session_id)
-            raise err from None
+            raise self._refused(exc, None, session_id) from None
         req = InferRequest(arrays, lang, arrival=time.perf_counter() if arrival is None else arrival)
         if self.recorder is not None:
             self.recorder.observed_mapping(req, obs, session_id, instruction, transport)
@@ -208,10 +202,7 @@ class PolicyService:
             if text or images:
                 obs = await self._offload(self._decode_and_embed, msg, images, text)
         except Exception as exc:
-            err = as_serve_error(exc)
-            if self.recorder is not None:
-                self.recorder.refused(msg, err, default_session)
-            raise err from None
+            raise self._refused(exc, msg, default_session) from None
         return self.prepare(msg, transport, default_session, deadline, arrival, obs=obs)
 
     async def prepare_mapping_async(
@@ -227,11 +218,15 @@ class PolicyService:
             if self._new_text(session_id, instruction):
                 await self._offload(self._embed, instruction)
         except Exception as exc:
-            err = as_serve_error(exc)
-            if self.recorder is not None:
-                self.recorder.refused(None, err, session_id)
-            raise err from None
+            raise self._refused(exc, None, session_id) from None
         return self.prepare_mapping(obs, transport, session_id, instruction, arrival)
+
+    def _refused(self, exc: Exception, msg: pb.Observation | None, session_id: str) -> ServeError:
+        """``exc`` as the ServeError to raise, recorded (under ``--record``) as a refusal."""
+        err = as_serve_error(exc)
+        if self.recorder is not None:
+            self.recorder.refused(msg, err, session_id)
+        return err
 
     def _new_text(self, session_id: str, instruction: str) -> bool:
         """Takes the new-text budget's token when this request would run the sentence encoder."""
