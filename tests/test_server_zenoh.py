@@ -216,58 +216,74 @@ def test_a_robot_flooding_its_key_is_held_to_its_window_while_others_are_answere
     """One publisher puts thousands of observations on its key at once. It used to queue every
     one of them (7900 tasks, 6900 engine requests for 20000 samples), delaying every robot by
     seconds; now at most the window's 8 are in flight, the rest get RESOURCE_EXHAUSTED at once,
-    and another robot's observation is answered meanwhile."""
+    and another robot (its own Zenoh session, as on its own computer) is answered meanwhile."""
     import threading
 
     srv, session = served
+    endpoint = srv.endpoints["zenoh"]["listen"][0]
     engine = srv.app.engine
+    other = client(endpoint)
     flood_replies: queue.Queue = queue.Queue()
     victim_replies: queue.Queue = queue.Queue()
-    subs = [
+    decls = [
         session.declare_subscriber("csp/flood/actions", lambda s: flood_replies.put(s.payload.to_bytes())),
-        session.declare_subscriber("csp/victim/actions", lambda s: victim_replies.put(s.payload.to_bytes())),
+        other.declare_subscriber("csp/victim/actions", lambda s: victim_replies.put(s.payload.to_bytes())),
     ]
-    flood, victim = session.declare_publisher("csp/flood/obs"), session.declare_publisher("csp/victim/obs")
+    flood, victim = session.declare_publisher("csp/flood/obs"), other.declare_publisher("csp/victim/obs")
+    decls += [flood, victim]
     msg = obs(bundle).SerializeToString()
-    deadline = time.monotonic() + 5
-    while flood_replies.empty() and time.monotonic() < deadline:  # discovery may eat the first samples
-        flood.put(msg)
-        time.sleep(0.2)
-    time.sleep(0.3)
-    while not flood_replies.empty():
-        flood_replies.get()
-    peak, stop = [0], threading.Event()
 
-    def watch():
-        while not stop.is_set():
-            peak[0] = max(peak[0], engine._inflight)
-            time.sleep(0.0005)
+    def until_answered(pub, replies, payload, tick=None, timeout=10.0):
+        """Put ``payload`` every 0.3 s until a chunk (for ``tick``) comes back: discovery may eat
+        the first samples, and a robot whose observation went unanswered sends again."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            pub.put(payload)
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    r = pb.StreamReply.FromString(replies.get(timeout=0.3))
+                    if r.WhichOneof("body") == "chunk" and (tick is None or r.chunk.start_tick == tick):
+                        return r
+        return None
 
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
     try:
-        for _ in range(3000):
-            flood.put(msg)
-        victim.put(obs(bundle, tick=5).SerializeToString())
-        answer = pb.StreamReply.FromString(victim_replies.get(timeout=10))
+        assert until_answered(flood, flood_replies, msg) and until_answered(victim, victim_replies, msg)
+        time.sleep(0.3)
+        while not flood_replies.empty():
+            flood_replies.get()
+        peak, stop = [0], threading.Event()
+
+        def watch():
+            while not stop.is_set():
+                peak[0] = max(peak[0], engine._inflight)
+                time.sleep(0.0005)
+
+        watcher = threading.Thread(target=watch, daemon=True)
+        watcher.start()
+        try:
+            for _ in range(3000):
+                flood.put(msg)
+            answer = until_answered(victim, victim_replies, obs(bundle, tick=5).SerializeToString(), tick=5)
+        finally:
+            stop.set()
+            watcher.join()
+        assert answer is not None, "the other robot got no chunk within 10 s of the flood"
+        time.sleep(0.5)
+        kinds: dict[str, int] = {}
+        busy = None
+        while not flood_replies.empty():
+            r = pb.StreamReply.FromString(flood_replies.get())
+            kinds[r.WhichOneof("body")] = kinds.get(r.WhichOneof("body"), 0) + 1
+            if r.WhichOneof("body") == "error":
+                busy = r.error
     finally:
-        stop.set()
-        watcher.join()
-    assert answer.WhichOneof("body") == "chunk" and answer.chunk.start_tick == 5
-    time.sleep(0.5)
-    kinds: dict[str, int] = {}
-    busy = None
-    while not flood_replies.empty():
-        r = pb.StreamReply.FromString(flood_replies.get())
-        kinds[r.WhichOneof("body")] = kinds.get(r.WhichOneof("body"), 0) + 1
-        if r.WhichOneof("body") == "error":
-            busy = r.error
+        for d in decls:
+            d.undeclare()
+        other.close()
     assert peak[0] <= 8 + 1, f"{peak[0]} requests in the engine at once"  # the window, plus the victim
     assert kinds.get("chunk", 0) >= 8 and kinds.get("error", 0) > 0, kinds
     assert busy.code == "RESOURCE_EXHAUSTED" and "'flood' has 8 observations in flight" in busy.message
     assert busy.session_id == "flood"
-    for d in (*subs, flood, victim):
-        d.undeclare()
 
 
 def test_queries_past_max_pending_are_refused_with_a_reply_error(served, bundle):
