@@ -10,7 +10,8 @@
   the stream goes on. At most ``stream_window`` observations of one stream are in flight,
   counted until their last reply is handed to gRPC: past it the stream is not read, so gRPC's
   flow control holds the sender back. Without the window a client that sends and never reads
-  made the server answer everything into memory (3100 unread replies queued in 6 s here).
+  made the server answer everything into memory (14800 unread replies after 20 s, still
+  rising); with it the same client stalls once gRPC's own bounded buffers are full.
 """
 
 from __future__ import annotations

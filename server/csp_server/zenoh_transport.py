@@ -114,7 +114,6 @@ class ZenohTransport:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: set[asyncio.Task[None]] = set()
         self._robot_busy: dict[str, int] = {}  # observations in flight per robot (none: absent)
-        self.refused_busy = 0
 
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
@@ -154,7 +153,6 @@ class ZenohTransport:
         if len(self._tasks) < self.options.max_pending:
             self._spawn(self._answer_query(query, arrival))
             return
-        self.refused_busy += 1
         err = self.service.failed(
             "zenoh", ServeError("RESOURCE_EXHAUSTED", f"{len(self._tasks)} requests in progress; retry later")
         )
@@ -177,7 +175,6 @@ class ZenohTransport:
             return
         if not self._authorized_sample(sample, robot):
             return
-        self.refused_busy += 1
         why = (
             f"robot {robot!r} has {busy} observations in flight (the window); wait for their replies"
             if busy >= self.options.window
