@@ -472,3 +472,45 @@ def test_images_decoded_in_the_pool_give_the_same_chunk_and_the_same_errors(serv
 
         service.offload_pixels = OFFLOAD_PIXELS
     np.testing.assert_array_equal(got[1], got[10**9])
+
+
+def test_a_flood_of_calls_on_one_connection_is_refused_past_its_stream_limit(bundle):
+    """One connection holding hundreds of unary calls open used to queue every other robot's
+    call behind them; with ``grpc_max_streams`` the calls past the limit are refused as
+    UNAVAILABLE (none hangs, none is answered wrongly) and a robot on its own connection is
+    answered while the flood is on."""
+    limit, flood = 4, 200
+    with ServerThread(config(bundle, grpc_max_streams=limit)) as srv:
+        target = srv.endpoints["grpc"].removeprefix("grpc://")
+        attacker = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
+        robot = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
+        try:
+            msg = obs_msg(bundle)
+            attack = pb_grpc.PolicyServiceStub(attacker)
+            attack.Infer(msg, timeout=10)  # connected, the server's SETTINGS are known
+            calls = [attack.Infer.future(msg, timeout=30) for _ in range(flood)]
+            reply = pb_grpc.PolicyServiceStub(robot).Infer(obs_msg(bundle, session_id="robot"), timeout=10)
+            chunk = decode_chunk(reply)
+            assert chunk.session_id == "robot" and chunk.actions.shape == (16, 7)
+            codes = {}
+            for call in calls:
+                try:
+                    call.result()
+                    code = grpc.StatusCode.OK
+                except grpc.RpcError as exc:
+                    code = exc.code()
+                codes[code] = codes.get(code, 0) + 1
+        finally:
+            attacker.close()
+            robot.close()
+    assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.UNAVAILABLE}, codes
+    assert codes.get(grpc.StatusCode.UNAVAILABLE, 0) > 0, codes  # the limit is enforced
+    assert codes.get(grpc.StatusCode.OK, 0) >= limit, codes  # and calls within it are served
+
+
+def test_grpc_max_streams_is_a_checked_setting(bundle):
+    from csp_core.cli import UsageError
+
+    assert config(bundle, grpc_max_streams=16).limits.grpc_max_streams == 16
+    with pytest.raises(UsageError, match=r"grpc.max.streams"):
+        config(bundle, grpc_max_streams=0)

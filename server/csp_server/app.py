@@ -128,6 +128,7 @@ class ServerApp:
                     cfg.tls,
                     max_message_bytes=cfg.limits.max_message_bytes,
                     stream_window=cfg.limits.stream_window,
+                    max_streams_per_connection=cfg.limits.grpc_max_streams,
                 )
                 self.grpc = GrpcTransport(self.service, t.grpc, opts)
                 port = await self.grpc.start()

@@ -105,6 +105,14 @@ class MessageLimits:
         help="observations one gRPC stream or Zenoh robot may have in flight; past it a gRPC stream"
         " is not read (flow control holds the client back) and a Zenoh sample is refused",
     )
+    grpc_max_streams: int = option(
+        100,
+        minimum=1,
+        metavar="N",
+        help="calls one gRPC connection may have open at once (HTTP/2 MAX_CONCURRENT_STREAMS);"
+        " past it a call is refused as UNAVAILABLE, so one connection's flood of calls cannot"
+        " delay the robots on other connections",
+    )
 
     @property
     def max_message_bytes(self) -> int:

@@ -12,6 +12,9 @@
   flow control holds the sender back. Without the window a client that sends and never reads
   made the server answer everything into memory (14800 unread replies after 20 s, still
   rising); with it the same client stalls once gRPC's own bounded buffers are full.
+* one connection has at most ``max_streams_per_connection`` calls open (HTTP/2
+  MAX_CONCURRENT_STREAMS): a client past it has the extra calls refused (``UNAVAILABLE``,
+  which gRPC clients may retry), so a flood on one connection leaves the others answered.
 """
 
 from __future__ import annotations
@@ -56,6 +59,11 @@ class GrpcOptions:
     )
     grace_s: float = 10.0  # stop() without a grace period
     stream_window: int = 8  # csp-server: from --stream-window
+    # HTTP/2 MAX_CONCURRENT_STREAMS; csp-server: from --grpc-max-streams. Why: without it one
+    # connection could hold 1000 unary calls open at once and every other robot's call queued
+    # behind them (bench/grpc_flood.py: a median 0.96 s for a call on its own connection,
+    # 0.16 s with 100).
+    max_streams_per_connection: int = 100
 
     @property
     def security(self) -> str:
@@ -221,6 +229,7 @@ class GrpcTransport:
             ("grpc.http2.min_recv_ping_interval_without_data_ms", 5_000),
             ("grpc.http2.max_ping_strikes", 2),
             ("grpc.so_reuseport", 0),
+            ("grpc.max_concurrent_streams", o.max_streams_per_connection),
         ]
 
     @property
