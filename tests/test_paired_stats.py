@@ -118,3 +118,63 @@ def test_a_cell_where_everything_succeeded_is_not_called_certain():
     assert z.lo == 0.0 and 0.015 < z.hi < 0.04
     mixed = cell_stats(outcomes(0.5, 3, 50, 1))  # the bootstrap, already wider, is kept
     assert mixed.hi - mixed.lo > 0.15
+
+
+def _record(task, method, seed, rate, noise="high", chunk=16, episodes=40):
+    import zlib
+
+    outs = outcomes(rate, 1, episodes, zlib.crc32(f"{task}/{method}/{seed}".encode()))[0]  # reproducible
+    return {
+        "task": task, "noise": noise, "method": method, "chunk": chunk, "seed": seed,
+        "episodes": episodes, "outcomes": outs, "successes": sum(outs), "success_rate": sum(outs) / episodes,
+    }  # fmt: skip
+
+
+def test_runs_side_by_side_on_one_out_get_one_table_and_figure_of_all_their_cells(tmp_path):
+    """The README runs --tasks a and --tasks b side by side on one OUT; each run used to write
+    the table of its own cells only. The report is now made from every record under OUT."""
+    import json
+
+    from csp_training.paper_table import report
+
+    (tmp_path / "results").mkdir()
+    for task, gap in (("press_key", 0.7), ("peg_insert", 0.0)):  # as two runs would write them
+        for seed in range(3):
+            for method, rate in (("csp", 0.9), ("time_chunk", 0.9 - gap)):
+                rec = _record(task, method, seed, rate)
+                name = f"{task}_high_{method}_k16_s{seed}.json"
+                (tmp_path / "results" / name).write_text(json.dumps(rec))
+    table, records = report(tmp_path)
+    assert len(records) == 12 and "| method | peg_insert / high | press_key / high |" in table
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    assert len(lines) == 12 and json.loads(lines[0])["task"] == "peg_insert"  # table order
+    png = (tmp_path / "differences.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(tmp_path.glob(".*tmp*")) and not list((tmp_path / "results").glob(".*"))
+
+
+def test_a_damaged_record_is_named_not_skipped(tmp_path):
+    from csp_core.cli import CliError
+    from csp_training.paper_table import report
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "press_key_high_csp_k16_s0.json").write_text('{"task": "press_key"')
+    with pytest.raises(CliError, match=r"press_key_high_csp_k16_s0\.json.*delete it to rerun"):
+        report(tmp_path)
+
+
+def test_the_figure_has_each_paired_difference_with_its_sign_and_significance(tmp_path):
+    from csp_training.paper_figure import differences, plot_differences
+
+    rows = [_record("press_key", "csp", s, 0.9) for s in range(3)]
+    rows += [_record("press_key", "time_chunk", s, 0.2) for s in range(3)]
+    rows += [_record("press_key", "no_hierarchy", s, 0.9) for s in range(2)]  # a seed still running
+    rows += [_record("dart", "time_chunk", 0, 0.5)]  # no csp for dart yet: nothing to pair
+    diffs = differences(rows)
+    assert set(diffs) == {16} and set(diffs[16]) == {"time_chunk", "no_hierarchy"}
+    [(label, mean, lo, hi, sig)] = diffs[16]["time_chunk"]
+    assert label == "press_key / high" and hi < 0 and mean < -50 and sig  # csp far ahead
+    [(_, mean, lo, hi, sig)] = diffs[16]["no_hierarchy"]
+    assert lo < 0 < hi and not sig
+    assert plot_differences(rows, tmp_path / "d.png") == tmp_path / "d.png"
+    assert plot_differences(rows[-1:], tmp_path / "none.png") is None and not (tmp_path / "none.png").exists()

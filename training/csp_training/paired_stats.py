@@ -19,14 +19,29 @@ cell's interval is therefore never narrower than the Wilson interval of its pool
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from csp_training.eval import wilson_interval
 
-__all__ = ["CellStats", "DiffStats", "cell_stats", "paired_difference"]
+__all__ = ["CellStats", "DiffStats", "cell_stats", "paired_difference", "record_outcomes"]
+
+
+def record_outcomes(record: Mapping[str, Any]) -> list[int]:
+    """Per-episode outcomes of one result record (one cell and training seed), in
+    evaluation-seed order.
+
+    Records written before outcomes were kept have counts only; they are expanded to a list
+    with the successes first, which keeps the mean but gives up the episode pairing (the
+    interval of a difference is then wider than it needs to be, never narrower).
+    """
+    if "outcomes" in record:
+        return [int(x) for x in record["outcomes"]]
+    return [1] * int(record["successes"]) + [0] * (int(record["episodes"]) - int(record["successes"]))
+
 
 DEFAULT_RESAMPLES = 4000
 

@@ -4,9 +4,11 @@ For every task x noise regime it records expert demos with ``csp-sim record``; f
 method x chunk length x seed it trains (:func:`csp_training.trainer.train`), exports a
 bundle and evaluates it closed-loop through onnxruntime (:func:`csp_training.eval.evaluate`).
 Each finished cell is a JSON file under ``OUT/results/``, so an interrupted sweep continues
-where it stopped; ``OUT/table.md`` (success % with 95% Wilson intervals) and
-``OUT/results.jsonl`` are rewritten after every cell; the table gives each cell's mean over
-the training seeds with a bootstrap interval and each baseline's paired difference from csp.
+where it stopped. After every cell ``OUT/table.md``, ``OUT/results.jsonl`` and
+``OUT/differences.png`` are rewritten from every cell under ``OUT/results/`` (those of runs
+side by side included): the table gives each cell's mean over the training seeds with a
+bootstrap interval and each baseline's paired difference from csp, the figure those
+differences with their intervals (:mod:`csp_training.paper_figure`).
 
     python -m csp_training.paper_table --out paper_table            # CPU: minutes per cell
     python -m csp_training.paper_table --out paper_table --scale paper   # GPU host, paper config
@@ -136,26 +138,15 @@ def _cell(r: dict[str, Any]) -> str:
     return f"{100 * r['success_rate']:.0f} [{100 * lo:.0f}–{100 * hi:.0f}]"
 
 
-def _outcomes(r: dict[str, Any]) -> list[int]:
-    """Per-episode outcomes of one cell and seed, in evaluation-seed order.
-
-    Results written before outcomes were recorded have counts only; they are expanded to a
-    list with the successes first, which keeps the mean but gives up the episode pairing
-    (the interval of a difference is then wider than it needs to be, never narrower).
-    """
-    if "outcomes" in r:
-        return [int(x) for x in r["outcomes"]]
-    return [1] * int(r["successes"]) + [0] * (int(r["episodes"]) - int(r["successes"]))
-
-
 REFERENCE = "csp"
+NOISE_LEVELS = ("none", "low", "high")
 
 
 def markdown_table(results: Sequence[dict[str, Any]]) -> str:
     """Per chunk length: success (mean over training seeds, bootstrap 95% interval) per method
     and task x noise, then each baseline's paired difference from csp; ``*`` marks differences
     whose interval excludes zero."""
-    from csp_training.paired_stats import cell_stats, paired_difference
+    from csp_training.paired_stats import cell_stats, paired_difference, record_outcomes
 
     lines = [
         "# CSP vs baselines",
@@ -166,15 +157,13 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
     ]
     for k in sorted({r["chunk"] for r in results}):
         rows = [r for r in results if r["chunk"] == k]
-        cols = sorted(
-            {(r["task"], r["noise"]) for r in rows}, key=lambda c: (c[0], ["none", "low", "high"].index(c[1]))
-        )
+        cols = sorted({(r["task"], r["noise"]) for r in rows}, key=lambda c: (c[0], NOISE_LEVELS.index(c[1])))
         methods = list(dict.fromkeys(r["method"] for r in rows))
         head = "| " + " | ".join(f"{t} / {n}" for t, n in cols) + " |"
         lines += [f"## Chunk K = {k}", "", "| method " + head, "|---|" + "---|" * len(cols)]
         per: dict[tuple[str, str, str], list[list[int]]] = {}
         for r in sorted(rows, key=lambda r: r["seed"]):
-            per.setdefault((r["method"], r["task"], r["noise"]), []).append(_outcomes(r))
+            per.setdefault((r["method"], r["task"], r["noise"]), []).append(record_outcomes(r))
         for m in methods:
             cells = []
             for t, n in cols:
@@ -215,6 +204,43 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Whole or not at all: runs side by side share ``OUT`` and read each other's files."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def collect(out: Path) -> list[dict[str, Any]]:
+    """Every finished cell under ``OUT/results/``, whichever run wrote it, in table order.
+
+    Why not the run's own list: the README's way to use two cores is several runs side by
+    side on one ``OUT`` (``--tasks a`` and ``--tasks b``); each used to rewrite ``table.md``
+    with its own cells only, so the table held whichever run finished a cell last.
+    """
+    records = []
+    for path in sorted((out / "results").glob("*.json")):
+        try:
+            rec = json.loads(path.read_text())
+            key = (rec["chunk"], rec["task"], NOISE_LEVELS.index(rec["noise"]), rec["method"], rec["seed"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise CliError(f"{path}: not a paper-table record ({exc}); delete it to rerun that cell") from exc
+        records.append((key, rec))
+    return [rec for _, rec in sorted(records, key=lambda kr: kr[0])]
+
+
+def report(out: Path) -> tuple[str, list[dict[str, Any]]]:
+    """Rewrite ``table.md``, ``results.jsonl`` and ``differences.png`` from every cell in OUT."""
+    from csp_training.paper_figure import plot_differences
+
+    results = collect(out)
+    table = markdown_table(results)
+    _write_atomic(out / "table.md", table)
+    _write_atomic(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in results))
+    plot_differences(results, out / "differences.png")
+    return table, results
+
+
 def _handler(args: argparse.Namespace) -> int:
     from csp_training.trainer import TrainRequest
 
@@ -230,7 +256,7 @@ def _handler(args: argparse.Namespace) -> int:
     tasks, noises = args.tasks.split(","), args.noise.split(",")
     methods, chunks = args.methods.split(","), [int(k) for k in args.chunks.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
-    if any(n not in ("none", "low", "high") for n in noises):
+    if any(n not in NOISE_LEVELS for n in noises):
         raise UsageError(f"--noise takes none,low,high, got {args.noise}")
     config = args.config or scale["config"]
     results: list[dict[str, Any]] = []
@@ -277,20 +303,24 @@ def _handler(args: argparse.Namespace) -> int:
                             "split": tr.get("split"),
                             **measured,
                         }
-                        path.write_text(json.dumps(rec))
+                        _write_atomic(path, json.dumps(rec))
                         results.append(rec)
-                        (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
-                        (out / "table.md").write_text(markdown_table(results))
+                        report(out)
                         if not args.quiet:
                             print(
                                 f"[{done}/{total}] {name}: {_cell(rec)} ({time.perf_counter() - t0:.0f} s)",
                                 file=sys.stderr,
                             )
-    table = markdown_table(results)
-    (out / "table.md").write_text(table)
-    (out / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in results))
+    table, everything = report(out)
+    figure = out / "differences.png"
     emit(
-        {"table": str(out / "table.md"), "cells": len(results), "seconds": time.perf_counter() - t0},
+        {
+            "table": str(out / "table.md"),
+            "figure": str(figure) if figure.exists() else None,
+            "cells": len(results),
+            "cells_in_table": len(everything),
+            "seconds": time.perf_counter() - t0,
+        },
         args.json,
         table,
     )
