@@ -474,13 +474,26 @@ def test_images_decoded_in_the_pool_give_the_same_chunk_and_the_same_errors(serv
     np.testing.assert_array_equal(got[1], got[10**9])
 
 
-def test_a_flood_of_calls_on_one_connection_is_refused_past_its_stream_limit(bundle):
+def test_a_flood_of_calls_on_one_connection_is_held_to_its_stream_limit(bundle):
     """One connection holding hundreds of unary calls open used to queue every other robot's
-    call behind them; with ``grpc_max_streams`` the calls past the limit are refused as
-    UNAVAILABLE (none hangs, none is answered wrongly) and a robot on its own connection is
-    answered while the flood is on."""
+    call behind them. With ``grpc_max_streams`` the server never has more than that many of
+    one connection's calls in hand: the gRPC client either holds the rest back or has them
+    refused as UNAVAILABLE (which one depends on whether it has seen the server's SETTINGS),
+    none hangs or is answered wrongly, and a robot on its own connection is answered."""
     limit, flood = 4, 200
     with ServerThread(config(bundle, grpc_max_streams=limit)) as srv:
+        service = srv.app.service
+        final, running, peak = service.final, [0], [0]
+
+        async def counted(req, transport):
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+            try:
+                return await final(req, transport)
+            finally:
+                running[0] -= 1
+
+        service.final = counted  # the handlers run on the server's one event loop: no lock needed
         target = srv.endpoints["grpc"].removeprefix("grpc://")
         attacker = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
         robot = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
@@ -501,11 +514,12 @@ def test_a_flood_of_calls_on_one_connection_is_refused_past_its_stream_limit(bun
                     code = exc.code()
                 codes[code] = codes.get(code, 0) + 1
         finally:
+            service.final = final
             attacker.close()
             robot.close()
     assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.UNAVAILABLE}, codes
-    assert codes.get(grpc.StatusCode.UNAVAILABLE, 0) > 0, codes  # the limit is enforced
-    assert codes.get(grpc.StatusCode.OK, 0) >= limit, codes  # and calls within it are served
+    assert codes.get(grpc.StatusCode.OK, 0) >= limit, codes  # calls within the limit are served
+    assert peak[0] <= limit + 1, peak  # the flood's calls plus the robot's one
 
 
 def test_grpc_max_streams_is_a_checked_setting(bundle):

@@ -110,8 +110,8 @@ class MessageLimits:
         minimum=1,
         metavar="N",
         help="calls one gRPC connection may have open at once (HTTP/2 MAX_CONCURRENT_STREAMS);"
-        " past it a call is refused as UNAVAILABLE, so one connection's flood of calls cannot"
-        " delay the robots on other connections",
+        " the client holds further calls back or has them refused (UNAVAILABLE), so one"
+        " connection's flood of calls cannot delay the robots on other connections",
     )
 
     @property

@@ -13,8 +13,9 @@
   made the server answer everything into memory (14800 unread replies after 20 s, still
   rising); with it the same client stalls once gRPC's own bounded buffers are full.
 * one connection has at most ``max_streams_per_connection`` calls open (HTTP/2
-  MAX_CONCURRENT_STREAMS): a client past it has the extra calls refused (``UNAVAILABLE``,
-  which gRPC clients may retry), so a flood on one connection leaves the others answered.
+  MAX_CONCURRENT_STREAMS): a gRPC client holds further calls back until one ends, or has them
+  refused (``UNAVAILABLE``, safe to retry; both were seen), so a flood on one connection
+  leaves the others answered.
 """
 
 from __future__ import annotations
