@@ -15,37 +15,24 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from csp_training.paired_stats import paired_difference, record_outcomes
-from csp_training.paper_table import NOISE_LEVELS, REFERENCE
-
-
-def _cell_order(cell: tuple[str, str]) -> tuple[str, int]:
-    return cell[0], NOISE_LEVELS.index(cell[1])
+from csp_training.paper_table import cell_order, paired_differences
 
 
 def differences(
     results: Sequence[dict[str, Any]],
 ) -> dict[int, dict[str, list[tuple[str, float, float, float, bool]]]]:
     """``{chunk: {baseline: [(task / noise, mean, lo, hi, significant), ...]}}`` in points,
-    for every cell where both csp and the baseline have results (paired by evaluation episode,
-    seeds in order)."""
-    per: dict[tuple[int, str, str, str], list[list[int]]] = {}
-    for r in sorted(results, key=lambda r: r["seed"]):
-        per.setdefault((r["chunk"], r["method"], r["task"], r["noise"]), []).append(record_outcomes(r))
-    out: dict[int, dict[str, list[tuple[str, float, float, float, bool]]]] = {}
-    for k in sorted({r["chunk"] for r in results}):
-        rows = [r for r in results if r["chunk"] == k]
-        cells = sorted({(r["task"], r["noise"]) for r in rows}, key=_cell_order)
-        methods = [m for m in dict.fromkeys(r["method"] for r in rows) if m != REFERENCE]
-        for m in methods:
-            for task, noise in cells:
-                ref, base = per.get((k, REFERENCE, task, noise)), per.get((k, m, task, noise))
-                if not ref or not base:
-                    continue  # one side not run yet: the table says "–"
-                d = paired_difference(base, ref)
-                row = (f"{task} / {noise}", 100 * d.mean, 100 * d.lo, 100 * d.hi, d.significant)
-                out.setdefault(k, {}).setdefault(m, []).append(row)
-    return out
+    cells in table order: :func:`csp_training.paper_table.paired_differences` as points to draw."""
+    return {
+        k: {
+            m: [
+                (f"{task} / {noise}", 100 * d.mean, 100 * d.lo, 100 * d.hi, d.significant)
+                for (task, noise), d in sorted(cells.items(), key=lambda c: cell_order(c[0]))
+            ]
+            for m, cells in by_method.items()
+        }
+        for k, by_method in sorted(paired_differences(results).items())
+    }
 
 
 def plot_differences(results: Sequence[dict[str, Any]], path: str | os.PathLike[str]) -> Path | None:

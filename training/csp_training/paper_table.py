@@ -142,11 +142,43 @@ REFERENCE = "csp"
 NOISE_LEVELS = ("none", "low", "high")
 
 
+def cell_order(cell: tuple[str, str]) -> tuple[str, int]:
+    """``(task, noise)`` columns by task, then none / low / high."""
+    return cell[0], NOISE_LEVELS.index(cell[1])
+
+
+def _outcomes_by_cell(results: Sequence[dict[str, Any]]) -> dict[tuple[int, str, str, str], list[list[int]]]:
+    """``{(chunk, method, task, noise): per-seed outcomes}``, seeds in order."""
+    from csp_training.paired_stats import record_outcomes
+
+    per: dict[tuple[int, str, str, str], list[list[int]]] = {}
+    for r in sorted(results, key=lambda r: r["seed"]):
+        per.setdefault((r["chunk"], r["method"], r["task"], r["noise"]), []).append(record_outcomes(r))
+    return per
+
+
+def paired_differences(results: Sequence[dict[str, Any]]) -> dict[int, dict[str, dict[tuple[str, str], Any]]]:
+    """``{chunk: {baseline: {(task, noise): DiffStats}}}``: each baseline minus csp, paired by
+    evaluation episode, for every cell where both have results; what the table's lower half
+    and the figure (:mod:`csp_training.paper_figure`) show."""
+    from csp_training.paired_stats import paired_difference
+
+    per = _outcomes_by_cell(results)
+    out: dict[int, dict[str, dict[tuple[str, str], Any]]] = {}
+    for k, m, task, noise in per:
+        ref = per.get((k, REFERENCE, task, noise))
+        if m != REFERENCE and ref:
+            out.setdefault(k, {}).setdefault(m, {})[(task, noise)] = paired_difference(
+                per[(k, m, task, noise)], ref
+            )
+    return out
+
+
 def markdown_table(results: Sequence[dict[str, Any]]) -> str:
     """Per chunk length: success (mean over training seeds, bootstrap 95% interval) per method
     and task x noise, then each baseline's paired difference from csp; ``*`` marks differences
     whose interval excludes zero."""
-    from csp_training.paired_stats import cell_stats, paired_difference, record_outcomes
+    from csp_training.paired_stats import cell_stats
 
     lines = [
         "# CSP vs baselines",
@@ -155,19 +187,17 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
         "below, each baseline minus csp in points, paired by evaluation episode; * = interval excludes 0.",
         "",
     ]
+    per, diffs = _outcomes_by_cell(results), paired_differences(results)
     for k in sorted({r["chunk"] for r in results}):
         rows = [r for r in results if r["chunk"] == k]
-        cols = sorted({(r["task"], r["noise"]) for r in rows}, key=lambda c: (c[0], NOISE_LEVELS.index(c[1])))
+        cols = sorted({(r["task"], r["noise"]) for r in rows}, key=cell_order)
         methods = list(dict.fromkeys(r["method"] for r in rows))
         head = "| " + " | ".join(f"{t} / {n}" for t, n in cols) + " |"
         lines += [f"## Chunk K = {k}", "", "| method " + head, "|---|" + "---|" * len(cols)]
-        per: dict[tuple[str, str, str], list[list[int]]] = {}
-        for r in sorted(rows, key=lambda r: r["seed"]):
-            per.setdefault((r["method"], r["task"], r["noise"]), []).append(record_outcomes(r))
         for m in methods:
             cells = []
             for t, n in cols:
-                outs = per.get((m, t, n))
+                outs = per.get((k, m, t, n))
                 if not outs:
                     cells.append("–")
                     continue
@@ -181,11 +211,10 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
             for m in baselines:
                 cells = []
                 for t, n in cols:
-                    ref, base = per.get((REFERENCE, t, n)), per.get((m, t, n))
-                    if not ref or not base:
+                    d = diffs.get(k, {}).get(m, {}).get((t, n))
+                    if d is None:
                         cells.append("–")
                         continue
-                    d = paired_difference(base, ref)
                     mark = "*" if d.significant else ""
                     cells.append(f"{100 * d.mean:+.0f}{mark} [{100 * d.lo:+.0f}, {100 * d.hi:+.0f}]")
                 lines.append(f"| {m} | " + " | ".join(cells) + " |")
