@@ -16,7 +16,8 @@ import numpy as np
 from csp_core.split_selection import SplitResult
 
 
-def _pyplot() -> Any:
+def pyplot() -> Any:
+    """matplotlib.pyplot on the headless Agg backend (imported only when a plot is made)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,7 +26,8 @@ def _pyplot() -> Any:
     return plt
 
 
-def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
+def save_figure(fig: Any, path: str | os.PathLike[str]) -> Path:
+    """Write ``fig`` as PNG under a temporary name and rename it into place (whole or not at all)."""
     out = Path(path)
     tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp.png")
     fig.savefig(tmp, dpi=120, bbox_inches="tight")
@@ -35,7 +37,7 @@ def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
 
 def plot_spectrum(result: SplitResult, path: str | os.PathLike[str], title: str = "") -> Path:
     """Mean DCT power (log) and cumulative energy, with cutoff, elbow and split marked."""
-    plt = _pyplot()
+    plt = pyplot()
     k = np.arange(result.chunk)
     fig, ax = plt.subplots(figsize=(6.4, 3.8))
     ax.semilogy(k, result.power, "o-", ms=3, color="tab:blue", label="mean power")
@@ -63,7 +65,7 @@ def plot_spectrum(result: SplitResult, path: str | os.PathLike[str], title: str 
     lines2 = ax2.get_legend_handles_labels()
     ax.legend(lines[0] + lines2[0], lines[1] + lines2[1], fontsize=7, loc="center right")
     ax.set_title(title or f"Action spectrum, K={result.chunk}", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_truncation(
@@ -75,7 +77,7 @@ def plot_truncation(
     ``success_rate`` and ``precision_error_median``. One panel per task; within a panel one
     colour per K, on an x axis of the *fraction* of the chunk removed so K=16 and K=64 align.
     """
-    plt = _pyplot()
+    plt = pyplot()
     panels: dict[str, list[tuple[str, Sequence[Mapping[str, Any]]]]] = {}
     for label, rows in curves.items():
         panels.setdefault(label.split(" K=")[0], []).append((label, rows))
@@ -109,4 +111,4 @@ def plot_truncation(
         ax.axis("off")
     fig.suptitle(title or "Truncation: precision fails, coarse motion survives", fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)

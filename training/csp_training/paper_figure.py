@@ -5,7 +5,7 @@ do the comparison; the figure puts every paired difference (baseline minus csp, 
 its 95% interval) on one axis per chunk length, with zero drawn, so "which differences are
 real and in which direction" is read at a glance. Filled markers are the significant ones
 (interval excludes zero), the same ``*`` the table prints. matplotlib is imported lazily and
-used headless; the file is written under a temporary name and renamed.
+used headless, and the file is written whole or not at all (:func:`csp_sim.plots.save_figure`).
 """
 
 from __future__ import annotations
@@ -40,11 +40,9 @@ def plot_differences(results: Sequence[dict[str, Any]], path: str | os.PathLike[
     diffs = differences(results)
     if not diffs:
         return None
-    import matplotlib
+    from csp_sim.plots import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     chunks = sorted(diffs)
     labels = {k: list(dict.fromkeys(row[0] for rows in diffs[k].values() for row in rows)) for k in chunks}
     width = max(6.0, 0.55 * max(len(v) for v in labels.values()) + 2.0)
@@ -76,9 +74,7 @@ def plot_differences(results: Sequence[dict[str, Any]], path: str | os.PathLike[
     ]
     fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_figheight()))
-    out = Path(path)
-    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)

@@ -233,7 +233,7 @@ def markdown_table(results: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
+def write_atomic(path: Path, text: str) -> None:
     """Whole or not at all: runs side by side share ``OUT`` and read each other's files."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(text)
@@ -264,8 +264,8 @@ def report(out: Path) -> tuple[str, list[dict[str, Any]]]:
 
     results = collect(out)
     table = markdown_table(results)
-    _write_atomic(out / "table.md", table)
-    _write_atomic(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in results))
+    write_atomic(out / "table.md", table)
+    write_atomic(out / "results.jsonl", "".join(json.dumps(r) + "\n" for r in results))
     plot_differences(results, out / "differences.png")
     return table, results
 
@@ -332,7 +332,7 @@ def _handler(args: argparse.Namespace) -> int:
                             "split": tr.get("split"),
                             **measured,
                         }
-                        _write_atomic(path, json.dumps(rec))
+                        write_atomic(path, json.dumps(rec))
                         results.append(rec)
                         report(out)
                         if not args.quiet:

@@ -32,7 +32,7 @@ from csp_core.cli import UsageError, add_common_flags, emit, parser, run
 from csp_core.split_selection import parse_rule
 from csp_training.config import CONFIG_DIR
 from csp_training.paired_stats import CellStats, DiffStats, cell_stats, paired_difference
-from csp_training.paper_table import _record, train_export_evaluate
+from csp_training.paper_table import _record, train_export_evaluate, write_atomic
 
 RULES = "paper,energy,elbow,energy_denoised,frac:0.125,frac:0.25,frac:0.375,frac:0.5"
 #: cell (``TASK_kK``) -> training seed -> rule -> split it picked on that seed's training episodes
@@ -322,13 +322,6 @@ def plot(rules_doc: RulesDoc, results: Results, path: Path) -> Path:
     return path
 
 
-def _write(path: Path, text: str) -> None:
-    """Write whole or not at all: runs for other tasks may share ``OUT`` and read it meanwhile."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _load(out: Path) -> tuple[RulesDoc, Results]:
     doc: dict[str, dict[int, dict[str, int]]] = {}
     for p in (out / "rules").glob("*_seed*.json"):
@@ -342,10 +335,10 @@ def _load(out: Path) -> tuple[RulesDoc, Results]:
 def _report(out: Path) -> str:
     doc, res = _load(out)
     table = markdown_table(doc, res)
-    _write(out / "table.md", table)
+    write_atomic(out / "table.md", table)
     lines = [json.dumps({"cell": c, "seed": s, "rules": r}) for c, by in doc.items() for s, r in by.items()]
     lines += [json.dumps(r) for r in res.values()]
-    _write(out / "results.jsonl", "".join(x + "\n" for x in lines))
+    write_atomic(out / "results.jsonl", "".join(x + "\n" for x in lines))
     if res:
         plot(doc, res, out / "split_study.png")
     return table
@@ -384,7 +377,7 @@ def _handler(args: argparse.Namespace) -> int:
             cell = f"{task}_k{k}"
             for seed in seeds:  # a cell's seeds together: its row fills before the next cell starts
                 splits = rule_splits(data, k, rules, args.config, seed)
-                _write(out / "rules" / f"{cell}_seed{seed}.json", json.dumps(splits, indent=1))
+                write_atomic(out / "rules" / f"{cell}_seed{seed}.json", json.dumps(splits, indent=1))
                 for split in sorted(set(splits.values())):
                     name = f"{cell}_split{split}_seed{seed}"
                     path = out / "results" / f"{name}.json"
@@ -417,7 +410,7 @@ def _handler(args: argparse.Namespace) -> int:
                         **measured,
                         "seconds": time.perf_counter() - t1,
                     }
-                    _write(path, json.dumps(rec))
+                    write_atomic(path, json.dumps(rec))
                     _report(out)
                     if not args.quiet:
                         print(
