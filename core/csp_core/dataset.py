@@ -13,11 +13,24 @@ The writer never leaves a half-written file behind: it writes ``<out>.<pid>.tmp`
 the target and renames it over the target only when :meth:`DatasetWriter.commit` runs.
 The reader accepts files written by other tools (robomimic, converted LIBERO) and reports
 problems as :class:`DatasetError` with the file, demo and key in the message.
+
+A dataset file is untrusted input, so the reader reads only what is in the file itself
+and only what the file can hold (:func:`read_array`):
+
+* an external link (``h5py.ExternalLink``) anywhere in the file is refused on open, a
+  dataset with external raw storage (``external=``) or a virtual dataset (VDS) when read:
+  each would make the file's "actions" the bytes of some other file;
+* before a dataset is read, its declared size is checked against a memory budget
+  (``max_array_bytes``, 2 GiB) and against the storage the file really holds for it: a
+  contiguous dataset must have its bytes allocated, a chunked one may compress at most
+  :data:`MAX_COMPRESSION_RATIO` (deflate's own bound) and no dataset claims more storage
+  than the file's size. A 5 KB file declaring 100M rows is then an error, not 5 GB of RAM.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 from collections.abc import Iterator, Mapping, Sequence
@@ -36,6 +49,7 @@ __all__ = [
     "DatasetFile",
     "DatasetWriter",
     "Demo",
+    "read_array",
 ]
 
 IMAGE_SUFFIX = "_image"
@@ -52,6 +66,16 @@ IMAGE_FILTERS: dict[str, dict[str, Any]] = {
 #: Chosen by measurement (``bench/bench_vision_data.py filters``, README): see the table there.
 DEFAULT_IMAGE_FILTER = "gzip4"
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
+#: The most one read of one dataset may allocate unless the caller says otherwise.
+DEFAULT_MAX_ARRAY_BYTES = 2 * 1024**3
+#: Declared bytes per stored byte a chunked dataset may claim: deflate cannot do better than
+#: about 1032:1, lzf far less; beyond that the "data" is unallocated chunks or a forged index.
+MAX_COMPRESSION_RATIO = 1100
+#: Declared bytes that need no storage behind them (a small never-written dataset reads as
+#: its fill value; anything larger must be in the file).
+UNSTORED_BYTES_ALLOWED = 64 * 1024
+#: A demo's own datasets; any other group in it is an extra group (:meth:`DatasetFile.groups`).
+_RESERVED = ("obs", "actions", "states", "rewards", "dones")
 
 
 class DatasetError(ValueError):
@@ -99,17 +123,85 @@ def _attr_value(v: Any) -> Any:
     return v
 
 
-class DatasetFile:
-    """Read access to one dataset file. Use as a context manager or call :meth:`close`."""
+def _refuse_external_links(h5: h5py.File, path: Path) -> None:
+    """Raise on the first link that is neither a hard nor a soft link (an external link
+    opens another file, a user-defined one does what its plugin says). Runs before any
+    name is looked up: ``"data" in file`` already follows an external link."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def check(name: str, link: object) -> str | None:
+        return None if isinstance(link, h5py.HardLink | h5py.SoftLink) else name
+
+    bad = h5.visititems_links(check)
+    if bad is not None:
+        link = h5.get(bad, getlink=True)
+        target = f" to {link.filename!r}:{link.path!r}" if isinstance(link, h5py.ExternalLink) else ""
+        raise DatasetError(
+            f"{path}: {bad} is an external link{target}; a dataset may only hold its own data: refused"
+        )
+
+
+def read_array(ds: h5py.Dataset, where: str, *, max_bytes: int, file_bytes: int) -> np.ndarray:
+    """``ds[()]`` once the dataset is known to live in this file and to fit its budget.
+
+    ``where`` names the dataset in errors (``file: demo_3/actions``); ``file_bytes`` is the
+    file's size, the most storage any dataset in it can really have.
+    """
+    if not isinstance(ds, h5py.Dataset):
+        raise DatasetError(f"{where} is a {type(ds).__name__}, not a dataset")
+    if ds.is_virtual:
+        raise DatasetError(f"{where} is a virtual dataset (its data lives in other files): refused")
+    external = ds.external
+    if external:
+        files = ", ".join(sorted({str(e[0]) for e in external}))
+        raise DatasetError(f"{where} uses external raw storage ({files}): refused")
+    declared = math.prod(ds.shape or ()) * ds.dtype.itemsize
+    shape = tuple(ds.shape or ())
+    if declared > max_bytes:
+        raise DatasetError(
+            f"{where} declares {shape} {ds.dtype} = {declared / 2**20:.0f} MiB, over the"
+            f" {max_bytes / 2**20:.0f} MiB budget of one read: refused"
+        )
+    stored = int(ds.id.get_storage_size())
+    if stored > file_bytes:
+        raise DatasetError(
+            f"{where} claims {stored} bytes of storage in a {file_bytes}-byte file"
+            " (a forged chunk index): refused"
+        )
+    bound = stored if ds.chunks is None else stored * MAX_COMPRESSION_RATIO
+    if declared > max(bound, UNSTORED_BYTES_ALLOWED):
+        raise DatasetError(
+            f"{where} declares {shape} {ds.dtype} = {declared} bytes but the file holds {stored} bytes"
+            f" for it (at most {MAX_COMPRESSION_RATIO}:1 compressed): refused"
+        )
+    try:
+        return np.asarray(ds[()])
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{where} is unreadable ({exc})") from None
+
+
+class DatasetFile:
+    """Read access to one dataset file. Use as a context manager or call :meth:`close`.
+
+    ``max_array_bytes`` bounds what one read of one dataset may allocate (:func:`read_array`).
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], *, max_array_bytes: int = DEFAULT_MAX_ARRAY_BYTES
+    ) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise DatasetError(f"{self.path}: no such dataset file")
+        self.max_array_bytes = int(max_array_bytes)
         try:
             self._h5 = h5py.File(self.path, "r")
         except OSError as exc:
             raise DatasetError(f"{self.path}: not a readable HDF5 file ({exc})") from None
+        try:
+            _refuse_external_links(self._h5, self.path)
+        except BaseException:
+            self._h5.close()
+            raise
+        self.file_bytes = os.path.getsize(self.path)
         if "data" not in self._h5 or not isinstance(self._h5["data"], h5py.Group):
             self._h5.close()
             raise DatasetError(f"{self.path}: no 'data' group (not a robomimic/LIBERO-layout file)")
@@ -155,13 +247,16 @@ class DatasetFile:
             raise DatasetError(f"{self.path}: {name} has no {key!r}")
         return g[key]
 
+    def read(self, ds: h5py.Dataset, what: str) -> np.ndarray:
+        """One dataset of this file through :func:`read_array` (``what``: ``demo_0/actions``)."""
+        return read_array(
+            ds, f"{self.path}: {what}", max_bytes=self.max_array_bytes, file_bytes=self.file_bytes
+        )
+
     def load(self, name: str, obs_keys: Sequence[str] | None = None, *, require_states: bool = False) -> Demo:
         """Load one demo; ``obs_keys=None`` loads every observation key, ``[]`` none."""
         g = self._group(name)
-        try:
-            actions = np.asarray(self._dataset(name, "actions")[()], dtype=np.float64)
-        except OSError as exc:
-            raise DatasetError(f"{self.path}: {name}/actions is unreadable ({exc})") from None
+        actions = np.asarray(self.read(self._dataset(name, "actions"), f"{name}/actions"), dtype=np.float64)
         if actions.ndim != 2 or actions.shape[0] == 0:
             raise DatasetError(
                 f"{self.path}: {name}/actions must be a non-empty (T, A) array, got {actions.shape}"
@@ -172,7 +267,7 @@ class DatasetFile:
         t = actions.shape[0]
         states = None
         if "states" in g:
-            states = np.asarray(g["states"][()], dtype=np.float64)
+            states = np.asarray(self.read(g["states"], f"{name}/states"), dtype=np.float64)
             if states.shape[0] != t:
                 raise DatasetError(f"{self.path}: {name}/states has {states.shape[0]} rows, actions {t}")
         elif require_states:
@@ -186,13 +281,29 @@ class DatasetFile:
             if "obs" not in g or key not in g["obs"]:
                 have = ", ".join(sorted(g["obs"].keys())) if "obs" in g else "none"
                 raise DatasetError(f"{self.path}: {name} has no observation {key!r} (has: {have})")
-            arr = g["obs"][key][()]
+            arr = self.read(g["obs"][key], f"{name}/obs/{key}")
             if arr.shape[0] != t:
                 raise DatasetError(f"{self.path}: {name}/obs/{key} has {arr.shape[0]} rows, actions {t}")
             obs[key] = arr
-        rewards = np.asarray(g["rewards"][()]) if "rewards" in g else None
-        dones = np.asarray(g["dones"][()]) if "dones" in g else None
+        rewards = self.read(g["rewards"], f"{name}/rewards") if "rewards" in g else None
+        dones = self.read(g["dones"], f"{name}/dones") if "dones" in g else None
         return Demo(name, actions, states, rewards, dones, obs, self.demo_attrs(name))
+
+    def stored_dtype(self, name: str, key: str) -> np.dtype:
+        """The dtype ``key`` (``actions``, ``states``) has in the file (load gives float64)."""
+        return self._dataset(name, key).dtype
+
+    def groups(self, name: str) -> dict[str, dict[str, np.ndarray]]:
+        """The extra per-demo groups beside ``obs`` (a client rollout's ``client/``), each
+        array read through :func:`read_array` like the demo's own."""
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for gname, sub in self._group(name).items():
+            if gname in _RESERVED or not isinstance(sub, h5py.Group):
+                continue
+            out[gname] = {
+                k: self.read(v, f"{name}/{gname}/{k}") for k, v in sub.items() if isinstance(v, h5py.Dataset)
+            }
+        return out
 
     def __iter__(self) -> Iterator[Demo]:
         for name in self.demo_names:
@@ -267,9 +378,8 @@ class DatasetWriter:
         for key, value in obs.items():
             if np.shape(value)[0] != t:
                 raise DatasetError(f"obs {key!r} has {np.shape(value)[0]} rows, actions {t}")
-        reserved = {"obs", "actions", "states", "rewards", "dones"}
         for group_name in groups or {}:
-            if group_name in reserved:
+            if group_name in _RESERVED:
                 raise DatasetError(f"extra group {group_name!r} collides with the demo layout")
         name = f"demo_{self.count}"
         g = self._data.create_group(name)

@@ -42,10 +42,17 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import h5py
 import numpy as np
 
-from csp_core.dataset import IMAGE_SUFFIX, DatasetError, DatasetFile, DatasetWriter, Demo, _attr_value
+from csp_core.dataset import (
+    _RESERVED,
+    IMAGE_SUFFIX,
+    DatasetError,
+    DatasetFile,
+    DatasetWriter,
+    Demo,
+    _attr_value,
+)
 from csp_core.formats.lerobot import (
     INFO_PATH,
     LeRobotDataset,
@@ -65,7 +72,6 @@ __all__ = [
 ]
 
 CSP_META_PATH = "meta/csp.json"
-_RESERVED = ("obs", "actions", "states", "rewards", "dones")
 
 
 def _is_image(key: str, arr: np.ndarray) -> bool:
@@ -558,16 +564,6 @@ def open_writer(
     raise DatasetError(f"unknown dataset format {format!r} (hdf5 or lerobot)")
 
 
-def _raw_groups(h5: h5py.File, name: str) -> dict[str, dict[str, np.ndarray]]:
-    g = h5["data"][name]
-    out: dict[str, dict[str, np.ndarray]] = {}
-    for gname, sub in g.items():
-        if gname in _RESERVED or not isinstance(sub, h5py.Group):
-            continue
-        out[gname] = {k: v[()] for k, v in sub.items() if isinstance(v, h5py.Dataset)}
-    return out
-
-
 def hdf5_to_lerobot(
     inputs: Sequence[str | os.PathLike[str]],
     out: str | os.PathLike[str],
@@ -588,7 +584,7 @@ def hdf5_to_lerobot(
     w: LeRobotDemoWriter | None = None
     try:
         for p in inputs:
-            with DatasetFile(p) as f, h5py.File(p, "r") as h5:
+            with DatasetFile(p) as f:  # the one HDF5 reader: links, storage and sizes checked
                 if w is None:
                     w = LeRobotDemoWriter(
                         out, env_args=f.env_args, problem_info=f.problem_info, attrs=f.attrs,
@@ -601,17 +597,16 @@ def hdf5_to_lerobot(
                 names = f.demo_names if progress is None else progress(f.demo_names, desc=f.path.name)
                 for name in names:
                     demo = f.load(name)
-                    raw = h5["data"][name]
-                    actions = demo.actions.astype(raw["actions"].dtype, copy=False)
+                    actions = demo.actions.astype(f.stored_dtype(name, "actions"), copy=False)
                     states = (
-                        demo.states.astype(raw["states"].dtype, copy=False)
+                        demo.states.astype(f.stored_dtype(name, "states"), copy=False)
                         if demo.states is not None
                         else None
                     )
                     try:
                         w.add(
                             actions=actions, states=states, obs=demo.obs, rewards=demo.rewards,
-                            dones=demo.dones, attrs=demo.attrs, groups=_raw_groups(h5, name),
+                            dones=demo.dones, attrs=demo.attrs, groups=f.groups(name),
                             source_demo=name,
                         )  # fmt: skip
                     except DatasetError as exc:

@@ -46,6 +46,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -57,6 +58,7 @@ import pyarrow.parquet as pq
 
 from csp_core.dataset import DatasetError
 from csp_core.formats.video import VideoError, VideoReader, VideoWriter, probe_video
+from csp_core.safe_paths import UnsafePathError, resolve_inside
 
 __all__ = [
     "CODEBASE_VERSION",
@@ -67,6 +69,7 @@ __all__ = [
     "aggregate_stats",
     "episode_stats",
     "is_lerobot_dir",
+    "render_path_template",
 ]
 
 CODEBASE_VERSION = "v3.0"
@@ -92,7 +95,82 @@ DEFAULT_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 QUANTILE_KEYS = tuple(f"q{int(q * 100):02d}" for q in DEFAULT_QUANTILES)
 #: LeRobot's decoder asks for frames within this many seconds of their timestamp.
 TOLERANCE_S = 1e-4
+#: The fields LeRobot v3 puts in ``data_path`` / ``video_path`` (``lerobot/datasets/utils.py``:
+#: ``chunk-{chunk_index:03d}/file-{file_index:03d}``, ``videos/{video_key}/...``).
+DATA_PATH_FIELDS = ("chunk_index", "file_index")
+VIDEO_PATH_FIELDS = ("video_key", "chunk_index", "file_index")
+#: A template's zero-padded width is one digit (LeRobot writes 03d); an index is below 10**9.
+MAX_TEMPLATE_INDEX = 10**9
+#: fps above this is not a robot's control rate but a file built to overflow timestamps.
+MAX_FPS = 100_000
 _MB = 1024**2
+_TEMPLATE_TOKEN = re.compile(r"\{([a-z_]+)(?::(0?[1-9]?d))?\}")
+
+
+def _short(text: str, n: int = 120) -> str:
+    """A file's string for an error message, cut: a hostile value is never echoed whole."""
+    return repr(text) if len(text) <= n else repr(text[:n]) + f"... ({len(text)} characters)"
+
+
+def _parse_template(template: str, fields: Sequence[str], where: str) -> list[str | tuple[str, str]]:
+    """``template`` as literal text and ``(field, spec)`` parts, only ``fields`` allowed.
+
+    A path template comes from ``meta/info.json``; ``str.format`` on it would let the file
+    choose any format spec (``{chunk_index:>400000000}`` allocates 400 MB per call) and any
+    attribute lookup. This parser knows exactly ``{name}`` and ``{name:0Nd}`` / ``{name:Nd}``
+    / ``{name:d}`` with a one-digit width, and refuses every other brace.
+    """
+    parts: list[str | tuple[str, str]] = []
+    pos = 0
+    for m in _TEMPLATE_TOKEN.finditer(template):
+        literal = template[pos : m.start()]
+        if "{" in literal or "}" in literal:
+            break
+        name, spec = m.group(1), m.group(2) or ""
+        if name not in fields:
+            raise LeRobotFormatError(
+                f"{where}: field {{{name}}} is not one of {', '.join('{' + f + '}' for f in fields)}"
+            )
+        if spec and name == "video_key":
+            raise LeRobotFormatError(f"{where}: {{video_key}} takes no format spec, got {spec!r}")
+        parts.extend([literal, (name, spec)] if literal else [(name, spec)])
+        pos = m.end()
+    else:
+        literal = template[pos:]
+        if "{" not in literal and "}" not in literal:
+            if literal:
+                parts.append(literal)
+            return parts
+    raise LeRobotFormatError(
+        f"{where}: {_short(template)} is not a LeRobot path template (only"
+        f" {', '.join('{' + f + '}' for f in fields)} with an optional 0Nd spec, N one digit)"
+    )
+
+
+def render_path_template(
+    template: str, values: Mapping[str, int | str], fields: Sequence[str], where: str
+) -> str:
+    """Substitute ``values`` into a LeRobot path template, without ``str.format``.
+
+    Integer fields must be ints in ``[0, MAX_TEMPLATE_INDEX)``: the episode table is file
+    content too, and a float, a string or a 10**100 index is refused, not formatted.
+    """
+    out: list[str] = []
+    for part in _parse_template(template, fields, where):
+        if isinstance(part, str):
+            out.append(part)
+            continue
+        name, spec = part
+        value = values[name]
+        if name == "video_key":
+            out.append(str(value))
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < MAX_TEMPLATE_INDEX:
+            raise LeRobotFormatError(
+                f"{where}: {name} must be an integer in [0, {MAX_TEMPLATE_INDEX}), got {_short(repr(value))}"
+            )
+        out.append(format(value, spec))  # spec is one of "", "d", "Nd", "0Nd" with N <= 9
+    return "".join(out)
 
 
 class LeRobotFormatError(DatasetError):
@@ -624,9 +702,9 @@ class LeRobotDataset:
 
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root)
-        info_path = self.root / INFO_PATH
         if not self.root.is_dir():
             raise LeRobotFormatError(f"{self.root}: no such dataset directory")
+        info_path = self._inside(INFO_PATH, "meta/info.json")
         if not info_path.is_file():
             raise LeRobotFormatError(f"{info_path}: missing (not a LeRobot dataset directory)")
         try:
@@ -653,10 +731,17 @@ class LeRobotDataset:
                 raise LeRobotFormatError(
                     f"{info_path}: field {key!r} has the wrong type ({type(info[key]).__name__})"
                 )
-        if info["fps"] <= 0:
-            raise LeRobotFormatError(f"{info_path}: field 'fps' must be positive, got {info['fps']}")
+        try:
+            fps = float(info["fps"])
+        except OverflowError:  # an integer too large for a float
+            fps = math.inf
+        if not math.isfinite(fps) or not 0 < fps <= MAX_FPS:
+            raise LeRobotFormatError(
+                f"{info_path}: field 'fps' must be a finite number in (0, {MAX_FPS}],"
+                f" got {_short(str(info['fps']))}"
+            )
         self.info = info
-        self.fps = float(info["fps"])
+        self.fps = fps
         self.features: dict[str, dict[str, Any]] = info["features"]
         for name, ft in self.features.items():
             if not isinstance(ft, dict) or "dtype" not in ft or "shape" not in ft:
@@ -665,15 +750,24 @@ class LeRobotDataset:
             if name not in self.features:
                 raise LeRobotFormatError(f"{info_path}: field 'features.{name}' is missing")
         self.video_keys = [k for k, f in self.features.items() if f["dtype"] == "video"]
-        self.data_path = str(info.get("data_path") or DEFAULT_DATA_PATH)
+        self.data_path = info.get("data_path") or DEFAULT_DATA_PATH
         self.video_path = info.get("video_path")
         if self.video_keys and not self.video_path:
             raise LeRobotFormatError(
                 f"{info_path}: field 'video_path' is missing but there are video features"
             )
+        for key, template, fields in (
+            ("data_path", self.data_path, DATA_PATH_FIELDS),
+            ("video_path", self.video_path, VIDEO_PATH_FIELDS),
+        ):
+            if template is None:
+                continue
+            if not isinstance(template, str):
+                raise LeRobotFormatError(f"{info_path}: field {key!r} must be a string")
+            _parse_template(template, fields, f"{info_path}: field {key!r}")  # refused on open
         self.tasks = self._load_tasks()
         self.episodes = self._load_episodes(info_path)
-        stats_path = self.root / STATS_PATH
+        stats_path = self._inside(STATS_PATH, "meta/stats.json")
         self.stats: dict[str, Any] | None = None
         if stats_path.is_file():
             try:
@@ -682,6 +776,13 @@ class LeRobotDataset:
                 raise LeRobotFormatError(f"{stats_path}: not valid JSON ({exc})") from None
         self._tables: dict[Path, pa.Table] = {}
         self._readers: dict[Path, VideoReader] = {}
+
+    def _inside(self, relpath: str, what: str) -> Path:
+        """``root / relpath``, refused if it leaves the dataset (``..``, absolute, symlink out)."""
+        try:
+            return resolve_inside(self.root, relpath, f"{self.root}: {what}")
+        except UnsafePathError as exc:
+            raise LeRobotFormatError(str(exc)) from None
 
     def _read_parquet(self, path: Path) -> pa.Table:
         if not path.is_file():
@@ -692,7 +793,7 @@ class LeRobotDataset:
             raise LeRobotFormatError(f"{path}: not a readable parquet file ({exc})") from None
 
     def _load_tasks(self) -> list[str]:
-        path = self.root / TASKS_PATH
+        path = self._inside(TASKS_PATH, "meta/tasks.parquet")
         t = self._read_parquet(path)
         for col in ("task_index", "task"):
             if col not in t.column_names:
@@ -707,7 +808,8 @@ class LeRobotDataset:
         return out
 
     def _load_episodes(self, info_path: Path) -> list[dict[str, Any]]:
-        files = sorted((self.root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+        found = sorted((self.root / EPISODES_DIR).glob("chunk-*/file-*.parquet"))
+        files = [self._inside(f.relative_to(self.root).as_posix(), "meta/episodes") for f in found]
         if not files:
             raise LeRobotFormatError(f"{self.root / EPISODES_DIR}: no episode parquet files")
         rows: list[dict[str, Any]] = []
@@ -751,19 +853,25 @@ class LeRobotDataset:
         return len(self.episodes)
 
     def data_file(self, episode: int) -> Path:
+        """The parquet file of ``episode``: ``data_path`` filled in, inside the dataset."""
         ep = self.episodes[episode]
-        return self.root / self.data_path.format(
-            chunk_index=ep["data/chunk_index"], file_index=ep["data/file_index"]
-        )
+        where = f"{self.root / INFO_PATH}: field 'data_path' (episode {episode})"
+        values = {"chunk_index": ep["data/chunk_index"], "file_index": ep["data/file_index"]}
+        rel = render_path_template(str(self.data_path), values, DATA_PATH_FIELDS, where)
+        return self._inside(rel, f"field 'data_path' of episode {episode}")
 
     def video_file(self, episode: int, key: str) -> Path:
+        """The video file of camera ``key`` in ``episode``: ``video_path`` filled in, inside."""
         ep = self.episodes[episode]
         assert self.video_path is not None
-        return self.root / self.video_path.format(
-            video_key=key,
-            chunk_index=ep[f"videos/{key}/chunk_index"],
-            file_index=ep[f"videos/{key}/file_index"],
-        )
+        where = f"{self.root / INFO_PATH}: field 'video_path' (episode {episode})"
+        values = {
+            "video_key": key,
+            "chunk_index": ep[f"videos/{key}/chunk_index"],
+            "file_index": ep[f"videos/{key}/file_index"],
+        }
+        rel = render_path_template(self.video_path, values, VIDEO_PATH_FIELDS, where)
+        return self._inside(rel, f"field 'video_path' of episode {episode}, camera {key!r}")
 
     def _reader(self, path: Path) -> VideoReader:
         """Open video files are kept (a few), as LeRobot keeps its decoders: a random-frame
@@ -831,8 +939,13 @@ class LeRobotDataset:
         path = self.video_file(episode, key)
         t0 = float(ep[f"videos/{key}/from_timestamp"])
         t1 = float(ep[f"videos/{key}/to_timestamp"])
+        h, w = self.features[key]["shape"][:2]
         try:
             with VideoReader(path) as r:
+                if (r.height, r.width) != (h, w):  # before decoding: frames are never bigger
+                    raise LeRobotFormatError(
+                        f"{path}: frames are {r.width}x{r.height}, meta/info.json features.{key} says {w}x{h}"
+                    )
                 arr = r.read_range(t0, t1)
         except VideoError as exc:
             raise LeRobotFormatError(f"{exc} (field videos/{key}, episode {episode})") from None
@@ -840,12 +953,6 @@ class LeRobotDataset:
             raise LeRobotFormatError(
                 f"{path}: field videos/{key} of episode {episode} holds {len(arr)} frames between"
                 f" {t0:.4f} s and {t1:.4f} s, the episode has {ep['length']}"
-            )
-        h, w = self.features[key]["shape"][:2]
-        if arr.shape[1:3] != (h, w):
-            raise LeRobotFormatError(
-                f"{path}: frames are {arr.shape[2]}x{arr.shape[1]},"
-                f" meta/info.json features.{key} says {w}x{h}"
             )
         return arr
 
@@ -882,7 +989,8 @@ class LeRobotDataset:
             yield self.episode(i)
 
     def read_extra(self, relpath: str) -> bytes | None:
-        p = self.root / relpath
+        """An extra file's bytes (``meta/csp.json``), or None; never one outside the dataset."""
+        p = self._inside(relpath, relpath)
         return p.read_bytes() if p.is_file() else None
 
 

@@ -13,6 +13,12 @@ seeking (:meth:`VideoReader.frames_at`) and LeRobot's timestamp tolerance rely o
 
 The file is written under a temporary name beside the target and renamed when
 :meth:`VideoWriter.close` runs, so an interrupted run leaves no half-written video.
+
+Reading opens every file as MP4 (:data:`READ_FORMAT`), never by sniffing its content: a
+dataset's "video" that is really an ``ffconcat`` list or a playlist would otherwise make
+FFmpeg open the files it names, from anywhere (a dataset's files stay in their folder,
+:mod:`csp_core.safe_paths`). The MP4 demuxer's external data references stay off
+(FFmpeg's ``enable_drefs`` default).
 """
 
 from __future__ import annotations
@@ -43,6 +49,9 @@ __all__ = [
 #: (SVT-AV1) is smaller for the same quality and plays in current browsers, and is what
 #: LeRobot's own recorder writes by default.
 CODECS: dict[str, tuple[str, int]] = {"h264": ("libx264", 23), "av1": ("libsvtav1", 30)}
+#: The only demuxer a read uses (FFmpeg's ``mov,mp4,...``): what the writer writes and what
+#: LeRobot v3 stores.
+READ_FORMAT = "mp4"
 
 
 class VideoError(DatasetError):
@@ -246,7 +255,7 @@ class VideoReader:
         if not self.path.is_file():
             raise VideoError(f"{self.path}: no such video file")
         try:
-            self._container = av.open(str(self.path))
+            self._container = av.open(str(self.path), format=READ_FORMAT)
         except (av.FFmpegError, ValueError, OSError) as exc:
             raise VideoError(f"{self.path}: not a readable video ({exc})") from None
         if not self._container.streams.video:
@@ -347,7 +356,7 @@ def probe_video(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The ``video.*`` keys LeRobot keeps in ``meta/info.json`` for a video feature, plus the
     duration (``stream.duration * time_base``, as LeRobot's ``get_video_duration_in_s``)."""
     try:
-        with av.open(str(path)) as c:
+        with av.open(str(path), format=READ_FORMAT) as c:
             if not c.streams.video:
                 raise VideoError(f"{path}: has no video stream")
             s = c.streams.video[0]
