@@ -24,11 +24,20 @@ other (the server has no torch):
 
 Non-spectral methods (``time_chunk``) have only the fused graph.
 Reading a bundle never unpickles anything: JSON and ``.npy`` with ``allow_pickle=False``.
+
+A bundle is untrusted input too. Every file a manifest names (``graphs``, ``language.file``,
+the encoder and tokenizer) is resolved by :func:`csp_core.safe_paths.resolve_inside` and
+refused if it leaves the bundle (``..``, an absolute path, a symlink out). Sizes are bounded
+before anything is allocated from them: ``manifest.json`` at :data:`MAX_MANIFEST_BYTES`,
+``action_dim``, ``chunk``, observation shapes and language sizes at the ``MAX_*`` limits
+below, and the language table's ``.npy`` header is checked against the manifest before its
+rows are read.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -37,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from csp_core.contract import ObservationField, PolicySpec
+from csp_core.safe_paths import UnsafePathError, check_relative, resolve_inside
 from csp_core.spectral import idct, merge_coefficients
 
 SCHEMA_VERSION = 1
@@ -48,6 +58,17 @@ TEXT_ENCODER_FILE = "encoder.onnx"
 TOKENIZER_FILE = "tokenizer.json"
 #: The manifest ``language`` fields that a free-text bundle must have.
 FREE_TEXT_FIELDS = ("encoder_file", "tokenizer_file", "max_tokens")
+#: Bounds on what a manifest may declare, far above any real policy (7-30 action dims,
+#: chunks of 8-64, 224x224 cameras) and far below what would exhaust memory: a manifest
+#: with action_dim 10**9 is refused before a list of 10**9 gripper dims is built.
+MAX_MANIFEST_BYTES = 16 * 1024**2
+MAX_ACTION_DIM = 1024
+MAX_CHUNK = 4096
+MAX_OBS_FIELDS = 256
+MAX_OBS_ELEMENTS = 1 << 26  # per field: a 4096 x 4096 x 3 camera fits
+MAX_LANGUAGE_DIM = 1 << 16
+MAX_INSTRUCTIONS = 1 << 20
+MAX_TOKENS = 1 << 16
 
 __all__ = [
     "FREE_TEXT_FIELDS",
@@ -57,6 +78,7 @@ __all__ = [
     "TOKENIZER_FILE",
     "BundleError",
     "Manifest",
+    "bundle_path",
     "load_language_table",
     "load_text_encoder",
     "read_manifest",
@@ -66,6 +88,32 @@ __all__ = [
 
 class BundleError(ValueError):
     """A bundle directory is missing, incomplete or from an incompatible version."""
+
+
+def _name_inside(name: object, where: str, field_name: str) -> str:
+    """A file name from the manifest, lexically inside the bundle (no ``..``, not absolute)."""
+    try:
+        return check_relative(name, f"{where}: {field_name} must be a path inside the bundle")
+    except UnsafePathError as exc:
+        raise BundleError(str(exc)) from None
+
+
+def bundle_path(bundle_dir: str | os.PathLike[str], name: object, field_name: str) -> Path:
+    """``bundle_dir / name`` for a file the manifest names, refused if it leaves the bundle
+    (``..``, absolute, or a symlink whose target is outside); ``field_name`` is the
+    manifest field (``graphs.fused``) the error names."""
+    try:
+        return resolve_inside(
+            bundle_dir, name, f"{bundle_dir}: {field_name} must be a path inside the bundle"
+        )
+    except UnsafePathError as exc:
+        raise BundleError(str(exc)) from None
+
+
+def _bounded_int(value: object, lo: int, hi: int, where: str, field_name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise BundleError(f"{where}: {field_name} must be an integer >= {lo} and <= {hi}, got {value!r}")
+    return value
 
 
 @dataclass
@@ -89,7 +137,8 @@ class Manifest:
     # -- derived --------------------------------------------------------------------------
     @property
     def gripper_dims(self) -> list[int]:
-        return [d for d in range(self.action_dim) if d not in set(self.spectral_dims)]
+        spectral = set(self.spectral_dims)
+        return [d for d in range(self.action_dim) if d not in spectral]
 
     @property
     def instructions(self) -> list[str]:
@@ -172,34 +221,50 @@ class Manifest:
         return m
 
     def validate(self, where: str = "manifest") -> None:
+        """Consistency and bounds; runs on every manifest read, before anything is sized by it."""
         if self.chunk < 1:
             raise BundleError(f"{where}: chunk must be >= 1")
+        _bounded_int(self.chunk, 1, MAX_CHUNK, where, "chunk")
+        _bounded_int(self.action_dim, 1, MAX_ACTION_DIM, where, "action_dim")
         if self.split is not None and not 0 < self.split < self.chunk:
             raise BundleError(f"{where}: split {self.split} not in (0, chunk={self.chunk})")
-        if any(not 0 <= d < self.action_dim for d in self.spectral_dims):
+        if len(self.spectral_dims) > self.action_dim or any(
+            not 0 <= d < self.action_dim for d in self.spectral_dims
+        ):
             raise BundleError(
-                f"{where}: spectral_dims {self.spectral_dims} out of range for action_dim {self.action_dim}"
+                f"{where}: spectral_dims {self.spectral_dims[:16]} out of range"
+                f" for action_dim {self.action_dim}"
             )
+        if len(set(self.spectral_dims)) != len(self.spectral_dims):
+            raise BundleError(f"{where}: spectral_dims {self.spectral_dims} repeat a dimension")
+        if not math.isfinite(self.control_hz) or self.control_hz <= 0:
+            raise BundleError(f"{where}: control_hz must be a finite number > 0, got {self.control_hz}")
+        if len(self.observation) > MAX_OBS_FIELDS:
+            raise BundleError(
+                f"{where}: {len(self.observation)} observation fields, at most {MAX_OBS_FIELDS}"
+            )
+        for o in self.observation:
+            if any(d < 1 for d in o.shape) or math.prod(o.shape) > MAX_OBS_ELEMENTS:
+                raise BundleError(
+                    f"{where}: observation {o.key!r} has shape {list(o.shape)[:8]}; every dim must be >= 1"
+                    f" and at most {MAX_OBS_ELEMENTS} elements in all"
+                )
         if not self.graphs:
             raise BundleError(f"{where}: no graphs listed")
+        for role, name in self.graphs.items():
+            _name_inside(name, where, f"graphs.{role}")
+        _name_inside(self.language.get("file", LANGUAGE_FILE), where, "language.file")
+        if "dim" in self.language:
+            _bounded_int(self.language["dim"], 1, MAX_LANGUAGE_DIM, where, "language.dim")
+        if len(self.instructions) > MAX_INSTRUCTIONS:
+            raise BundleError(f"{where}: {len(self.instructions)} instructions, at most {MAX_INSTRUCTIONS}")
         if self.free_text:
             for key in FREE_TEXT_FIELDS:
                 if key not in self.language:
                     raise BundleError(f"{where}: language.free_text is set but language.{key} is missing")
             for key in ("encoder_file", "tokenizer_file"):
-                name = self.language[key]
-                if (
-                    not isinstance(name, str)
-                    or not name
-                    or Path(name).is_absolute()
-                    or ".." in Path(name).parts
-                ):
-                    raise BundleError(
-                        f"{where}: language.{key} must be a path inside the bundle, got {name!r}"
-                    )
-            n = self.language["max_tokens"]
-            if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-                raise BundleError(f"{where}: language.max_tokens must be an integer >= 1, got {n!r}")
+                _name_inside(self.language[key], where, f"language.{key}")
+            _bounded_int(self.language["max_tokens"], 1, MAX_TOKENS, where, "language.max_tokens")
 
     # -- decoding -------------------------------------------------------------------------
     def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:
@@ -226,33 +291,70 @@ class Manifest:
 
 
 def read_manifest(bundle_dir: str | os.PathLike[str]) -> Manifest:
-    """Read and validate ``<bundle>/manifest.json``; checks the graph files exist."""
+    """Read and validate ``<bundle>/manifest.json``; checks the files it names exist, inside."""
     root = Path(bundle_dir)
-    path = root / MANIFEST
     if not root.is_dir():
         raise BundleError(f"{root}: not a bundle directory")
+    path = bundle_path(root, MANIFEST, MANIFEST)
     if not path.exists():
         raise BundleError(f"{root}: no {MANIFEST} (is this a bundle written by csp-export?)")
+    size = path.stat().st_size
+    if size > MAX_MANIFEST_BYTES:
+        raise BundleError(f"{path}: {size} bytes, a manifest is at most {MAX_MANIFEST_BYTES}")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise BundleError(f"{path}: invalid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise BundleError(f"{path}: must be a JSON object")
     m = Manifest.from_json(data, str(path))
     for role, name in m.graphs.items():
-        if not (root / name).is_file():
+        if not bundle_path(root, name, f"graphs.{role}").is_file():
             raise BundleError(f"{root}: graph {role!r} file {name!r} is missing")
     if m.free_text:
         for key in ("encoder_file", "tokenizer_file"):
-            if not (root / m.language[key]).is_file():
+            if not bundle_path(root, m.language[key], f"language.{key}").is_file():
                 raise BundleError(f"{root}: language.{key} {m.language[key]!r} is missing")
     return m
 
 
+def _npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype from an ``.npy`` header, before any row is read."""
+    with open(path, "rb") as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"npy format version {version} is not read here (1.0 and 2.0 are)")
+    return tuple(shape), dtype
+
+
 def load_language_table(bundle_dir: str | os.PathLike[str], manifest: Manifest) -> np.ndarray:
-    """The ``(L, D)`` instruction embeddings, row-aligned with ``manifest.instructions``."""
-    path = Path(bundle_dir) / manifest.language.get("file", LANGUAGE_FILE)
+    """The ``(L, D)`` instruction embeddings, row-aligned with ``manifest.instructions``.
+
+    The header is checked first (2-D, ``L`` rows, ``D`` within bounds), so a 100-byte
+    file declaring 10**12 floats is an error, not a read.
+    """
+    path = bundle_path(bundle_dir, manifest.language.get("file", LANGUAGE_FILE), "language.file")
     if not path.exists():
         raise BundleError(f"{path}: language table missing")
+    want = len(manifest.instructions)
+    try:
+        shape, dtype = _npy_header(path)
+    except (ValueError, OSError, EOFError, SyntaxError) as exc:
+        raise BundleError(f"{path}: not a readable language table ({exc})") from None
+    if dtype.hasobject:  # pickled Python objects: never loaded
+        raise BundleError(
+            f"{path}: not a readable language table (object arrays need allow_pickle, which is off)"
+        )
+    if len(shape) != 2 or shape[0] != want or not 1 <= shape[1] <= MAX_LANGUAGE_DIM:
+        raise BundleError(
+            f"{path}: expected ({want}, D) embeddings, got {shape} (D at most {MAX_LANGUAGE_DIM})"
+        )
+    if dtype.kind != "f":
+        raise BundleError(f"{path}: expected a float array of embeddings")
     try:
         table = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:  # not an .npy, truncated, or pickled objects
@@ -276,11 +378,10 @@ def load_text_encoder(
         return None
     from csp_core.text_encoder import TextEncoder
 
-    root = Path(bundle_dir)
     lang = manifest.language
     return TextEncoder(
-        root / lang["encoder_file"],
-        root / lang["tokenizer_file"],
+        bundle_path(bundle_dir, lang["encoder_file"], "language.encoder_file"),
+        bundle_path(bundle_dir, lang["tokenizer_file"], "language.tokenizer_file"),
         max_tokens=int(lang["max_tokens"]),
         dim=int(lang["dim"]) if "dim" in lang else None,
         cache_size=cache_size,
