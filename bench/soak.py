@@ -47,7 +47,7 @@ from support import FixtureConfig, build_bundle, free_port, sample_inputs
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import make_observation, pb, to_tensor
-from csp_protos.reply_auth import reply_key, verify_reply
+from csp_protos.reply_auth import RequestCounter, robot_keys, root_key, sign_request, verify_reply
 
 TOKEN = "soak-token"
 LINK_ERRORS: tuple[type[BaseException], ...] = (grpc.RpcError, OSError, TimeoutError)
@@ -176,7 +176,7 @@ class Robot(threading.Thread):
         state, images = sample_inputs(read_manifest(bundle), seed=idx)
         self.state, self.images = state, images
         self.session = f"robot-{idx}"
-        self.key = reply_key(TOKEN)
+        self.keys, self.counter = robot_keys(root_key(TOKEN), self.session), RequestCounter()
         self._conn: Any = None
 
     # -- requests ---------------------------------------------------------------------------
@@ -277,9 +277,9 @@ class Robot(threading.Thread):
         if self._conn is None:
             self._conn = zenoh.open(build_config(connect=[self.server.zenoh_endpoint]))
         data = msg if isinstance(msg, bytes) else msg.SerializeToString()
-        replies = list(
-            self._conn.get("csp/infer", payload=data, attachment=f"Bearer {TOKEN}".encode(), timeout=2.0)
-        )
+        n = self.counter()  # the request's counter: its reply is tagged for it
+        signed = sign_request(self.keys, "csp/infer", n, data)
+        replies = list(self._conn.get("csp/infer", payload=data, attachment=signed, timeout=2.0))
         if not replies:
             raise TimeoutError("no zenoh reply")
         reply = replies[-1]
@@ -287,7 +287,7 @@ class Robot(threading.Thread):
             return "refused", pb.Error.FromString(reply.err.payload.to_bytes()).code
         payload = reply.ok.payload.to_bytes()
         tag = reply.ok.attachment.to_bytes() if reply.ok.attachment is not None else None
-        if not verify_reply(self.key, "csp/infer", payload, tag):
+        if not verify_reply(self.keys, "csp/infer", n, payload, tag):
             self.stats.wrong.append("zenoh reply without a valid tag")
         chunk = pb.ActionChunk.FromString(payload)
         return "chunk", (

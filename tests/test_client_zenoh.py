@@ -28,7 +28,7 @@ from csp_client.robots.mock import MockRobot
 from csp_client.subscribers import Subscriber
 from csp_client.transports.zenoh_link import ZenohLink
 from csp_protos.codec import pb, to_tensor
-from csp_protos.reply_auth import reply_key, sign_reply, verify_reply
+from csp_protos.reply_auth import parse_request, reply_counter, robot_keys, root_key, sign_reply, verify_reply
 from csp_protos.zenoh_config import build_config
 
 TOKEN = "s3cret-token"
@@ -93,7 +93,7 @@ def test_a_rogue_peer_drives_nothing_and_every_injection_is_counted(secured):
     mb = Mailbox(link)
     forged, captured, stop = [0], [], threading.Event()
     actions_key = f"csp/{ROBOT}/actions"
-    wrong_key = reply_key("guessed-token")
+    wrong_keys = robot_keys(root_key("guessed-token"), ROBOT)
 
     def forge(sample):  # on the rogue: answer the robot's observation before the server does
         if stop.is_set():
@@ -105,7 +105,8 @@ def test_a_rogue_peer_drives_nothing_and_every_injection_is_counted(secured):
         acts[:, 2] = 0.25  # straight up at full speed, as in the attack of issue 10
         to_tensor(acts, chunk.actions)
         payload = pb.StreamReply(chunk=chunk).SerializeToString()
-        tag = sign_reply(wrong_key, actions_key, payload) if forged[0] % 2 else None
+        claim = parse_request(sample.attachment.to_bytes())  # the request's counter is public
+        tag = sign_reply(wrong_keys, actions_key, claim.counter, payload) if forged[0] % 2 else None
         rogue.put(actions_key, payload, attachment=tag)
         forged[0] += 1
 
@@ -131,7 +132,10 @@ def test_a_rogue_peer_drives_nothing_and_every_injection_is_counted(secured):
         assert res.steps == 60 and res.chunks_accepted >= 3
         assert np.abs(robot.sent[:, 2]).max() < 0.25  # never the injected full-speed climb
         # replay: genuine signed chunks, already answered -> matched to nothing, refused
-        genuine = [c for c in captured if verify_reply(reply_key(TOKEN), actions_key, *c)]  # not its own
+        keys = robot_keys(root_key(TOKEN), ROBOT)
+        genuine = [
+            c for c in captured if verify_reply(keys, actions_key, reply_counter(c[1]), *c)
+        ]  # not its own
         assert len(genuine) >= 3
         before, unmatched = mb.stats.chunks, mb.stats.unmatched
         for payload, tag in genuine:

@@ -18,14 +18,26 @@ from grpc_health.v1 import health_pb2
 
 from csp_core.contract import ObservationField, PolicySpec
 from csp_protos.codec import pb
-from csp_protos.reply_auth import TAG_PREFIX, reply_key, sign_reply, verify_reply
-from csp_server.errors import ServeError
+from csp_protos.reply_auth import (
+    REPLY_PREFIX,
+    REQUEST_PREFIX,
+    ReplayWindow,
+    RequestCounter,
+    parse_request,
+    reply_counter,
+    robot_keys,
+    root_key,
+    sign_reply,
+    sign_request,
+    verify_reply,
+    verify_request,
+)
 from csp_server.grpc_transport import GrpcTransport, _Servicer
 from csp_server.http_transport import create_app
 from csp_server.metrics import Metrics
 from csp_server.openpi_transport import OpenpiTransport
 from csp_server.service import PolicyService
-from csp_server.zenoh_transport import ZenohTransport
+from csp_server.zenoh_transport import Caller, ZenohTransport
 
 TOKEN = "s3cret"
 
@@ -86,10 +98,10 @@ def test_other_schemes_and_no_token():
     assert not svc.authorized("Bearer s3cret", scheme="Api-Key")
     assert not svc.authorized("Api-Key wrong", scheme="Api-Key")
     open_svc = service(token=None)
-    assert not open_svc.auth_required and open_svc.reply_key is None
+    assert not open_svc.auth_required and open_svc.zenoh_root_key is None
     for header in (None, "", "Bearer anything", b"junk"):
         assert open_svc.authorized(header)
-    assert service(token="").reply_key is None and not service(token="").auth_required
+    assert service(token="").zenoh_root_key is None and not service(token="").auth_required
 
 
 # -- gRPC -----------------------------------------------------------------------------------------
@@ -234,11 +246,25 @@ class ZBytes:
 
 
 class FakeQuery:
-    def __init__(self):
+    """zenoh.Query as the transport uses it: reply / reply_err, and a context manager."""
+
+    def __init__(self, payload=None, attachment=None):
+        self.payload = None if payload is None else ZBytes(payload)
+        self.attachment = None if attachment is None else ZBytes(attachment)
         self.replies = []
+        self.errors = []
 
     def reply(self, key_expr, payload, attachment=None):
         self.replies.append((key_expr, payload, attachment))
+
+    def reply_err(self, payload):
+        self.errors.append(payload)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 class FakePublisher:
@@ -267,82 +293,228 @@ class FakeSample:
         self.attachment = None if attachment is None else ZBytes(attachment)
 
 
-def test_zenoh_auth_takes_the_token_from_the_attachment():
-    t = ZenohTransport(service())
-    t._auth(ZBytes(b"Bearer s3cret"))
-    for bad in (None, ZBytes(b""), ZBytes(b"Bearer wrong"), ZBytes(b"s3cret")):
-        with pytest.raises(ServeError) as info:
-            t._auth(bad)
-        assert info.value.code == "UNAUTHENTICATED"
-        assert info.value.detail == "missing or wrong token (attachment 'Bearer <token>')"
-    ZenohTransport(service(token=None))._auth(None)
+class FakeLoop:
+    """Runs what the Zenoh callbacks hand to the event loop right away (records it too)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def call_soon_threadsafe(self, fn, *args):
+        self.calls.append((fn.__name__, args))
 
 
-def test_zenoh_replies_and_publications_carry_a_verifiable_tag():
-    svc = service()
+KEYS = robot_keys(root_key(TOKEN), "r1")
+
+
+def transport(token=TOKEN):
+    svc = service(token)
     t = ZenohTransport(svc)
-    key = reply_key(TOKEN)
-    assert t._tag("csp/infer", b"x") == sign_reply(key, "csp/infer", b"x")
+    t._session = FakeSession()
+    t._loop = FakeLoop()
+    return svc, t
+
+
+def test_zenoh_authenticates_requests_by_tag_and_refuses_bearer_tokens():
+    """The token itself is no longer accepted on Zenoh: it would have to cross the bus."""
+    _, t = transport()
+    att = sign_request(KEYS, "csp/r1/obs", 5, b"obs")
+    caller = t.authenticate(att, "csp/r1/obs", b"obs", "r1")
+    assert isinstance(caller, Caller) and caller.robot == "r1" and caller.counter == 5
+    assert t.authenticate(att, "csp/r1/obs", b"obs", "r1") == "replayed"  # the same request again
+    for bad in (None, b"", b"Bearer s3cret", b"s3cret", att[:-3]):  # [:-3]: cut into the tag
+        assert t.authenticate(bad, "csp/r1/obs", b"obs", "r1") == "untagged"
+    fresh = sign_request(KEYS, "csp/r1/obs", 6, b"obs")
+    assert t.authenticate(fresh, "csp/r1/obs", b"obs!", "r1") == "bad tag"  # another payload
+    assert t.authenticate(fresh, "csp/r2/obs", b"obs", "r2") == "bad tag"  # another robot's key
+    assert t.authenticate(fresh, "csp/infer", b"obs") == "bad tag"  # another key expression
+    other = robot_keys(root_key("guess"), "r1")
+    assert (
+        t.authenticate(sign_request(other, "csp/r1/obs", 7, b"obs"), "csp/r1/obs", b"obs", "r1") == "bad tag"
+    )
+    assert isinstance(t.authenticate(fresh, "csp/r1/obs", b"obs", "r1"), Caller)  # 6 unused so far
+    _, open_t = transport(token=None)
+    assert open_t.authenticate(None, "csp/r1/obs", b"obs", "r1") == Caller(None)
+
+
+def test_zenoh_junk_is_dropped_on_the_zenoh_thread_before_any_budget():
+    """A token-less flood never reaches the loop, so it holds no window or pending slot."""
+    svc, t = transport()
+    for i in range(50):
+        t._on_sample(FakeSample("csp/victim/obs", b"junk %d" % i, None if i % 2 else b"Bearer x"))
+    assert t._loop.calls == [] and t._session.publishers == {}
+    assert errors(svc, "zenoh_pubsub") == 50
+    q = FakeQuery(b"obs", b"Bearer s3cret")
+    t._on_query(q)
+    assert t._loop.calls == [] and len(q.errors) == 1 and not q.replies
+    assert pb.Error.FromString(q.errors[0]).code == "UNAUTHENTICATED" and errors(svc, "zenoh") == 1
+    victim = robot_keys(root_key(TOKEN), "victim")
+    t._on_sample(FakeSample("csp/victim/obs", b"real", sign_request(victim, "csp/victim/obs", 1, b"real")))
+    ((name, (robot, payload, caller, _)),) = t._loop.calls
+    assert (name, robot, payload, caller.counter) == ("_admit_sample", "victim", b"real", 1)
+    spec = FakeQuery(None, sign_request(victim, "csp/spec", 2, b""))
+    t._on_spec(spec)
+    assert t._loop.calls[-1][0] == "_spawn" and not spec.errors
+    t._loop.calls[-1][1][0].close()  # the coroutine, not run here
+
+
+def test_zenoh_window_counts_only_authenticated_observations():
+    svc, t = transport()
+    caller = Caller(robot_keys(root_key(TOKEN), "victim"), 1)
+    t.options.window = 2
+
+    async def run():
+        t._admit_sample("victim", b"\xff", caller, 0.0)
+        t._admit_sample("victim", b"\xff", caller, 0.0)
+        assert t._robot_busy == {"victim": 2}
+        t._admit_sample("victim", b"\xff", caller, 0.0)  # third: past the window, refused at once
+        await asyncio.gather(*list(t._tasks))
+
+    asyncio.run(run())
+    assert t._robot_busy == {}
+    replies = [pb.StreamReply.FromString(p) for p, _ in t._session.publishers["csp/victim/actions"].puts]
+    codes = sorted(r.error.code for r in replies)
+    assert codes == ["INVALID_ARGUMENT", "INVALID_ARGUMENT", "RESOURCE_EXHAUSTED"]
+    assert errors(svc, "zenoh_pubsub", "RESOURCE_EXHAUSTED") == 1
+
+
+def test_zenoh_replies_are_bound_to_the_robot_and_the_request():
+    _, t = transport()
+    caller = Caller(KEYS, 41)
+    assert t._tag(caller, "csp/infer", b"x") == sign_reply(KEYS, "csp/infer", 41, b"x")
     q = FakeQuery()
-    t._reply(q, "csp/infer", b"chunk")
+    t._reply(q, caller, "csp/infer", b"chunk")
     ((key_expr, payload, tag),) = q.replies
-    assert (key_expr, payload) == ("csp/infer", b"chunk") and verify_reply(key, key_expr, payload, tag)
+    assert (key_expr, payload) == ("csp/infer", b"chunk") and verify_reply(KEYS, key_expr, 41, payload, tag)
+    assert not verify_reply(KEYS, key_expr, 42, payload, tag)  # not the answer to another request
     pub = FakePublisher()
     reply = pb.StreamReply(error=pb.Error(code="INVALID_ARGUMENT", message="m"))
-    t._publish(pub, "csp/r1/actions", reply)
+    t._publish(pub, "csp/r1/actions", caller, reply)
     ((payload, tag),) = pub.puts
-    assert payload == reply.SerializeToString() and verify_reply(key, "csp/r1/actions", payload, tag)
-    assert not verify_reply(key, "csp/r2/actions", payload, tag)
-    open_t = ZenohTransport(service(token=None))
-    assert open_t._tag("csp/infer", b"x") is None
+    assert payload == reply.SerializeToString() and verify_reply(KEYS, "csp/r1/actions", 41, payload, tag)
+    r2 = robot_keys(root_key(TOKEN), "r2")
+    assert not verify_reply(r2, "csp/r1/actions", 41, payload, tag)  # another robot's reply key
+    assert not verify_reply(r2, "csp/r2/actions", 41, payload, tag)
+    _, open_t = transport(token=None)
+    assert open_t._tag(Caller(None), "csp/infer", b"x") is None
     q = FakeQuery()
-    open_t._reply(q, "csp/infer", b"chunk")
+    open_t._reply(q, Caller(None), "csp/infer", b"chunk")
     assert q.replies == [("csp/infer", b"chunk", None)]
 
 
-def test_zenoh_pubsub_ignores_unauthenticated_samples_without_publishing():
-    """No reply at all to an outsider: answering would let anyone make the server publish."""
-    svc = service()
-    t = ZenohTransport(svc)
-    t._session = FakeSession()
-    for attachment in (None, b"Bearer wrong"):
-        asyncio.run(t._answer_sample(FakeSample("csp/r1/obs", b"\xff junk", attachment), 0.0))
-    assert t._session.publishers == {} and errors(svc, "zenoh_pubsub") == 2
-    asyncio.run(t._answer_sample(FakeSample("csp/r1/obs", b"\xff junk", b"Bearer s3cret"), 0.0))
-    ((payload, tag),) = t._session.publishers["csp/r1/actions"].puts  # a tagged error reply
-    assert pb.StreamReply.FromString(payload).error.code == "INVALID_ARGUMENT"
-    assert verify_reply(reply_key(TOKEN), "csp/r1/actions", payload, tag)
-    assert errors(svc, "zenoh_pubsub") == 2
+def test_zenoh_errors_quote_a_huge_session_id():
+    """A refused 1 MiB session id came back whole on both Zenoh paths (the README says 200)."""
+    _, t = transport()
+    huge = "s" * (1 << 20)
+    msg = pb.Observation(session_id=huge, request_id=3)
+
+    async def run():
+        await t._answer_sample("r1", msg.SerializeToString(), Caller(KEYS, 1), 0.0)
+        q = FakeQuery()
+        await t._answer_query(q, msg.SerializeToString(), Caller(KEYS, 2), 0.0)
+        return q
+
+    q = asyncio.run(run())
+    ((payload, _),) = t._session.publishers["csp/r1/actions"].puts
+    for err in (pb.StreamReply.FromString(payload).error, pb.Error.FromString(q.errors[0])):
+        assert err.code and err.request_id == 3
+        assert len(err.session_id) <= 240 and err.session_id.startswith("s" * 200)
 
 
-# -- reply tags -----------------------------------------------------------------------------------
-def test_reply_tags_match_the_published_test_vector():
-    """Robots and servers of different versions must agree byte for byte: fixed vector."""
-    key = reply_key(TOKEN)
-    assert key.hex() == "0ca5f1a7b9db449251be98d0b154f915d00960b9b3979ff048e768fb796fb9cc"
-    tag = sign_reply(key, "csp/r1/actions", b"\x01\x02payload")
-    assert tag.startswith(b"csp-hmac-sha256-v1:") and tag.startswith(TAG_PREFIX)
-    assert tag.hex() == (
-        "6373702d686d61632d7368613235362d76313a"
-        "f334cda5eacad2a98ab59537d1a7986000203597b7ad42e418e167a6b3bf849e"
+# -- the protocol ---------------------------------------------------------------------------------
+def test_keys_and_tags_match_the_published_test_vectors():
+    """Robots and servers of different versions must agree byte for byte: fixed vectors, and
+    the derivation written out with hmac directly."""
+    root = root_key(TOKEN)
+    assert root == hmac.new(TOKEN.encode(), b"csp.v2 zenoh root key", hashlib.sha256).digest()
+    assert root.hex() == "8c1cd625084d26027c46ba2d4ddf9ab053720f26d03b880fe23b844c5538f5f2"
+    assert KEYS.request == hmac.new(root, b"csp.v2 request\x00r1", hashlib.sha256).digest()
+    assert KEYS.reply == hmac.new(root, b"csp.v2 reply\x00r1", hashlib.sha256).digest()
+    assert KEYS.request != KEYS.reply and TOKEN.encode() not in (root, KEYS.request, KEYS.reply)
+    req = sign_request(KEYS, "csp/r1/obs", 7, b"\x01\x02payload")
+    body = b"csp/r1/obs\x00r1\x00" + (7).to_bytes(8, "big") + b"\x01\x02payload"
+    mac = hmac.new(KEYS.request, body, hashlib.sha256).digest()
+    assert req == REQUEST_PREFIX + (7).to_bytes(8, "big") + mac + b"r1"
+    assert req.hex() == (
+        "6373702d7265712d76323a0000000000000007"
+        "cac2a2a237be6a39ddd5b39b54a888bfd1bee26a315eb8ae2aa23f58d193b8d97231"
     )
-    label_mac = hmac.new(TOKEN.encode(), b"csp.v1 zenoh reply authentication", hashlib.sha256)
-    assert key == label_mac.digest() and key != TOKEN.encode()
+    rep = sign_reply(KEYS, "csp/r1/actions", 7, b"\x01\x02payload")
+    assert rep.hex() == (
+        "6373702d7265702d76323a0000000000000007"
+        "3ffadd96a1f849c45b93d1d4bbb54d9bd6389dea9e8fc35c25af2cb51c7c84bb"
+    )
+    assert rep.startswith(REPLY_PREFIX) and reply_counter(rep) == 7
 
 
-def test_verify_refuses_anything_but_the_exact_tag():
-    key = reply_key(TOKEN)
-    tag = sign_reply(key, "csp/r1/actions", b"payload")
-    assert verify_reply(key, "csp/r1/actions", b"payload", tag)
-    assert not verify_reply(key, "csp/r1/actions", b"payload!", tag)
-    assert not verify_reply(key, "csp/r2/actions", b"payload", tag)
-    assert not verify_reply(reply_key("other"), "csp/r1/actions", b"payload", tag)
-    assert not verify_reply(key, "csp/r1/actions", b"payload", tag[:-1])
-    assert not verify_reply(key, "csp/r1/actions", b"payload", tag + b"\0")
-    assert not verify_reply(key, "csp/r1/actions", b"payload", tag[len(TAG_PREFIX) :])  # bare MAC
-    assert not verify_reply(key, "csp/r1/actions", b"payload", b"csp-hmac-sha256-v2:" + tag[19:])
+def test_request_tags_parse_and_verify_only_exactly():
+    att = sign_request(KEYS, "csp/r1/obs", 9, b"payload")
+    claim = parse_request(att)
+    assert (claim.robot, claim.counter) == ("r1", 9)
+    assert verify_request(KEYS, "csp/r1/obs", b"payload", claim)
+    assert not verify_request(KEYS, "csp/r1/obs", b"payload!", claim)
+    assert not verify_request(KEYS, "csp/r2/obs", b"payload", claim)
+    assert not verify_request(robot_keys(root_key(TOKEN), "r2"), "csp/r1/obs", b"payload", claim)
+    assert not verify_request(robot_keys(root_key("other"), "r1"), "csp/r1/obs", b"payload", claim)
+    bumped = (
+        att[: len(REQUEST_PREFIX) + 7]
+        + bytes([att[len(REQUEST_PREFIX) + 7] ^ 1])
+        + att[len(REQUEST_PREFIX) + 8 :]
+    )
+    assert parse_request(bumped).counter == 8 and not verify_request(
+        KEYS, "csp/r1/obs", b"payload", parse_request(bumped)
+    )
+    head = len(REQUEST_PREFIX) + 8 + 32
+    assert parse_request(att[:head]) is None  # no robot id
+    assert parse_request(att[: head - 1]) is None
+    assert parse_request(att + b"x" * 256) is None  # a robot id past 256 bytes is not read
+    assert parse_request(att[:head] + b"\xff\xfe") is None  # not UTF-8
+    assert parse_request(b"csp-req-v1:" + att[len(REQUEST_PREFIX) :]) is None
+    assert parse_request(att[:head] + b"r" * 256) is not None  # exactly 256: read
     for empty in (None, b""):
-        assert not verify_reply(key, "csp/r1/actions", b"payload", empty)
-    # key and payload are separated: moving a byte between them changes the tag
-    assert sign_reply(key, "csp/a", b"bc") != sign_reply(key, "csp/ab", b"c")
-    assert reply_key("a") != reply_key("b")
+        assert parse_request(empty) is None
+
+
+def test_reply_tags_verify_only_exactly():
+    tag = sign_reply(KEYS, "csp/r1/actions", 3, b"payload")
+    assert verify_reply(KEYS, "csp/r1/actions", 3, b"payload", tag)
+    assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload!", tag)
+    assert not verify_reply(KEYS, "csp/r2/actions", 3, b"payload", tag)
+    assert not verify_reply(KEYS, "csp/r1/actions", 4, b"payload", tag)
+    assert not verify_reply(robot_keys(root_key("other"), "r1"), "csp/r1/actions", 3, b"payload", tag)
+    assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload", tag[:-1])
+    assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload", tag + b"\0")
+    assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload", tag[len(REPLY_PREFIX) :])
+    as_request = sign_request(KEYS, "csp/r1/actions", 3, b"payload")  # the request key signs no reply
+    assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload", REPLY_PREFIX + as_request[11:51])
+    for empty in (None, b""):
+        assert not verify_reply(KEYS, "csp/r1/actions", 3, b"payload", empty)
+        assert reply_counter(empty) is None
+    assert reply_counter(tag[:-1]) is None and reply_counter(b"csp-rep-v1:" + tag[11:]) is None
+    # key expression and robot are separated: moving a byte between them changes the tag
+    assert sign_reply(robot_keys(root_key(TOKEN), "b"), "csp/a", 1, b"") != sign_reply(
+        robot_keys(root_key(TOKEN), "b"), "csp/ab", 1, b""
+    )
+
+
+def test_replay_window_accepts_each_counter_once_and_reordering_within_it():
+    w = ReplayWindow(width=4, robots=2)
+    assert w.accept("a", 100) and not w.accept("a", 100)
+    assert w.accept("a", 102) and w.accept("a", 101) and not w.accept("a", 101)
+    assert w.accept("a", 99)  # 3 below the top of 102: inside the window of 4
+    assert not w.accept("a", 98)  # 4 below: outside
+    assert w.accept("a", 110) and not w.accept("a", 102) and not w.accept("a", 106)
+    assert w.accept("a", 107) and not w.accept("a", 107)
+    assert w.accept("b", 5) and w.accept("a", 111)  # robots are independent
+    assert w.accept("c", 1)  # a third robot: the least recently seen (b) is forgotten
+    assert w.accept("b", 5)  # (so b's old counter passes once more), evicting a in turn
+    assert not w.accept("c", 1)  # c is still known
+
+
+def test_request_counters_increase_and_start_above_any_earlier_run():
+    import time
+
+    before = time.time_ns()
+    c = RequestCounter()
+    first, second = c(), c()
+    assert before <= first and second == first + 1
+    assert RequestCounter(start=5)() == 5

@@ -15,7 +15,14 @@ from support import FixtureConfig, ServerThread, build_bundle, free_port, sample
 
 from csp_core.bundle import read_manifest
 from csp_protos.codec import decode_chunk, make_observation, pb, to_tensor
-from csp_protos.reply_auth import reply_key, verify_reply
+from csp_protos.reply_auth import (
+    RequestCounter,
+    reply_counter,
+    robot_keys,
+    root_key,
+    sign_request,
+    verify_reply,
+)
 from csp_protos.zenoh_config import build_config
 from csp_server.config import ServerConfig
 
@@ -141,17 +148,23 @@ def test_token_in_the_attachment(bundle, tmp_path):
             payload = obs(bundle).SerializeToString()
             ((ok, err),) = query(session, "csp/infer", payload)
             assert not ok and pb.Error.FromString(err).code == "UNAUTHENTICATED"
-            ((ok, _),) = query(session, "csp/infer", payload, attachment=b"Bearer zz")
+            ((ok, err),) = query(session, "csp/infer", payload, attachment=b"Bearer zz")
+            assert not ok and pb.Error.FromString(err).code == "UNAUTHENTICATED"  # no token on the wire
+            keys, count = robot_keys(root_key("zz"), "r1"), RequestCounter()
+            signed = sign_request(keys, "csp/infer", count(), payload)
+            ((ok, _),) = query(session, "csp/infer", payload, attachment=signed)
             assert ok
+            ((ok, err),) = query(session, "csp/infer", payload, attachment=signed)  # the same again
+            assert not ok and pb.Error.FromString(err).code == "UNAUTHENTICATED"
         finally:
             session.close()
 
 
 def test_replies_are_authenticated_and_outsiders_get_no_answer(bundle, tmp_path):
-    """With a token every reply carries an HMAC tag over key and payload; a peer without the
-    token can neither get an answer published on a robot's key nor forge a tag."""
+    """With a token every reply carries an HMAC tag for its robot and request; a peer
+    without the token can neither get an answer published on a robot's key nor forge a tag."""
     (tmp_path / "t").write_text("zz")
-    key = reply_key("zz")
+    keys, count = robot_keys(root_key("zz"), "r7"), RequestCounter()
     srv, endpoint = start(bundle, token_file=str(tmp_path / "t"))
     with srv:
         session = client(endpoint)
@@ -163,30 +176,38 @@ def test_replies_are_authenticated_and_outsiders_get_no_answer(bundle, tmp_path)
             ),
         )
         pub = session.declare_publisher("csp/r7/obs")
+        sent = []
         try:
             deadline = time.monotonic() + 10
             while got.empty() and time.monotonic() < deadline:  # peers link lazily: resend
-                pub.put(obs(bundle).SerializeToString(), attachment=b"Bearer zz")
+                payload = obs(bundle).SerializeToString()
+                sent.append(count())
+                pub.put(payload, attachment=sign_request(keys, "csp/r7/obs", sent[-1], payload))
                 with contextlib.suppress(queue.Empty):
                     got.put(got.get(timeout=0.3))
             key_expr, payload, tag = got.get(timeout=5)
             assert pb.StreamReply.FromString(payload).WhichOneof("body") == "chunk"
-            assert verify_reply(key, key_expr, payload, tag)
-            assert not verify_reply(key, "csp/r8/actions", payload, tag)  # bound to the robot's key
-            assert not verify_reply(reply_key("other"), key_expr, payload, tag)
+            counter = reply_counter(tag)
+            assert counter in sent and verify_reply(keys, key_expr, counter, payload, tag)
+            assert not verify_reply(keys, "csp/r8/actions", counter, payload, tag)  # bound to the key
+            assert not verify_reply(robot_keys(root_key("zz"), "r8"), key_expr, counter, payload, tag)
+            assert not verify_reply(keys, key_expr, counter + 1, payload, tag)  # and to the request
+            assert not verify_reply(robot_keys(root_key("other"), "r7"), key_expr, counter, payload, tag)
             while not got.empty():
                 got.get_nowait()
             for _ in range(5):  # an outsider's observations are ignored, not answered
                 pub.put(obs(bundle).SerializeToString())
+            pub.put(payload, attachment=b"Bearer zz")
             time.sleep(0.5)
             assert got.empty()
+            data = obs(bundle).SerializeToString()
+            n = count()
             for reply in session.get(
-                "csp/infer", payload=obs(bundle).SerializeToString(), attachment=b"Bearer zz", timeout=5
+                "csp/infer", payload=data, attachment=sign_request(keys, "csp/infer", n, data), timeout=5
             ):
                 assert reply.ok is not None
-                assert verify_reply(
-                    key, "csp/infer", reply.ok.payload.to_bytes(), reply.ok.attachment.to_bytes()
-                )
+                tag = reply.ok.attachment.to_bytes()
+                assert verify_reply(keys, "csp/infer", n, reply.ok.payload.to_bytes(), tag)
         finally:
             sub.undeclare()
             pub.undeclare()

@@ -32,9 +32,9 @@ from google.protobuf import json_format
 
 from csp_core.ratelimit import RateLimitedLog
 from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
-from csp_protos.reply_auth import reply_key
+from csp_protos.reply_auth import root_key
 from csp_server.engine import PolicyEngine
-from csp_server.errors import ServeError, as_serve_error
+from csp_server.errors import ServeError, as_serve_error, cap
 from csp_server.requests import ChunkResult, InferRequest
 
 __all__ = ["OFFLOAD_PIXELS", "PolicyService"]
@@ -69,8 +69,8 @@ class PolicyService:
             self.spec, always_print_fields_with_no_presence=True, preserving_proto_field_name=True
         )
         self._token = token.encode() if token else None
-        # Zenoh replies are tagged with a key derived from the token (csp_protos.reply_auth).
-        self.reply_key = reply_key(token) if token else None
+        # Zenoh's per-robot request and reply keys derive from this (csp_protos.reply_auth).
+        self.zenoh_root_key = root_key(token) if token else None
         self._bad_input_log = RateLimitedLog(log)
         self.recorder: Any = None  # csp_server.recorder.Recorder under --record DIR (set by the CLI)
         # the pool for decoding and embedding off the loop (0 workers: up to 4, one per core)
@@ -369,7 +369,8 @@ class PolicyService:
             message=str(err),
             field=err.field,
             request_id=msg.request_id if msg is not None else 0,
-            session_id=(msg.session_id if msg is not None and msg.session_id else session_id),
+            # capped: a refused 1 MiB session_id must not come back whole (errors quote <= 200 chars)
+            session_id=cap(msg.session_id if msg is not None and msg.session_id else session_id),
         )
 
     def openpi_reply(self, res: ChunkResult) -> dict[str, Any]:

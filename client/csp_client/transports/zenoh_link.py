@@ -17,15 +17,19 @@ with the URL's endpoint as its connect endpoint. Zenoh re-establishes the link b
 after an outage, and since the robot id (= session id) and key expressions do not change,
 the session resumes as soon as it is back.
 
-**Authenticated replies.** With a token the server tags every reply
-(:mod:`csp_protos.reply_auth`: an HMAC over the key expression and the payload, keyed from
-the token), and this link delivers nothing whose tag does not verify: a chunk published on
-``<prefix>/<robot>/actions`` by any other peer, or an answer to our query from a rogue
-queryable, is dropped and reported through ``events.unverified`` (the mailbox counts it).
-Query errors cannot carry a tag (Zenoh's ``reply_err`` has no attachment): they are
-delivered as untrusted :class:`~csp_client.messages.ReplyError`s, which never move the robot
-and never complete a request. A verified chunk replayed later is refused by the mailbox,
-whose pending requests it no longer matches. Without a token nothing can be verified.
+**Authentication without the token on the wire.** With a token this link derives the
+robot's own request and reply keys from it and the robot id (:mod:`csp_protos.reply_auth`)
+and sends neither the token nor a key: every observation, query and spec probe carries a tag
+over its key, the robot id, a counter that increases with every request, and the payload,
+which the server checks (a replayed request is dropped there). Every reply must carry the
+server's tag for this robot and for a request this link sent, and name that request's id;
+anything else (a chunk published on ``<prefix>/<robot>/actions`` by another peer, a recorded
+reply replayed or moved from another robot, an answer to our query from a rogue queryable)
+is dropped and reported through ``events.unverified`` (the mailbox counts it). Query errors
+cannot carry a tag (Zenoh's ``reply_err`` has no attachment): they are delivered as
+untrusted :class:`~csp_client.messages.ReplyError`s, which never move the robot and never
+complete a request. Without a token nothing can be verified. A listener still reads
+observations and chunks: confidentiality needs Zenoh TLS (``--zenoh-config``).
 
 **Link state** is "a peer or router is connected and the server was heard from within the
 link timeout" (:class:`~csp_client.link.Liveness`): every verified reply counts, and when
@@ -38,16 +42,25 @@ to the link's events.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import threading
 import time
+from collections import OrderedDict
 
 import zenoh
 
 from csp_protos.codec import CodecError, pb, spec_from_proto
 from csp_protos.keys import DEFAULT_PREFIX, ZenohKeys, check_robot_id
-from csp_protos.reply_auth import reply_key, verify_reply
+from csp_protos.reply_auth import (
+    RequestCounter,
+    reply_counter,
+    robot_keys,
+    root_key,
+    sign_request,
+    verify_reply,
+)
 from csp_protos.zenoh_config import build_config
 
 from ..link import LinkError, LinkEvents, Liveness, same_policy_shape
@@ -86,8 +99,7 @@ class ZenohLink:
         robot_id: robot / session id (one key-expression chunk).
         prefix: the server's key-expression prefix (``--zenoh-prefix``).
         mode: ``pubsub`` or ``query``.
-        token: shared token: sent as the attachment ``Bearer <token>``, and the key that
-            every reply must be tagged with.
+        token: shared token: the root of this robot's request and reply keys (never sent).
         config_file: Zenoh's own JSON5 configuration (``--zenoh-config``).
         silence_s: the server is down after this long without a verified message (0: off).
     """
@@ -117,8 +129,10 @@ class ZenohLink:
         self.query_timeout_s = query_timeout_s
         self.config_file = config_file
         self.spec: PolicySpec | None = None
-        self._attachment = f"Bearer {token}".encode() if token else None
-        self._key = reply_key(token) if token else None
+        self._keys = robot_keys(root_key(token), self.robot_id) if token else None
+        self._counter = RequestCounter()
+        self._sent: OrderedDict[int, int] = OrderedDict()  # pub/sub: request counter -> request id
+        self._sent_lock = threading.Lock()
         self._actions_key = self.keys.actions(self.robot_id)
         self.liveness = Liveness(silence_s)
         self._events: LinkEvents | None = None
@@ -160,16 +174,23 @@ class ZenohLink:
         data = encode_request(
             request, spec, self.robot_id, image_encoding=self.image_encoding, jpeg_quality=self.jpeg_quality
         ).SerializeToString()
+        rid = request.request_id
         try:
             if self.mode == "pubsub":
                 assert self._pub is not None
-                self._pub.put(data, attachment=self._attachment)
+                counter, attachment = self._sign(self.keys.obs(self.robot_id), data)
+                with self._sent_lock:
+                    self._sent[counter] = rid
+                    while len(self._sent) > self.MAX_SENT:
+                        self._sent.popitem(last=False)
+                self._pub.put(data, attachment=attachment)
             else:
+                counter, attachment = self._sign(self.keys.infer, data)
                 session.get(
                     self.keys.infer,
-                    self._on_reply,
+                    functools.partial(self._on_reply, counter, rid),
                     payload=data,
-                    attachment=self._attachment,
+                    attachment=attachment,
                     timeout=self.query_timeout_s,
                     consolidation=zenoh.ConsolidationMode.NONE,
                 )
@@ -191,9 +212,20 @@ class ZenohLink:
             self._watch.join(timeout=2.0)
 
     # ------------------------------------------------------------ verification
-    def _verified(self, key_expr: str, payload: bytes, attachment: bytes | None) -> bool:
-        """Without a token everything passes (nothing can be checked); with one, only tagged replies."""
-        return self._key is None or verify_reply(self._key, key_expr, payload, attachment)
+    #: pub/sub requests whose replies are still accepted (the mailbox keeps 256 pending)
+    MAX_SENT = 1024
+
+    def _sign(self, key_expr: str, payload: bytes) -> tuple[int, bytes | None]:
+        """A new request counter and the request's attachment (None without a token)."""
+        counter = self._counter()
+        if self._keys is None:
+            return counter, None
+        return counter, sign_request(self._keys, key_expr, counter, payload)
+
+    def _verified(self, key_expr: str, counter: int, payload: bytes, attachment: bytes | None) -> bool:
+        """Without a token everything passes (nothing can be checked); with one, only replies
+        the server tagged for this robot and the request with ``counter``."""
+        return self._keys is None or verify_reply(self._keys, key_expr, counter, payload, attachment)
 
     def _refuse(self, where: str) -> None:
         if self._events is not None:
@@ -206,12 +238,13 @@ class ZenohLink:
         last_err = "no reply"
         while time.monotonic() < deadline and not self._closed.is_set():
             try:
+                counter, attachment = self._sign(self.keys.spec, b"")
                 for reply in self._session.get(
-                    self.keys.spec, attachment=self._attachment, timeout=min(2.0, timeout_s)
+                    self.keys.spec, attachment=attachment, timeout=min(2.0, timeout_s)
                 ):
                     if reply.ok is not None:
                         payload = reply.ok.payload.to_bytes()
-                        if not self._verified(self.keys.spec, payload, _bytes(reply.ok.attachment)):
+                        if not self._verified(self.keys.spec, counter, payload, _bytes(reply.ok.attachment)):
                             self._refuse(self.keys.spec)
                             last_err = "only unauthenticated answers"
                             continue
@@ -245,19 +278,20 @@ class ZenohLink:
         if session is None:
             return
         with contextlib.suppress(Exception):
+            counter, attachment = self._sign(self.keys.spec, b"")
             session.get(
                 self.keys.spec,
-                self._on_probe,
-                attachment=self._attachment,
+                functools.partial(self._on_probe, counter),
+                attachment=attachment,
                 timeout=max(0.05, self.liveness.silence_s),
             )
 
-    def _on_probe(self, reply: zenoh.Reply) -> None:
+    def _on_probe(self, counter: int, reply: zenoh.Reply) -> None:
         try:
             if reply.ok is None:
                 return
             payload = reply.ok.payload.to_bytes()
-            if not self._verified(self.keys.spec, payload, _bytes(reply.ok.attachment)):
+            if not self._verified(self.keys.spec, counter, payload, _bytes(reply.ok.attachment)):
                 self._refuse(self.keys.spec)
                 return
             spec = spec_from_proto(pb.PolicySpec.FromString(payload))
@@ -285,29 +319,45 @@ class ZenohLink:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
-        if not self._verified(self._actions_key, payload, _bytes(sample.attachment)):
-            self._refuse(self._actions_key)
-            return
+        attachment = _bytes(sample.attachment)
+        rid: int | None = None
+        if self._keys is not None:
+            counter = reply_counter(attachment)
+            with self._sent_lock:
+                rid = None if counter is None else self._sent.get(counter)
+            if (
+                counter is None
+                or rid is None
+                or not self._verified(self._actions_key, counter, payload, attachment)
+            ):
+                self._refuse(self._actions_key)
+                return
         try:
             reply = reply_from_stream(pb.StreamReply.FromString(payload))
         except Exception:  # not a StreamReply: not for us
+            return
+        if reply is not None and rid is not None and reply.request_id != rid:
+            self._refuse(f"{self._actions_key} (a reply for another request)")
             return
         self.liveness.heard()
         if reply is not None and self._events is not None:
             self._events.deliver(reply)
 
-    def _on_reply(self, reply: zenoh.Reply) -> None:
+    def _on_reply(self, counter: int, rid: int, reply: zenoh.Reply) -> None:
         try:
             if reply.ok is not None:
                 payload = reply.ok.payload.to_bytes()
-                if not self._verified(self.keys.infer, payload, _bytes(reply.ok.attachment)):
+                if not self._verified(self.keys.infer, counter, payload, _bytes(reply.ok.attachment)):
                     self._refuse(self.keys.infer)
                     return
                 out = reply_from_chunk(pb.ActionChunk.FromString(payload))
+                if self._keys is not None and out.request_id != rid:
+                    self._refuse(f"{self.keys.infer} (a reply for another request)")
+                    return
                 self.liveness.heard()
             else:
                 out = reply_from_error(pb.Error.FromString(reply.err.payload.to_bytes()))
-                if self._key is not None:  # reply_err carries no tag: an error we cannot trust
+                if self._keys is not None:  # reply_err carries no tag: an error we cannot trust
                     out = ReplyError(out.code, out.message, out.request_id, out.field, trusted=False)
         except Exception:  # undecodable: nothing to say about which request it was
             return
