@@ -151,14 +151,11 @@ def test_corrupt_jpeg_is_refused(backend):
     (length,) = struct.unpack(">H", good[i + 2 : i + 4])
     _refused(_jpeg(good[:i] + good[i + 2 + length :]), "not a decodable JPEG", backend)
     # Entropy-coded data cut short and padded with markers that cannot appear there: libjpeg
-    # calls this recoverable. simplejpeg (strict) refuses it; OpenCV has no strict mode and
-    # fills the rest with grey, but still never returns a wrong shape.
+    # calls this recoverable (OpenCV, with no strict mode, would fill the rest with grey); the
+    # structure walk refuses it for both backends before a decoder runs.
     sos = good.index(b"\xff\xda")
     broken = _jpeg(good[: sos + 20] + b"\xff\xc4" * 40 + b"\xff\xd9")
-    if backend == "simplejpeg":
-        _refused(broken, "not a decodable JPEG", backend)
-    else:
-        assert decode_image(broken, "images.cam", SHAPE, backend=backend).shape == SHAPE
+    _refused(broken, "not a decodable JPEG image \\(truncated: the segment at byte", backend)
 
 
 def test_zero_byte_and_empty_images():

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from csp_core.contract import ObservationField, PolicySpec, Stage
+from csp_protos.image_budget import ImageRefused, check_jpeg, check_png, jpeg_frame
 
 try:
     from csp_protos.v1 import policy_pb2 as pb
@@ -150,7 +151,6 @@ def from_tensor(msg: pb.Tensor, field: str = "tensor", limits: Limits = DEFAULT_
 
 # -- images ---------------------------------------------------------------------------------
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 _PNG_LAYOUT = {
     0: (1, "grayscale"),
     2: (3, "RGB"),
@@ -159,9 +159,6 @@ _PNG_LAYOUT = {
     6: (4, "RGBA"),
 }
 _JPEG_LAYOUT = {1: "grayscale", 3: "RGB", 4: "CMYK"}
-#: A JPEG's end-of-image marker must be in this many trailing bytes (catches truncation the
-#: same way for every decoder; OpenCV would otherwise fill the missing rows with grey).
-_JPEG_EOI_TAIL = 256
 #: JPEG codecs, fastest first (bench/bench_image_path.py); see :func:`jpeg_backend`.
 JPEG_BACKENDS = ("simplejpeg", "opencv")
 _jpeg_default: list[str] = []
@@ -187,29 +184,11 @@ def read_image_header(data: bytes, encoding: int) -> ImageHeader | None:
         channels, layout = _PNG_LAYOUT.get(data[25], (0, f"color type {data[25]}"))
         return ImageHeader(int(h), int(w), channels, int(data[24]), layout)
     if encoding == pb.Image.JPEG:
-        if len(data) < 4 or data[:2] != b"\xff\xd8":
+        i = jpeg_frame(data)  # a bounded walk: no Python loop per byte of a hostile file
+        if i is None or i + 8 > len(data):
             return None
-        i = 2
-        while i + 4 <= len(data):
-            if data[i] != 0xFF:
-                return None
-            marker = data[i + 1]
-            if marker == 0xFF:  # fill byte
-                i += 1
-                continue
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            (length,) = struct.unpack(">H", data[i + 2 : i + 4])
-            if marker in _JPEG_SOF:
-                if i + 10 > len(data):
-                    return None
-                depth, h, w, nf = struct.unpack(">BHHB", data[i + 4 : i + 10])
-                return ImageHeader(
-                    int(h), int(w), int(nf), int(depth), _JPEG_LAYOUT.get(nf, f"{nf}-component")
-                )
-            i += 2 + length
-        return None
+        depth, h, w, nf = struct.unpack(">BHHB", data[i + 2 : i + 8])
+        return ImageHeader(int(h), int(w), int(nf), int(depth), _JPEG_LAYOUT.get(nf, f"{nf}-component"))
     return None
 
 
@@ -379,8 +358,15 @@ def decode_image(
             np.copyto(out, img)
             img = out
         return img
-    if msg.encoding == pb.Image.JPEG and b"\xff\xd9" not in data[-_JPEG_EOI_TAIL:]:
-        raise CodecError(field, "not a decodable JPEG image (truncated: no end-of-image marker)")
+    # What decoding will cost, from the bytes' structure (csp_protos.image_budget): an inflate
+    # bomb, repeated scans, truncation (which OpenCV would fill with grey) are refused here.
+    try:
+        if msg.encoding == pb.Image.PNG:
+            check_png(data, h, w, 3)
+        else:
+            check_jpeg(data)
+    except ImageRefused as exc:
+        raise CodecError(field, f"not a decodable {kind} image ({exc})") from None
     # The codec is chosen (and imported) outside the try: a missing or unknown backend is the
     # server's configuration, not the sender's bytes.
     use_simplejpeg = msg.encoding == pb.Image.JPEG and jpeg_backend(backend) == "simplejpeg"
