@@ -22,8 +22,9 @@ from csp_core.cli import CliError
 from csp_server.config import ServerConfig, is_loopback
 from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError
+from csp_server.fdlimit import connection_cap, install_log_limits, raise_nofile
 from csp_server.grpc_transport import GrpcTransport
-from csp_server.http_transport import HttpTransport, create_app
+from csp_server.http_transport import HttpLimits, HttpTransport, create_app
 from csp_server.metrics import Metrics
 from csp_server.openpi_transport import OpenpiTransport
 from csp_server.service import PolicyService
@@ -110,16 +111,30 @@ class ServerApp:
                 host,
             )
 
+    def connection_cap(self) -> int:
+        """Connections each TCP transport may hold: ``--max-connections``, or a share of the
+        descriptor limit (raised to the hard limit first) so that idle sockets cannot take
+        the last descriptor from every transport (:mod:`csp_server.fdlimit`)."""
+        lim = self.cfg.limits
+        if lim.max_connections:
+            return lim.max_connections
+        tcp = sum(self.cfg.transports.enabled(n) for n in ("grpc", "http", "openpi"))
+        return connection_cap(raise_nofile(), max(1, tcp))
+
     async def start(self) -> dict[str, Any]:
         cfg, t = self.cfg, self.cfg.transports
         self.started_at = time.monotonic()
+        install_log_limits()
+        cap = self.connection_cap()
+        lim = cfg.limits
         await self.engine.start()
         try:
             if t.enabled("http"):
                 host, port = t.address("http")
                 self._warn_exposed("HTTP", host)
                 app = create_app(self.service, self.is_ready, self._info)
-                self.http = HttpTransport(app, host, port)
+                http_limits = HttpLimits(cap, lim.idle_timeout_s, lim.header_timeout_s)
+                self.http = HttpTransport(app, host, port, http_limits)
                 self.endpoints["http"] = f"http://{host}:{await self.http.start()}"
             if t.enabled("grpc"):
                 host, _ = t.address("grpc")
@@ -129,6 +144,9 @@ class ServerApp:
                     max_message_bytes=cfg.limits.max_message_bytes,
                     stream_window=cfg.limits.stream_window,
                     max_streams_per_connection=cfg.limits.grpc_max_streams,
+                    max_connections=cap,
+                    idle_timeout_ms=int(lim.idle_timeout_s * 1000),
+                    handshake_timeout_ms=int(lim.header_timeout_s * 1000),
                 )
                 self.grpc = GrpcTransport(self.service, t.grpc, opts)
                 port = await self.grpc.start()

@@ -114,6 +114,27 @@ class MessageLimits:
         " connection's flood of calls cannot delay the robots on other connections",
     )
 
+    max_connections: int = option(
+        0,
+        minimum=0,
+        metavar="N",
+        help="connections each TCP transport (gRPC, HTTP, openpi) holds at once; 0: a share of the"
+        " file-descriptor limit (raised to the hard limit at start) that leaves 128 for the rest",
+    )
+    idle_timeout_s: float = option(
+        10.0,
+        above=0,
+        metavar="S",
+        help="an HTTP keep-alive or gRPC connection with no call open is closed after this",
+    )
+    header_timeout_s: float = option(
+        10.0,
+        above=0,
+        metavar="S",
+        help="a connection must send a whole HTTP request head, or finish its gRPC (TLS, HTTP/2)"
+        " handshake, this soon after connecting; else it is closed",
+    )
+
     @property
     def max_message_bytes(self) -> int:
         return int(self.max_message_mb * _MB)

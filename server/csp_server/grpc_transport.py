@@ -16,6 +16,14 @@
   MAX_CONCURRENT_STREAMS): a gRPC client holds further calls back until one ends, or has them
   refused (``UNAVAILABLE``, safe to retry; both were seen), so a flood on one connection
   leaves the others answered.
+* connections are bounded (gRPC core does it, before any of our code runs): at most
+  ``max_connections`` at once (further ones are closed as they are accepted, so the process
+  never runs out of file descriptors), a connection must finish its TLS/HTTP/2 handshake
+  within ``handshake_timeout_ms``, and one with no call open for ``idle_timeout_ms`` gets a
+  GOAWAY (a client reconnects on its next call). Without them idle token-less sockets were
+  held for good: 500 of 500 after 45 s.
+* errors echo at most 200 characters of what the client sent (a refused 1 MiB
+  ``session_id`` is not sent back whole).
 """
 
 from __future__ import annotations
@@ -65,6 +73,11 @@ class GrpcOptions:
     # behind them (bench/grpc_flood.py: a median 0.96 s for a call on its own connection,
     # 0.16 s with 100).
     max_streams_per_connection: int = 100
+    # csp-server: from --max-connections (or the descriptor budget), --idle-timeout-s and
+    # --header-timeout-s; 0 max_connections: no cap
+    max_connections: int = 0
+    idle_timeout_ms: int = 10_000
+    handshake_timeout_ms: int = 10_000
 
     @property
     def security(self) -> str:
@@ -231,6 +244,9 @@ class GrpcTransport:
             ("grpc.http2.max_ping_strikes", 2),
             ("grpc.so_reuseport", 0),
             ("grpc.max_concurrent_streams", o.max_streams_per_connection),
+            ("grpc.max_connection_idle_ms", o.idle_timeout_ms),
+            ("grpc.server_handshake_timeout_ms", o.handshake_timeout_ms),
+            *([("grpc.max_allowed_incoming_connections", o.max_connections)] if o.max_connections else []),
         ]
 
     @property
