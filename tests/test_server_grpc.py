@@ -452,26 +452,19 @@ def test_stream_window_is_a_checked_setting(bundle):
 
 
 def test_images_decoded_in_the_pool_give_the_same_chunk_and_the_same_errors(server, stub, bundle):
-    """Large compressed images are decoded off the event loop; the chunk and a bad image's error
-    (naming the field) are the same as when decoded inline."""
+    """Every compressed image is decoded off the event loop; the pixels and a bad image's error
+    (naming the field) are the same as the codec's own, called inline."""
     service = server.app.service
     msg = obs_msg(bundle, session_id="pool")
     bad = obs_msg(bundle, session_id="pool")
     bad.images["cam"].data = bad.images["cam"].data[:40]  # a truncated PNG
-    got = {}
-    try:
-        for pixels in (10**9, 1):  # inline, then every compressed image in the pool
-            service.offload_pixels = pixels
-            got[pixels] = decode_chunk(stub.Infer(msg, timeout=5)).actions
-            with pytest.raises(grpc.RpcError) as info:
-                stub.Infer(bad, timeout=5)
-            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-            assert info.value.details().startswith("images.cam:")
-    finally:
-        from csp_server.service import OFFLOAD_PIXELS
-
-        service.offload_pixels = OFFLOAD_PIXELS
-    np.testing.assert_array_equal(got[1], got[10**9])
+    pooled = server.call(service.prepare_async(msg, "grpc", "peer"))
+    np.testing.assert_array_equal(pooled.obs["cam"], service.schema.decode(msg)["cam"])
+    assert decode_chunk(stub.Infer(msg, timeout=5)).actions.shape == (16, 7)
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Infer(bad, timeout=5)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert info.value.details().startswith("images.cam:")
 
 
 def test_a_flood_of_calls_on_one_connection_is_held_to_its_stream_limit(bundle):

@@ -7,24 +7,24 @@ per-session memory, deadlines, the token check, the spec, turning engine results
 iterates :meth:`PolicyService.results`, and reports failures through :meth:`PolicyService.failed`.
 
 Off the event loop: every transport and every robot share one loop, so a request's CPU work
-there delays every other robot's reply. Most of a request is cheap (a few tensors, a small
-JPEG: ~0.1 ms, less than a hop to a thread), but two things are not and go to a small pool:
-embedding an instruction the sentence encoder has not seen (~10 ms of a core for MiniLM) and
-decoding compressed images of many pixels (PNG 224 px ~2 ms, JPEG ~0.25 ms). OpenCV and
-onnxruntime release the GIL, so on a host with cores to spare the loop keeps answering
-meanwhile. The pool's backlog is bounded: past it such a request is RESOURCE_EXHAUSTED.
+there delays every other robot's reply. Two things go to a small pool
+(:mod:`csp_server.decode_pool`): embedding an instruction the sentence encoder has not seen
+(~10 ms of a core for MiniLM) and decoding every JPEG/PNG image, however small (what a
+hostile image costs is bounded before decoding, :mod:`csp_protos.image_budget`, but the
+event loop never pays even that). OpenCV, zlib and onnxruntime release the GIL, so the loop
+keeps answering meanwhile. The pool is shared per robot (the observation's session, else
+the connection): one robot's frames cannot hold every worker, and past its share or the
+pool's backlog a request is RESOURCE_EXHAUSTED.
 """
 
 from __future__ import annotations
 
-import asyncio
 import hmac
 import logging
 import math
 import os
 import time
 from collections.abc import AsyncIterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -33,17 +33,14 @@ from google.protobuf import json_format
 from csp_core.ratelimit import RateLimitedLog
 from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
 from csp_protos.reply_auth import root_key
+from csp_server.decode_pool import DecodePool
 from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError, as_serve_error, cap
 from csp_server.requests import ChunkResult, InferRequest
 
-__all__ = ["OFFLOAD_PIXELS", "PolicyService"]
+__all__ = ["PolicyService"]
 
 log = logging.getLogger("csp_server.service")
-
-#: Compressed image pixels per request from which decoding leaves the event loop: two 128 px
-#: cameras (~0.2 ms as JPEG, ~1 ms as PNG here); below it decoding costs less than the hop.
-OFFLOAD_PIXELS = 2 * 128 * 128
 
 
 class PolicyService:
@@ -57,7 +54,7 @@ class PolicyService:
         *,
         workers: int = 0,
         max_offloaded: int = 256,
-        offload_pixels: int = OFFLOAD_PIXELS,
+        per_robot: int = 8,
     ) -> None:
         self.engine = engine
         self.metrics = engine.metrics
@@ -74,14 +71,9 @@ class PolicyService:
         self._bad_input_log = RateLimitedLog(log)
         self.recorder: Any = None  # csp_server.recorder.Recorder under --record DIR (set by the CLI)
         # the pool for decoding and embedding off the loop (0 workers: up to 4, one per core)
-        self._workers = workers or min(4, os.cpu_count() or 1)
-        self._pool: ThreadPoolExecutor | None = None
-        self.max_offloaded = max_offloaded
-        self.offload_pixels = offload_pixels
-        self.offloaded = 0  # requests in or waiting for the pool now
-        self._image_pixels = {
-            k: int(f.shape[0]) * int(f.shape[1]) for k, f in self.schema.fields.items() if f.is_image
-        }
+        self.pool = DecodePool(
+            workers or min(4, os.cpu_count() or 1), max_pending=max_offloaded, per_robot=per_robot
+        )
 
     # -- auth -----------------------------------------------------------------------------------
     @property
@@ -196,11 +188,12 @@ class PolicyService:
         """:meth:`prepare`, with a new instruction's embedding and large compressed images
         decoded in the pool (module doc); the same checks, errors and recording either way."""
         obs = None
+        robot = msg.session_id or default_session
         try:
-            text = msg.tick >= 0 and self._new_text(msg.session_id or default_session, msg.instruction)
-            images = self._compressed_pixels(msg) >= self.offload_pixels
+            text = msg.tick >= 0 and self._new_text(robot, msg.instruction)
+            images = any(img.encoding != pb.Image.RAW for img in msg.images.values())
             if text or images:
-                obs = await self._offload(self._decode_and_embed, msg, images, text)
+                obs = await self.pool.run(robot, self._decode_and_embed, msg, images, text)
         except Exception as exc:
             raise self._refused(exc, msg, default_session) from None
         return self.prepare(msg, transport, default_session, deadline, arrival, obs=obs)
@@ -216,7 +209,7 @@ class PolicyService:
         """:meth:`prepare_mapping`, with a new instruction embedded in the pool."""
         try:
             if self._new_text(session_id, instruction):
-                await self._offload(self._embed, instruction)
+                await self.pool.run(session_id, self._embed, instruction)
         except Exception as exc:
             raise self._refused(exc, None, session_id) from None
         return self.prepare_mapping(obs, transport, session_id, instruction, arrival)
@@ -236,28 +229,14 @@ class PolicyService:
         sessions.take_new_text_token()  # RESOURCE_EXHAUSTED when spent: refused before any work
         return True
 
-    def _compressed_pixels(self, msg: pb.Observation) -> int:
-        """Pixels of the JPEG/PNG images the policy expects (their size is fixed by the spec)."""
-        n = 0
-        for key, px in self._image_pixels.items():
-            img = msg.images.get(key)
-            if img is not None and img.encoding != pb.Image.RAW:
-                n += px
-        return n
+    @property
+    def max_offloaded(self) -> int:
+        """Jobs the pool holds at most, over all robots (RESOURCE_EXHAUSTED past it)."""
+        return self.pool.max_pending
 
-    async def _offload(self, fn: Any, *args: Any) -> Any:
-        if self.offloaded >= self.max_offloaded:
-            raise ServeError(
-                "RESOURCE_EXHAUSTED",
-                f"{self.offloaded} requests are waiting to be decoded or embedded; retry later",
-            )
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(self._workers, thread_name_prefix="csp-decode")
-        self.offloaded += 1
-        try:
-            return await asyncio.get_running_loop().run_in_executor(self._pool, fn, *args)
-        finally:
-            self.offloaded -= 1
+    @max_offloaded.setter
+    def max_offloaded(self, n: int) -> None:
+        self.pool.max_pending = n
 
     def _decode_and_embed(
         self, msg: pb.Observation, images: bool, text: bool
@@ -274,9 +253,7 @@ class PolicyService:
     def close(self) -> None:
         """Stop the pool without waiting on the loop (the transports, stopped first, have
         nothing left in it); its threads end after their current item."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = None
+        self.pool.close()
 
     async def results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
         """Submit, then yield the coarse chunk (when asked and available) and the final one."""
