@@ -158,8 +158,8 @@ def read_array(ds: h5py.Dataset, where: str, *, max_bytes: int, file_bytes: int)
     shape = tuple(ds.shape or ())
     if declared > max_bytes:
         raise DatasetError(
-            f"{where} declares {shape} {ds.dtype} = {declared / 2**20:.0f} MiB, over the"
-            f" {max_bytes / 2**20:.0f} MiB budget of one read: refused"
+            f"{where} declares {shape} {ds.dtype} = {declared} bytes, over the {max_bytes}-byte"
+            " budget of one read: refused"
         )
     stored = int(ds.id.get_storage_size())
     if stored > file_bytes:
