@@ -138,3 +138,15 @@ def test_keep_alive_requests_are_not_held_back_by_delayed_acks(bundle):
         assert listening.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
     median = statistics.median(times[1:])
     assert median < 0.02, f"keep-alive median {median * 1e3:.1f} ms"
+
+
+def test_evicted_sessions_are_counted_on_metrics(bundle):
+    cfg = config(bundle)
+    cfg.engine.max_sessions = 2
+    state, _ = sample_inputs(read_manifest(bundle))
+    with ServerThread(cfg) as srv, httpx.Client(base_url=srv.endpoints["http"], timeout=5) as http:
+        with grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch:
+            stub = pb_grpc.PolicyServiceStub(ch)
+            for sid in ("a", "b", "c", "d", "a"):  # c evicts a, d evicts b, a evicts c
+                stub.Infer(make_observation(state, instruction="press the C key", session_id=sid), timeout=5)
+        assert "csp_sessions_evicted_total 3.0" in http.get("/metrics").text

@@ -67,6 +67,7 @@ class ServerApp:
             self.engine = PolicyEngine(cfg.bundle, engine_cfg, self.metrics, backend=backend)
         except (BundleError, ServeError, OSError) as exc:
             raise CliError(str(exc)) from None
+        self.engine.sessions.on_evict = self.metrics.sessions_evicted.inc
         self.service = PolicyService(self.engine, self.token, cfg.limits.codec())
         self.grpc: GrpcTransport | None = None
         self.http: HttpTransport | None = None

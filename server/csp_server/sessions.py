@@ -80,6 +80,8 @@ class Sessions:
         self._active = 0
         self._active_at = 0.0
         self.evicted = 0
+        #: Called once per evicted session (the server counts ``csp_sessions_evicted_total``).
+        self.on_evict: Callable[[], None] | None = None
 
     def __len__(self) -> int:
         return len(self._states)
@@ -117,6 +119,8 @@ class Sessions:
             while len(self._states) >= self.max_sessions:
                 self._states.popitem(last=False)
                 self.evicted += 1
+                if self.on_evict is not None:
+                    self.on_evict()
             st = SessionState(session_id)
             self._states[session_id] = st
         else:
