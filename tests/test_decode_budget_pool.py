@@ -234,3 +234,33 @@ def test_a_real_inflate_bomb_is_refused_and_livez_answers(server, bundle):
         assert decode_chunk(stub.Infer(_obs(bundle, "png", session_id="camera-robot"), timeout=BOUND_S))
     finally:
         channel.close()
+
+
+# ------------------------------------------------------------------ openpi integer images
+def test_openpi_integer_images_out_of_range_are_refused_not_wrapped(bundle):
+    """int64 300 used to become pixel 44 and -1 pixel 255; now INVALID_ARGUMENT naming the
+    field. In-range integers (what numpy clients send as int64) are still cast and served."""
+    import numpy as np
+    import websockets.sync.client
+
+    from csp_server.openpi_transport import pack, unpack
+
+    state, images = sample_inputs(read_manifest(bundle))
+    with (
+        ServerThread(loopback_config(bundle, grpc="off", http="off", openpi="127.0.0.1:0")) as srv,
+        websockets.sync.client.connect(srv.endpoints["openpi"], compression=None) as ws,
+    ):
+        unpack(ws.recv())  # metadata
+        base = {**{k: v.astype(np.float64) for k, v in state.items()}, "prompt": "press the C key"}
+        for value, shown in ((300, "300"), (-1, "-1"), (1 << 40, str(1 << 40))):
+            cam = images["cam"].astype(np.int64)
+            cam[3, 4, 1] = value
+            ws.send(pack({**base, "cam": cam}))
+            reply = ws.recv()
+            assert isinstance(reply, str) and reply.startswith(
+                f"error: INVALID_ARGUMENT: obs.cam: value {shown} is out of range for uint8 (0..255)"
+            ), reply
+        ws.send(pack({**base, "cam": images["cam"].astype(np.int64)}))
+        assert unpack(ws.recv())["actions"].shape == (16, 7)
+        ws.send(pack({**base, "cam": images["cam"].astype(np.int16)}))
+        assert unpack(ws.recv())["actions"].shape == (16, 7)

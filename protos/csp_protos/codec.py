@@ -483,6 +483,8 @@ class ObservationSchema:
         if a.dtype != want:
             if not cast or a.dtype.kind not in "biuf" or (want.kind == "u" and a.dtype.kind == "f"):
                 raise CodecError(field, f"dtype {a.dtype.name}, expected {want.name}")
+            if want.kind in "iu" and not np.can_cast(a.dtype, want) and a.size:
+                _check_int_range(a, want, field)  # astype would wrap: 300 -> 44, -1 -> 255
             a = a.astype(want)
         if a.shape != spec.shape:
             raise CodecError(field, f"shape {list(a.shape)}, expected {list(spec.shape)}")
@@ -524,6 +526,18 @@ class ObservationSchema:
                 raise CodecError(field, f"not a rectangular array ({_short(exc)})") from None
             out[k] = self.check_array(k, a, field, cast=cast)
         return out
+
+
+def _check_int_range(a: np.ndarray, want: np.dtype, field: str) -> None:
+    """Refuse values an integer cast would not keep (numpy wraps them silently, a NaN becomes
+    any integer), so an openpi image of int64 300 is an error, not a pixel of 44."""
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise CodecError(field, "contains NaN or inf")
+    info = np.iinfo(want)
+    lo, hi = a.min(), a.max()
+    if lo < info.min or hi > info.max:
+        bad = lo if lo < info.min else hi
+        raise CodecError(field, f"value {bad} is out of range for {want.name} ({info.min}..{info.max})")
 
 
 def _short(x: object, limit: int = 80) -> str:
