@@ -16,6 +16,8 @@ import zlib
 import cv2
 import numpy as np
 import pytest
+from support.bombs import MIB, png_chunk, raw_rows, repeat_last_scan, zero_stream
+from support.bombs import png as _png
 
 from csp_protos import image_budget
 from csp_protos.codec import CodecError, decode_image, pb, read_image_header
@@ -23,42 +25,10 @@ from csp_protos.codec import CodecError, decode_image, pb, read_image_header
 cv2.setNumThreads(1)
 
 FIELD = "images.cam"
-MIB = 1 << 20
-
-
-def _chunk(kind: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
-
-
-def _png(height: int, width: int, stream: bytes, *, interlace: int = 0, extra: bytes = b"") -> bytes:
-    """A PNG of 8-bit RGB with ``stream`` as its IDAT data (split in 8 KiB chunks, like libpng)."""
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, interlace)
-    idat = b"".join(_chunk(b"IDAT", stream[i : i + 8192]) for i in range(0, len(stream), 8192))
-    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + extra + idat + _chunk(b"IEND", b"")
-
-
-def _zero_stream(total: int) -> bytes:
-    """A valid zlib stream inflating to ``total`` zero bytes (a multiple of 1 MiB), built from
-    one fully flushed 1 MiB segment repeated: a 1 GiB bomb in ~1 MB, in milliseconds."""
-    c = zlib.compressobj(9)
-    block = bytes(MIB)
-    head = c.compress(block) + c.flush(zlib.Z_FULL_FLUSH)
-    seg = c.compress(block) + c.flush(zlib.Z_FULL_FLUSH)
-    tail = c.flush()[:-4]  # the final empty block; its checksum is for 2 MiB, recomputed below
-    adler = 1
-    for _ in range(total // MIB):
-        adler = zlib.adler32(block, adler)
-    return head + seg * (total // MIB - 1) + tail + struct.pack(">I", adler)
 
 
 def _image(h: int, w: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
-
-
-def _raw_rows(img: np.ndarray) -> bytes:
-    """Scanlines with filter byte 0, as PNG stores them."""
-    h, w, _ = img.shape
-    return np.concatenate([np.zeros((h, 1), np.uint8), img.reshape(h, w * 3)], axis=1).tobytes()
 
 
 @pytest.fixture
@@ -112,7 +82,7 @@ def _refused(data: bytes, encoding: int, shape: tuple[int, int, int], match: str
 # ------------------------------------------------------------------ the attack inputs work
 def test_the_zero_stream_is_a_real_zlib_stream():
     """The bomb builder makes what it says (checked on 8 MiB: the 1 GiB one has the same form)."""
-    assert zlib.decompress(_zero_stream(8 * MIB)) == bytes(8 * MIB)
+    assert zlib.decompress(zero_stream(8 * MIB)) == bytes(8 * MIB)
 
 
 def test_honest_pngs_pass_including_hand_built_and_interlaced_ones():
@@ -122,11 +92,11 @@ def test_honest_pngs_pass_including_hand_built_and_interlaced_ones():
     np.testing.assert_array_equal(
         decode_image(pb.Image(encoding=pb.Image.PNG, data=buf.tobytes()), FIELD), img
     )
-    plain = _png(37, 53, zlib.compress(_raw_rows(img)))
+    plain = _png(37, 53, zlib.compress(raw_rows(img)))
     np.testing.assert_array_equal(decode_image(pb.Image(encoding=pb.Image.PNG, data=plain), FIELD), img)
     # Adam7: the seven passes' scanlines, one after the other: libpng decodes exactly this size
     passes = b"".join(
-        _raw_rows(np.ascontiguousarray(img[y0::dy, x0::dx]))
+        raw_rows(np.ascontiguousarray(img[y0::dy, x0::dx]))
         for x0, y0, dx, dy in image_budget._ADAM7
         if img[y0::dy, x0::dx].size
     )
@@ -137,7 +107,7 @@ def test_honest_pngs_pass_including_hand_built_and_interlaced_ones():
 
 # ------------------------------------------------------------------ PNG bombs
 def test_a_64x64_png_inflating_to_1_gib_is_refused_from_its_compressed_size(counted, forbid):
-    bomb = _png(64, 64, _zero_stream(1024 * MIB))
+    bomb = _png(64, 64, zero_stream(1024 * MIB))
     assert len(bomb) < 2 * MIB and read_image_header(bomb, pb.Image.PNG).height == 64
     _refused(
         bomb, pb.Image.PNG, (64, 64, 3), r"\d+ bytes of compressed image data, more than 13388 for 64x64"
@@ -148,7 +118,7 @@ def test_a_64x64_png_inflating_to_1_gib_is_refused_from_its_compressed_size(coun
 def test_a_png_bomb_under_the_compressed_bound_is_refused_one_step_past_the_header_size(counted, forbid):
     """1024x1024 RGB holds 3 MiB, so a 1 GiB bomb (~1 MB compressed) is not given away by its
     size: the bounded inflate stops it one step past 3 MiB, having produced no more."""
-    bomb = _png(1024, 1024, _zero_stream(1024 * MIB))
+    bomb = _png(1024, 1024, zero_stream(1024 * MIB))
     raw = 1024 * (1 + 1024 * 3)
     assert len(bomb) < image_budget.png_idat_bound(raw)
     _refused(bomb, pb.Image.PNG, (1024, 1024, 3), "inflates past what the header's size holds")
@@ -158,14 +128,14 @@ def test_a_png_bomb_under_the_compressed_bound_is_refused_one_step_past_the_head
 def test_a_header_smaller_than_its_data_is_refused(counted, forbid):
     """The IHDR says 16x16, the data is a real 64x64 image: the inflate bound catches the lie."""
     img = _image(64, 64)
-    lying = _png(16, 16, zlib.compress(_raw_rows(img), 1))
+    lying = _png(16, 16, zlib.compress(raw_rows(img), 1))
     _refused(lying, pb.Image.PNG, (16, 16, 3), "compressed image data|inflates past")
     assert counted.produced <= 16 * (1 + 16 * 3) + (1 << 16) + 1
 
 
 def test_short_or_unfinished_image_data_is_refused(forbid):
     img = _image(16, 16)
-    raw = _raw_rows(img)
+    raw = raw_rows(img)
     _refused(
         _png(16, 16, zlib.compress(raw[:-10])),
         pb.Image.PNG,
@@ -195,15 +165,15 @@ def test_truncated_pngs_are_refused(forbid):
 
 
 def test_metadata_and_chunk_count_bombs_are_refused(forbid):
-    raw = zlib.compress(_raw_rows(_image(8, 8)))
-    ztxt = _chunk(b"zTXt", b"k\x00\x00" + zlib.compress(bytes(64 * MIB)))
+    raw = zlib.compress(raw_rows(_image(8, 8)))
+    ztxt = png_chunk(b"zTXt", b"k\x00\x00" + zlib.compress(bytes(64 * MIB)))
     _refused(_png(8, 8, raw, extra=ztxt), pb.Image.PNG, (8, 8, 3), r"zTXt chunk \(compressed metadata\)")
-    iccp = _chunk(b"iCCP", b"p\x00\x00" + zlib.compress(bytes(MIB)))
+    iccp = png_chunk(b"iCCP", b"p\x00\x00" + zlib.compress(bytes(MIB)))
     _refused(_png(8, 8, raw, extra=iccp), pb.Image.PNG, (8, 8, 3), "iCCP chunk")
     _refused(
-        _png(8, 8, raw, extra=_chunk(b"ABCD", b"")), pb.Image.PNG, (8, 8, 3), "unexpected critical chunk"
+        _png(8, 8, raw, extra=png_chunk(b"ABCD", b"")), pb.Image.PNG, (8, 8, 3), "unexpected critical chunk"
     )
-    many = _chunk(b"tEXt", b"a\x00b") * image_budget.MAX_PNG_CHUNKS
+    many = png_chunk(b"tEXt", b"a\x00b") * image_budget.MAX_PNG_CHUNKS
     _refused(_png(8, 8, raw, extra=many), pb.Image.PNG, (8, 8, 3), "more than 4096 chunks")
     bad_ihdr = bytearray(_png(8, 8, raw))
     bad_ihdr[28] = 2  # interlace method 2 does not exist
@@ -212,8 +182,8 @@ def test_metadata_and_chunk_count_bombs_are_refused(forbid):
 
 def test_a_few_uncompressed_text_chunks_are_fine():
     img = _image(8, 8)
-    extra = _chunk(b"tEXt", b"Software\x00cam") * 3 + _chunk(b"pHYs", bytes(9))
-    data = _png(8, 8, zlib.compress(_raw_rows(img)), extra=extra)
+    extra = png_chunk(b"tEXt", b"Software\x00cam") * 3 + png_chunk(b"pHYs", bytes(9))
+    data = _png(8, 8, zlib.compress(raw_rows(img)), extra=extra)
     np.testing.assert_array_equal(decode_image(pb.Image(encoding=pb.Image.PNG, data=data), FIELD), img)
 
 
@@ -224,27 +194,17 @@ def _progressive(h: int = 64, w: int = 64) -> bytes:
     return buf.tobytes()
 
 
-def _repeat_last_scan(jpeg: bytes, times: int) -> bytes:
-    """The last scan (its DHT, if any, and SOS + data) repeated ``times`` more times: libjpeg
-    warns about the bogus progression and decodes every one of them."""
-    eoi = jpeg.rindex(b"\xff\xd9")
-    last = jpeg.rindex(b"\xff\xda", 0, eoi)
-    dht = jpeg.rfind(b"\xff\xc4", 0, last)
-    start = dht if dht > jpeg.rfind(b"\xff\xda", 0, last) else last
-    return jpeg[:eoi] + jpeg[start:eoi] * times + jpeg[eoi:]
-
-
 def test_a_progressive_jpeg_of_many_repeated_scans_is_refused(forbid):
     good = _progressive()
     assert image_budget.check_jpeg(good) == 10
-    bomb = _repeat_last_scan(good, 2000)
+    bomb = repeat_last_scan(good, 2000)
     assert read_image_header(bomb, pb.Image.JPEG).height == 64
     _refused(bomb, pb.Image.JPEG, (64, 64, 3), "more than 64 scans")
 
 
 def test_a_jpeg_at_the_scan_limit_still_decodes():
     good = _progressive()
-    at_limit = _repeat_last_scan(good, image_budget.MAX_JPEG_SCANS - 10)
+    at_limit = repeat_last_scan(good, image_budget.MAX_JPEG_SCANS - 10)
     assert image_budget.check_jpeg(at_limit) == image_budget.MAX_JPEG_SCANS
     # the repeated refinements change the pixels (libjpeg applies each); the budget lets it by
     got = decode_image(pb.Image(encoding=pb.Image.JPEG, data=at_limit), FIELD, (64, 64, 3), backend="opencv")

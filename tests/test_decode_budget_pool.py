@@ -216,10 +216,10 @@ def test_one_robots_bombs_do_not_delay_another_robots_frames(server, bundle, mon
 
 def test_a_real_inflate_bomb_is_refused_and_livez_answers(server, bundle):
     """The 1 GiB PNG of tests/test_decode_budget.py against the 24x24 camera, over gRPC."""
-    from test_decode_budget import _png, _zero_stream
+    from support.bombs import png, zero_stream
 
     bomb = _obs(bundle, "png", session_id="bomber")
-    bomb.images["cam"].data = _png(24, 24, _zero_stream(1024 << 20))
+    bomb.images["cam"].data = png(24, 24, zero_stream(1024 << 20))
     channel = grpc.insecure_channel(server.endpoints["grpc"].removeprefix("grpc://"))
     try:
         stub = pb_grpc.PolicyServiceStub(channel)
