@@ -24,6 +24,7 @@ from test_client_panda_fakes import (
     panda_py_parts,
 )
 
+from csp_client.robots.base import RobotFault
 from csp_client.robots.panda import FrankyBackend, PandaPyBackend, PandaRobot
 from csp_client.robots.panda.common import braking_distance
 
@@ -116,7 +117,8 @@ def test_franky_joins_the_stop_ramp_before_homing_every_episode():
     np.testing.assert_allclose(fake.q, BENT_HOME)
 
 
-def test_franky_an_async_reflex_surfaces_on_the_next_tick_and_is_recovered():
+def test_franky_an_async_reflex_is_a_fault_and_nothing_moves_after():
+    """Finding 1: the reflex was recovered and the next tick pushed on (into the obstacle)."""
     clk = ManualClock()
     robot, _be, fake = franky_setup(clk, max_stop_distance=None)
     try:
@@ -124,12 +126,15 @@ def test_franky_an_async_reflex_surfaces_on_the_next_tick_and_is_recovered():
         robot.apply(np.array([0.05, 0, 0, 0, 0, 0, -1.0]))
         fake.reflex_at = clk.now() + 0.01
         clk.advance(DT)  # the motion ends in a reflex on franky's control thread
-        robot.apply(np.array([0.05, 0, 0, 0, 0, 0, -1.0]))  # raises inside: recovered
-        assert robot.recoveries == 1 and not fake.has_errors
-        for _ in range(3):
+        with pytest.raises(RobotFault, match="contact: cartesian_reflex"):
             robot.apply(np.array([0.05, 0, 0, 0, 0, 0, -1.0]))
-            clk.advance(DT)
-        assert fake.is_in_control and robot.recoveries == 1
+        sent = len(fake.motions)
+        with pytest.raises(RobotFault):
+            robot.apply(np.array([0.05, 0, 0, 0, 0, 0, -1.0]))
+        robot.stop()
+        assert len(fake.motions) == sent and robot.recoveries == 0 and fake.has_errors
+        events = [e for _, e, _ in fake.log]
+        assert "recover_from_errors" not in events[events.index("reflex") :]
     finally:
         robot.close()
 
@@ -145,14 +150,15 @@ def test_franky_achieves_the_commanded_speed():
 
 
 def test_franky_stopping_distance_and_the_default_speed_cap():
-    """7.2 cm from 0.25 m/s, 0.9 cm from 0.05 m/s; the default cap keeps a dead client's stop in 2 cm."""
+    """6.2 cm from 0.25 m/s, 0.85 cm from 0.05 m/s (franky 2.0.0's 13 m/s^2, 6500 m/s^3 at factor
+    0.1); the default cap keeps a dead client's stop within 2 cm."""
     clk = ManualClock()
     robot, be, fake = franky_setup(clk)
     try:
         hold = 3 * DT
-        assert be.stopping_distance(0.25, DT, hold) == pytest.approx(0.0725, abs=5e-4)
-        assert be.stopping_distance(0.05, DT, hold) == pytest.approx(0.0089, abs=3e-4)
-        assert robot.max_lin_speed == pytest.approx(0.0975, abs=1e-3)
+        assert be.stopping_distance(0.25, DT, hold) == pytest.approx(0.0618, abs=5e-4)
+        assert be.stopping_distance(0.05, DT, hold) == pytest.approx(0.0085, abs=3e-4)
+        assert robot.max_lin_speed == pytest.approx(0.1046, abs=1e-3)
         robot.reset(0)
         for _ in range(20):  # the policy asks for 0.25 m/s; the robot sends the capped speed
             clk.advance(DT)
@@ -228,14 +234,16 @@ def test_panda_py_stops_the_controller_before_recovering_every_episode():
     finally:
         robot.close()
     events = [e for _, e in fake.log]
-    assert events.count("move_to_joint_position") == 3 and events.count("start_controller") == 3
+    # each episode: the homing controller (JointPosition), then the Cartesian one
+    assert events.count("move_to_joint_position") == 0 and events.count("start_controller") == 6
     for i, e in enumerate(events):
         if e == "recover" and i and "start_controller" in events[:i]:
             last = max(j for j in range(i) if events[j] in ("start_controller", "stop_controller"))
             assert events[last] == "stop_controller"  # never a recover while one runs
 
 
-def test_panda_py_reflex_is_recovered_and_the_controller_restarted():
+def test_panda_py_reflex_is_a_fault_and_the_controller_is_not_restarted():
+    """Finding 1: the reflex was recovered and a new controller pushed on."""
     clk = ManualClock()
     robot, _be, fake = panda_py_setup(clk, max_stop_distance=None)
     try:
@@ -243,16 +251,21 @@ def test_panda_py_reflex_is_recovered_and_the_controller_restarted():
         robot.apply(np.array([0.03, 0, 0, 0, 0, 0, -1.0]))
         fake.reflex_at = clk.now() + 0.01
         clk.advance(DT)
-        robot.apply(np.array([0.03, 0, 0, 0, 0, 0, -1.0]))
-        assert robot.recoveries == 1
-        robot.apply(np.array([0.03, 0, 0, 0, 0, 0, -1.0]))
-        assert [e for _, e in fake.log].count("start_controller") == 2 and robot.recoveries == 1
+        with pytest.raises(RobotFault, match="contact: cartesian_reflex"):
+            robot.apply(np.array([0.03, 0, 0, 0, 0, 0, -1.0]))
+        n_targets = len(fake.ctrl.targets)
+        with pytest.raises(RobotFault):
+            robot.apply(np.array([0.03, 0, 0, 0, 0, 0, -1.0]))
+        robot.stop()
+        events = [e for _, e in fake.log]
+        assert events.count("start_controller") == 1 and events[-1] == "stop_controller"
+        assert len(fake.ctrl.targets) == n_targets and robot.recoveries == 0
     finally:
         robot.close()
 
 
 def test_panda_py_nullspace_filter_and_dynamics_factor():
-    """The home posture is the null space, targets are smoothed, the twist ramps at f x 9 m/s^2."""
+    """The home posture is the null space, targets are smoothed, the twist ramps at f x 13 m/s^2."""
     clk = ManualClock()
     robot, _be, fake = panda_py_setup(clk, f=0.02, home_q=BENT_HOME, max_stop_distance=None)
     try:
@@ -265,8 +278,8 @@ def test_panda_py_nullspace_filter_and_dynamics_factor():
         targets = ctrl.targets
         np.testing.assert_allclose(targets[-1][2], BENT_HOME)  # not panda-py's default pose
         steps = np.diff([t[0][0] for t in targets[1:]])  # x advance per tick (targets[0]: start())
-        dv = 0.02 * 9.0 * DT  # the commanded speed may grow by 9 mm/s per tick
-        np.testing.assert_allclose(steps[:5], np.arange(1, 6) * dv * DT, rtol=1e-6)
+        dv = 0.02 * 13.0 * DT  # the commanded speed may grow by 13 mm/s per tick
+        np.testing.assert_allclose(steps[:3], np.arange(1, 4) * dv * DT, rtol=1e-6)  # then 0.05 m/s
         assert steps[-1] == pytest.approx(0.05 * DT)
     finally:
         robot.close()
@@ -347,11 +360,12 @@ def test_gripper_process_reports_a_connection_failure():
 # ------------------------------------------------------------------------------ packaging
 
 
-def test_extras_admit_only_versions_with_the_motions_used():
-    """Defect 5: ``franky-control>=0.9`` admitted versions without CartesianVelocityMotion."""
+def test_extras_admit_only_versions_with_the_motions_used_and_a_gil_free_gripper_read():
+    """Defect 5: ``franky-control>=0.9`` admitted versions without CartesianVelocityMotion; issue
+    22 finding 3: ``>=1.1`` admitted 1.1.0-1.1.3, whose ``Gripper.width`` holds the GIL."""
     tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["optional-dependencies"]
-    assert "franky-control>=1.1" in extras["panda"]
-    assert {"franky-control>=1.1", "panda-python>=1.1"} <= set(extras["dev"])
+    assert "franky-control>=1.1.4" in extras["panda"]
+    assert {"franky-control>=1.1.4", "panda-python>=1.1"} <= set(extras["dev"])
     pins = (ROOT / "constraints" / "dev.txt").read_text().split()
     assert "franky-control==2.0.0" in pins and "panda-python==1.1.1" in pins

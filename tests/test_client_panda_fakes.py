@@ -21,6 +21,23 @@ behave like the real objects where the backends depend on it (read from franky 2
   in franky (its bindings' ``gil_scoped_release``) and holding it in panda-py
   (``read_once`` has no call guard), which is what stalls a control thread.
 
+What the arm meets (issue 22), the same on both fakes:
+
+* a **wall** (``wall_x``: a plane the hand pushes into along +x, ``wall_stiffness`` N/m):
+  the contact force is the stiffness times the penetration, and above the arm's upper force
+  threshold (``set_collision_behavior``; franky's constructor sets 30 N, an arm driven by
+  panda-py keeps what the last program left, ``leftover_force``) the motion ends in
+  libfranka's ``cartesian_reflex``;
+* a **user stop** (:meth:`press_user_stop` / :meth:`release_user_stop`): a running motion
+  ends with ``User Stop pressed!``, a motion sent while it is held is rejected in mode
+  ``"User stopped"``, and once released the arm takes motions again without any recovery
+  (which is why the client must not resume by itself);
+* **real-time priority**: with ``realtime=True`` the constructor puts the creating thread on
+  ``SCHED_FIFO`` as libfranka does (the policy is real, so threads started from it inherit
+  it; it needs CAP_SYS_NICE, and tests skip without it). :func:`restore_policy` puts the
+  thread back;
+* franky 2.0.0's Cartesian limits (13 m/s^2, 6500 m/s^3, 25 rad/s^2, 12500 rad/s^3).
+
 Time comes from a clock object: :class:`ManualClock` for exact unit tests, the monotonic
 clock for runs of the real control loop. The last part of this file checks the fakes
 themselves: same call signatures as the real classes, and the behaviours above.
@@ -28,11 +45,15 @@ themselves: same call signatures as the real classes, and the behaviours above.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import dataclasses
 import functools
+import importlib
+import importlib.metadata
 import json
 import math
+import os
 import re
 import threading
 import time
@@ -43,8 +64,19 @@ from typing import Any
 import numpy as np
 import pytest
 
-franky = pytest.importorskip("franky")
-pytest.importorskip("panda_py")
+
+def require(module: str, dist: str) -> Any:
+    """``module``, skipping when its distribution is not installed; when it is (the ``[panda]``
+    or ``[dev]`` extra), a wheel that does not import fails the tests instead of skipping them."""
+    try:
+        importlib.metadata.distribution(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return pytest.importorskip(module, reason=f"{dist} is not installed")
+    return importlib.import_module(module)
+
+
+franky = require("franky", "franky-control")
+require("panda_py", "panda-python")
 import panda_py.constants  # noqa: E402
 import panda_py.controllers  # noqa: E402
 import panda_py.libfranka  # noqa: E402
@@ -83,6 +115,56 @@ class ManualClock:
         self.t += max(0.0, seconds)
 
     advance = sleep
+
+
+REFLEX_MESSAGE = 'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]'
+USER_STOP_PRESSED = "libfranka: Move command aborted: User Stop pressed!"
+USER_STOPPED_MODE = (
+    'libfranka: Move command rejected: command not possible in the current mode ("User stopped")!'
+)
+
+
+def can_be_realtime() -> bool:
+    """Whether this process may put a thread on SCHED_FIFO (CAP_SYS_NICE or an rtprio limit)."""
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (PermissionError, OSError, AttributeError):
+        return False
+    os.sched_setscheduler(0, old[0], old[1])
+    return True
+
+
+def become_realtime() -> int:
+    """What libfranka does to the thread that creates the robot: ``SCHED_FIFO`` (priority 1 here,
+    the maximum in libfranka; the policy is what the tests check). Returns the thread's id."""
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    return threading.get_native_id()
+
+
+@contextlib.contextmanager
+def restore_policy() -> Any:
+    """Put the calling thread back on SCHED_OTHER afterwards (a test's FIFO must not leak)."""
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+class _Contact:
+    """A wall at ``x = wall_x`` (None: no wall): the force the hand pushes it with."""
+
+    def __init__(self, wall_x: float | None, stiffness: float) -> None:
+        self.wall_x = wall_x
+        self.stiffness = stiffness
+        self.max_force = 0.0
+
+    def force(self, x: float) -> float:
+        if self.wall_x is None or x <= self.wall_x:
+            return 0.0
+        f = self.stiffness * (x - self.wall_x)
+        self.max_force = max(self.max_force, f)
+        return f
 
 
 _LIBC = ctypes.PyDLL(None)  # a PyDLL call keeps the GIL, like a binding without a call guard
@@ -163,7 +245,8 @@ class FakeFrankyRobot:
 
     A point in Cartesian space driven by the real motions' waypoints at 1 kHz; joint motions
     interpolate ``q`` and, there being no kinematics, bring the hand back to its start pose.
-    ``reflex_at`` (clock time) makes the running motion end in a reflex.
+    ``reflex_at`` (clock time) makes the running motion end in a reflex; ``wall_x`` puts a
+    wall in front of the hand; :meth:`press_user_stop` is the user stop.
     """
 
     def __init__(
@@ -174,8 +257,16 @@ class FakeFrankyRobot:
         start: tuple[float, float, float] = (0.45, 0.0, 0.3),
         q0: tuple[float, ...] = HOME_Q,
         joint_speed: float = 2.0,
+        wall_x: float | None = None,
+        wall_stiffness: float = 20000.0,
+        realtime: bool = False,
     ) -> None:
         self.fci_hostname = fci_hostname
+        self.realtime_thread = become_realtime() if realtime else None
+        self.contact = _Contact(wall_x, wall_stiffness)
+        self.force_threshold = 30.0  # franky's Robot(default_force_threshold=30)
+        self.torque_threshold = 20.0
+        self.user_stopped = False
         self.clock = clock or RealClock()
         self._start = np.asarray(start, dtype=np.float64)
         self.pos = self._start.copy()
@@ -184,15 +275,16 @@ class FakeFrankyRobot:
         self.vel = np.zeros(6)
         self.joint_speed = joint_speed
         self._rdf = franky.RelativeDynamicsFactor(1.0)
-        self.translation_acceleration_limit = _Limit(9.0)
-        self.translation_jerk_limit = _Limit(4500.0)
-        self.rotation_acceleration_limit = _Limit(17.0)
-        self.rotation_jerk_limit = _Limit(8500.0)
+        self.translation_acceleration_limit = _Limit(13.0)  # franky 2.0.0's wheel (FR3)
+        self.translation_jerk_limit = _Limit(6500.0)
+        self.rotation_acceleration_limit = _Limit(25.0)
+        self.rotation_jerk_limit = _Limit(12500.0)
         self._run: _Run | None = None
         self._exception: BaseException | None = None
         self._errors = False
         self._t = self.clock.now()
         self.reflex_at: float | None = None
+        self.qd = np.zeros(7)
         self.log: list[tuple[float, str, Any]] = []
         self.motions: list[tuple[Any, bool]] = []  # (the real motion object, asynchronous)
         self.trace: list[tuple[float, float]] = []  # (t, x) every simulated millisecond
@@ -249,6 +341,17 @@ class FakeFrankyRobot:
                 [self.translation_acceleration_limit.get()] * 3 + [self.rotation_acceleration_limit.get()] * 3
             )
             return _Run(kind, wps, f * lim, now)
+        if kind == "joint_position" and isinstance(motion, franky.JointStopMotion):
+            brake = 0.1  # s: the joints ramp down from their speed, covering half of it
+            target = self.q + 0.5 * brake * self.qd
+            return _Run(
+                kind,
+                [_Waypoint(target, 0.0, None)],
+                np.zeros(6),
+                now,
+                q_from=self.q.copy(),
+                t_end=now + brake,
+            )
         if kind == "joint_position":
             target = np.asarray(motion.target.position, dtype=np.float64)
             speed = self.joint_speed * self._rdf.velocity * motion.relative_dynamics_factor.velocity
@@ -261,11 +364,29 @@ class FakeFrankyRobot:
     def _fail(self, reason: str) -> None:
         self._run = None
         self.vel[:] = 0.0
+        self.qd[:] = 0.0
         self._errors = True
         self._exception = franky.ControlException(
             f'libfranka: Move command aborted: motion aborted by reflex! ["{reason}"]'
         )
         self.log.append((self._t, "reflex", reason))
+
+    def press_user_stop(self) -> None:
+        """The user stop: the running motion ends at once; motions are refused while held."""
+        self._advance()
+        self.user_stopped = True
+        self.log.append((self._t, "user_stop", None))
+        if self._run is not None:
+            self._run = None
+            self.vel[:] = 0.0
+            self.qd[:] = 0.0
+            self._exception = franky.ControlException(USER_STOP_PRESSED)
+
+    def release_user_stop(self) -> None:
+        """Released: the arm is idle, without errors, and takes the next motion."""
+        self._advance()
+        self.user_stopped = False
+        self.log.append((self._t, "user_stop_released", None))
 
     def _step(self, h: float) -> None:
         run = self._run
@@ -279,17 +400,23 @@ class FakeFrankyRobot:
             target = run.waypoints[0].target
             if t1 >= run.t_end:
                 self.q = target.copy()
+                self.qd[:] = 0.0
                 self.pos, self.quat = self._start.copy(), np.array([1.0, 0.0, 0.0, 0.0])
                 self._run = None
             else:
                 s = (t1 - run.t_wp) / max(1e-9, run.t_end - run.t_wp)
-                self.q = run.q_from + s * (target - run.q_from)
+                q = run.q_from + s * (target - run.q_from)
+                self.qd = (q - self.q) / h
+                self.q = q
             return
         wp = run.waypoints[run.idx]
         self.vel += np.clip(wp.target - self.vel, -run.accel * h, run.accel * h)
         self.pos += self.vel[:3] * h
         self.quat = quat_mul(quat_exp(self.vel[3:] * h), self.quat)
         self.quat /= np.linalg.norm(self.quat)
+        if self.contact.force(float(self.pos[0])) > self.force_threshold:
+            self._fail("cartesian_reflex")  # the hand pushed the wall harder than the threshold
+            return
         if run.t_reached is None and np.allclose(self.vel, wp.target, atol=1e-12, rtol=0.0):
             run.t_reached = t1
         held = run.t_reached is not None and t1 - run.t_reached >= wp.hold_s - 1e-12
@@ -334,7 +461,9 @@ class FakeFrankyRobot:
             if self._exception is not None:  # joinMotionUnsafe rethrows what ended the last one
                 exc, self._exception = self._exception, None
                 raise exc
-            if self._errors:  # the control thread fails at once; surfaces on the next call
+            if self.user_stopped:  # rejected in mode "User stopped"; surfaces on the next call
+                self._exception = franky.ControlException(USER_STOPPED_MODE)
+            elif self._errors:  # the control thread fails at once; surfaces on the next call
                 self._exception = franky.ControlException(
                     'libfranka: Move command rejected: command not possible in the current mode ("Reflex")!'
                 )
@@ -369,8 +498,37 @@ class FakeFrankyRobot:
         self.log.append((self._t, "recover_from_errors", None))
         if self._run is not None:
             raise franky.InvalidOperationException(INVALID_OPERATION)
+        if self.user_stopped:
+            raise franky.CommandException(
+                "libfranka: Automatic Error Recovery command rejected: command not possible in the current "
+                'mode ("User stopped")!'
+            )
         self._errors = False
         return True
+
+    def stop(self) -> None:
+        """``Robot.stop``: preempts the running motion (libfranka's stop brakes the arm)."""
+        self._advance()
+        self.log.append((self._t, "stop", None))
+        if self._run is not None:
+            self._run = None
+            self.vel[:] = 0.0
+            self.qd[:] = 0.0
+            self._exception = franky.ControlException("libfranka: motion preempted by Robot::stop")
+
+    def set_collision_behavior(self, torque_thresholds: Any, force_thresholds: Any) -> None:
+        """franky's first overload: each value is the lower and the upper threshold."""
+        t = np.broadcast_to(np.asarray(torque_thresholds, dtype=np.float64), (7,))
+        f = np.broadcast_to(np.asarray(force_thresholds, dtype=np.float64), (6,))
+        self._advance()
+        if self._run is not None:
+            raise franky.InvalidOperationException(INVALID_OPERATION)
+        self.torque_threshold, self.force_threshold = float(t.min()), float(f[:3].min())
+        self.log.append((self._t, "set_collision_behavior", (t.tolist(), f.tolist())))
+
+    def motions_after(self, t: float) -> int:
+        """Motions sent after clock time ``t`` (the figure's "motions after the fault")."""
+        return sum(1 for when, what, _ in self.log if what == "move" and when > t)
 
 
 # ------------------------------------------------------------------------------ grippers
@@ -526,13 +684,70 @@ class RecordingCartesianImpedance(panda_py.controllers.CartesianImpedance):
         self.filter_coeff = float(filter_coeff)
 
 
+class RecordingJointPosition(panda_py.controllers.JointPosition):
+    """The real joint controller (its bindings check every argument), recording its targets."""
+
+    def __init__(self, stiffness: Any = None, damping: Any = None, filter_coeff: float = 1.0) -> None:
+        kw: dict[str, Any] = {"filter_coeff": filter_coeff}
+        if stiffness is not None:
+            kw["stiffness"] = stiffness
+        if damping is not None:
+            kw["damping"] = damping
+        super().__init__(**kw)
+        self.targets: list[tuple[np.ndarray, np.ndarray]] = []
+        self.target: tuple[np.ndarray, np.ndarray] | None = None
+
+    def set_control(self, position: Any, velocity: Any = None) -> None:
+        if velocity is None:
+            super().set_control(position)
+            velocity = np.zeros(7)
+        else:
+            super().set_control(position, velocity)
+        self.target = (
+            np.asarray(position, float).reshape(7).copy(),
+            np.asarray(velocity, float).reshape(7).copy(),
+        )
+        self.targets.append(self.target)
+
+
+class FakeLibfrankaRobot:
+    """``panda_py.libfranka.Robot`` as ``Panda.get_robot()`` returns it: its collision behaviour."""
+
+    def __init__(self, panda: FakePanda) -> None:
+        self._panda = panda
+
+    def set_collision_behavior(
+        self,
+        lower_torque_thresholds: Any,
+        upper_torque_thresholds: Any,
+        lower_force_thresholds: Any,
+        upper_force_thresholds: Any,
+    ) -> None:
+        for v, n in (
+            (lower_torque_thresholds, 7),
+            (upper_torque_thresholds, 7),
+            (lower_force_thresholds, 6),
+            (upper_force_thresholds, 6),
+        ):
+            if len(v) != n:
+                raise TypeError("set_collision_behavior(): incompatible function arguments")
+        if self._panda._active:
+            raise RuntimeError(INVALID_OPERATION)
+        self._panda.force_threshold = float(min(upper_force_thresholds[:3]))
+        self._panda.log.append((self._panda._t, "set_collision_behavior"))
+
+
 class FakePanda:
     """``panda_py.Panda`` without an arm (see the module doc).
 
-    The hand is a critically damped spring (``omega`` rad/s) pulled by the controller's
-    target, which is filtered at 1 kHz with the controller's ``filter_coeff``, as panda-py
-    does. Poses come from ``panda_py.fk``. ``reflex_at`` (clock time) ends control in a reflex.
+    The hand is a critically damped spring (``omega`` rad/s, an effective mass of 3 kg)
+    pulled by the controller's target, which is filtered at 1 kHz with the controller's
+    ``filter_coeff``, as panda-py does; a ``JointPosition`` controller pulls the joints the
+    same way. Poses come from ``panda_py.fk``. ``reflex_at`` (clock time) ends control in a
+    reflex; ``wall_x`` puts a wall in front of the hand; :meth:`press_user_stop`.
     """
+
+    MASS = 3.0
 
     def __init__(
         self,
@@ -543,16 +758,29 @@ class FakePanda:
         clock: Any = None,
         q0: tuple[float, ...] = HOME_Q,
         omega: float = 14.0,
+        joint_omega: float = 20.0,
         joint_speed: float = 2.0,
+        wall_x: float | None = None,
+        wall_stiffness: float = 20000.0,
+        leftover_force: float = 100.0,
+        realtime: bool = False,
     ) -> None:
         self.hostname = hostname
+        self.realtime_config = realtime_config
+        self.realtime_thread = become_realtime() if realtime else None
         self.clock = clock or RealClock()
         self.omega = omega
+        self.joint_omega = joint_omega
         self.joint_speed = joint_speed
+        self.contact = _Contact(wall_x, wall_stiffness)
+        self.force_threshold = leftover_force  # panda-py sets none: what the last program left
+        self.user_stopped = False
         self._q = np.asarray(q0, dtype=np.float64).copy()
+        self._dq = np.zeros(7)
         self.pos, self.quat = self._fk(self._q)
         self.vel = np.zeros(3)
-        self.ctrl: RecordingCartesianImpedance | None = None
+        self.ctrl: Any = None
+        self.controllers: list[Any] = []  # every controller started, in order
         self._stopped = True
         self._active = False  # libfranka's control loop runs
         self._error: str | None = None
@@ -568,21 +796,37 @@ class FakePanda:
         pose = np.asarray(panda_py.fk(q))
         return pose[:3, 3].copy(), _mat_to_quat(pose[:3, :3])
 
+    def _end_control(self, error: str, event: str) -> None:
+        self._active = False  # the control thread ends; the controller is not stopped
+        self._error = error
+        self.vel[:] = 0.0
+        self._dq[:] = 0.0
+        self.log.append((self._t, event))
+
     def _advance(self) -> None:
         now = self.clock.now()
+        joints = False
         while self._t < now - 1e-12:
             if not (self._active and self.ctrl is not None and self.ctrl.target is not None):
                 self.vel[:] = 0.0
+                self._dq[:] = 0.0
                 self._t = now
                 break
             h = min(0.001, now - self._t)
             if self.reflex_at is not None and self._t + h >= self.reflex_at:
                 self.reflex_at = None
-                self._active = False  # the control thread ends; the controller is not stopped
-                self._error = (
-                    'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]'
+                self._end_control(
+                    'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]',
+                    "reflex",
                 )
-                self.log.append((self._t, "reflex"))
+                continue
+            if isinstance(self.ctrl, RecordingJointPosition):
+                q_t, dq_t = self.ctrl.target
+                w = self.joint_omega
+                self._dq += (w * w * (q_t - self._q) + 2.0 * w * (dq_t - self._dq)) * h
+                self._q += self._dq * h
+                joints = True
+                self._t += h
                 continue
             c = self.ctrl.filter_coeff
             x_t, q_t, _ = self.ctrl.target
@@ -590,23 +834,55 @@ class FakePanda:
             self._quat_f = quat_slerp(self._quat_f, q_t, c)
             w = self.omega
             acc = w * w * (self._x_f - self.pos) - 2.0 * w * self.vel
+            force = self.contact.force(float(self.pos[0]))
+            acc[0] -= force / self.MASS
             self.vel += acc * h
             self.pos += self.vel * h
             self.quat = self._quat_f.copy()
             self._t += h
             self.trace.append((self._t, float(self.pos[0])))
+            if force > self.force_threshold:
+                self._end_control(
+                    'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]',
+                    "reflex",
+                )
+        if joints:
+            self.pos, self.quat = self._fk(self._q)
+
+    # ---------------------------------------------------------------- the world
+    def press_user_stop(self) -> None:
+        self._advance()
+        self.user_stopped = True
+        self.log.append((self._t, "user_stop"))
+        if self._active:
+            self._end_control(USER_STOP_PRESSED, "user_stop_abort")
+
+    def release_user_stop(self) -> None:
+        self._advance()
+        self.user_stopped = False
+        self.log.append((self._t, "user_stop_released"))
 
     # ---------------------------------------------------------------- panda-py API
+    def get_robot(self) -> FakeLibfrankaRobot:
+        return FakeLibfrankaRobot(self)
+
     def start_controller(self, controller: Any) -> None:
         if not isinstance(controller, panda_py.controllers.TorqueController):
             raise TypeError("start_controller(): incompatible function arguments")
         self.stop_controller()
         self.recover()  # panda-py's _startController recovers first
         self.log.append((self._t, "start_controller"))
+        self.controllers.append(controller)
         self.ctrl = controller
-        controller.set_control(self.pos.copy(), self.quat.copy(), self._q.copy())  # as start() does
+        if isinstance(controller, RecordingJointPosition):
+            controller.set_control(self._q.copy(), np.zeros(7))  # as its start() does
+        else:
+            controller.set_control(self.pos.copy(), self.quat.copy(), self._q.copy())
         self._x_f, self._quat_f = self.pos.copy(), self.quat.copy()
         self._stopped = False
+        if self.user_stopped:  # libfranka's control() is rejected; raise_error reports it
+            self._error = USER_STOPPED_MODE
+            return
         self._active = True
 
     def stop_controller(self) -> None:
@@ -624,6 +900,11 @@ class FakePanda:
         self.log.append((self._t, "recover"))
         if self._active:
             raise RuntimeError(INVALID_OPERATION)
+        if self.user_stopped:
+            raise RuntimeError(
+                "libfranka: Automatic Error Recovery command rejected: command not possible in the current "
+                'mode ("User stopped")!'
+            )
 
     def raise_error(self) -> None:
         self._advance()
@@ -653,6 +934,7 @@ class FakePanda:
         dq_threshold: float = 0.001,
         success_threshold: float = 0.01,
     ) -> bool:
+        """Blocks until done; nothing stops it (a reflex would make it return False)."""
         target = np.asarray(positions, dtype=np.float64).reshape(7)
         self.stop_controller()
         self.recover()
@@ -716,6 +998,9 @@ def panda_py_parts(
             call_log=call_log,
         ),
         "controller_factory": RecordingCartesianImpedance,
+        "joint_controller_factory": RecordingJointPosition,
+        "realtime_kernel": lambda: True,  # the fake stands for a real-time workstation
+        **({} if clock is None else {"clock": clock.now, "sleep": clock.sleep}),
     }
 
 
@@ -759,7 +1044,15 @@ def _positional(fn: Callable[..., Any]) -> list[str]:
         (
             franky.Robot,
             FakeFrankyRobot,
-            ["__init__", "move", "join_motion", "poll_motion", "recover_from_errors"],
+            [
+                "__init__",
+                "move",
+                "join_motion",
+                "poll_motion",
+                "recover_from_errors",
+                "stop",
+                "set_collision_behavior",
+            ],
         ),
         (franky.Gripper, FakeFrankyGripper, ["__init__", "move", "grasp", "homing", "stop"]),
         (
@@ -775,8 +1068,11 @@ def _positional(fn: Callable[..., Any]) -> list[str]:
                 "get_orientation",
                 "move_to_joint_position",
                 "is_moving",
+                "get_robot",
             ],
         ),
+        (panda_py.libfranka.Robot, FakeLibfrankaRobot, ["set_collision_behavior"]),
+        (panda_py.controllers.JointPosition, RecordingJointPosition, ["__init__", "set_control"]),
         (
             panda_py.libfranka.Gripper,
             FakeLibfrankaGripper,

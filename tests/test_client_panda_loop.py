@@ -40,6 +40,7 @@ from test_client_panda_fakes import (
     ManualClock,
     ModuleProxy,
     RecordingCartesianImpedance,
+    RecordingJointPosition,
     franky,
     franky_parts,
     panda_py,
@@ -88,22 +89,33 @@ def _served(policy: Callable[..., np.ndarray], spec: Any) -> dict[str, Any]:
 
 
 def fake_backend_factory(
-    made: list[Any], *, time_scale: float = 0.25, read_s: float = 0.1
+    made: list[Any], *, time_scale: float = 0.25, read_s: float = 0.1, **fake_kw: Any
 ) -> Callable[..., Any]:
-    """A ``make_backend`` whose backends drive the fakes on the real clock."""
+    """A ``make_backend`` whose backends drive the fakes on the real clock (``fake_kw``: the
+    fake arm's own options, a wall, real-time priority)."""
 
-    def make(kind: str, host: str, *, dynamics_factor: float = 0.1) -> Any:
+    def make(
+        kind: str,
+        host: str,
+        *,
+        dynamics_factor: float = 0.1,
+        collision: Any = None,
+        allow_no_realtime: bool = False,
+    ) -> Any:
         if kind == "franky":
             be = FrankyBackend(
                 host,
                 dynamics_factor=dynamics_factor,
-                **franky_parts(None, time_scale=time_scale, read_s=read_s),
+                collision=collision,
+                **franky_parts(None, time_scale=time_scale, read_s=read_s, **fake_kw),
             )
         elif kind == "panda_py":
             be = PandaPyBackend(
                 host,
                 dynamics_factor=dynamics_factor,
-                **panda_py_parts(None, time_scale=time_scale, read_s=read_s),
+                collision=collision,
+                require_realtime=not allow_no_realtime,
+                **panda_py_parts(None, time_scale=time_scale, read_s=read_s, **fake_kw),
             )
         else:
             raise ValueError(kind)
@@ -143,7 +155,7 @@ class Run:
 def _homings(backend: Any) -> int:
     if hasattr(backend.__dict__.get("robot"), "motions"):  # the franky fake
         return sum(isinstance(m, franky.JointMotion) for m, _ in backend.robot.motions)
-    return [e for _, e in backend.panda.log].count("move_to_joint_position")
+    return sum(isinstance(c, RecordingJointPosition) for c in backend.panda.controllers)
 
 
 def run_episodes(

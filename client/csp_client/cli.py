@@ -105,8 +105,13 @@ def format_table(summary: dict[str, Any], title: str = "") -> str:
     refused = (summary.get("unverified_replies") or 0, summary.get("unmatched_replies") or 0)
     if any(refused):
         rows.append(("refused replies", f"{refused[0]} unverified / {refused[1]} unmatched"))
-    if summary.get("episode_errors"):
-        rows.append(("episodes failed by the server", str(summary["episode_errors"])))
+    if summary.get("arm_faults"):
+        rows.append(("ARM FAULT (reset needed)", str(summary.get("fault"))))
+    if summary.get("arm_recoveries"):
+        rows.append(("arm recoveries", str(summary["arm_recoveries"])))
+    server_errors = (summary.get("episode_errors") or 0) - (summary.get("arm_faults") or 0)
+    if server_errors > 0:
+        rows.append(("episodes failed by the server", str(server_errors)))
     for key, cam in (summary.get("cameras") or {}).items():
         rows.append(
             (
@@ -174,7 +179,11 @@ def _handle(args: argparse.Namespace) -> int:
     total = opts.episodes
 
     def on_episode(i: int, res: Any) -> None:
-        state = "success" if res.success else ("interrupted" if res.interrupted else "failure")
+        state = (
+            "ARM FAULT"
+            if res.fault
+            else ("success" if res.success else ("interrupted" if res.interrupted else "failure"))
+        )
         why = f" ({res.error})" if res.error else ""
         print(
             f"episode {i + 1}/{total}: {state}{why}, {res.steps} steps, {res.starvation_ticks} starved ticks",
@@ -191,7 +200,7 @@ def _handle(args: argparse.Namespace) -> int:
     if sig.signum is not None:
         return 128 + int(sig.signum)
     failed = [r for r in outcome.results if r.error]
-    if failed:  # the run went on and is summarised, but the server let it down: exit 1
+    if failed:  # the run is summarised, but the server (or the arm) let it down: exit 1
         print(
             f"error: {len(failed)} of {len(outcome.results)} episodes failed: {failed[0].error}",
             file=sys.stderr,

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 from .link import Link, LinkError, LinkEvents, same_policy_shape
 from .messages import PolicySpec, Reply, Request
+from .threads import start_thread
 
 __all__ = ["FailoverLink", "Switch"]
 
@@ -131,8 +132,7 @@ class FailoverLink:
                 spec = self._try(i, min(max(left, 0.05), max(self.open_timeout_s, 0.05)), errors)
                 if spec is not None:
                     self.spec = spec
-                    self._worker = threading.Thread(target=self._run, name="FailoverLink", daemon=True)
-                    self._worker.start()
+                    self._worker = start_thread(self._run, name="FailoverLink")
                     return spec
 
     def send(self, request: Request) -> None:
@@ -209,8 +209,8 @@ class FailoverLink:
         if old is None:
             return
         self._active = None  # the old link's reports are ignored from now on
-        closer = threading.Thread(target=self._close_quietly, args=(self.links[old],), daemon=True)
-        closer.start()  # in the background: the next server should not wait for it
+        closer = start_thread(self._close_quietly, name="FailoverLink-close", args=(self.links[old],))
+        # ^ in the background: the next server should not wait for it
         self._closing[old] = closer
         n, errors = len(self.links), []
         k = 1

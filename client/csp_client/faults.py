@@ -27,6 +27,7 @@ from typing import Generic, TypeVar
 
 from .link import Link, LinkError, LinkEvents
 from .messages import PolicySpec, Reply, ReplyError, Request
+from .threads import make_thread
 
 __all__ = ["DelayLine", "FaultStats", "FaultyLink"]
 
@@ -52,7 +53,7 @@ class DelayLine(Generic[T]):
         self._seq = itertools.count()
         self._cv = threading.Condition()
         self._closed = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread = make_thread(self._run, name=name)
 
     def put(self, delay_s: float, item: T) -> bool:
         """Queue ``item``; True when it was delayed, False when it went through at once.

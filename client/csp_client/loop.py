@@ -36,6 +36,15 @@ Frames are encoded when the request is made (:class:`~csp_client.cameras.FrameEn
 this thread, 0.24 ms p50 for two 96 px JPEGs measured in the loop, or on the sender
 thread above 1 ms), and the link sends the encoded messages as they are.
 
+**Arm faults.** A :class:`~csp_client.robots.base.RobotFault` from the robot (a reflex, a
+user stop: the arm stopped by itself and stays stopped until an explicit reset) ends the
+episode at once with ``EpisodeResult.fault`` set; the loop sends nothing more (the robot's
+``stop`` sends no motion while faulted) and the runner runs no further episode. A tick on
+which the robot recovered from a non-contact error (``StepResult.recovered``) drops the
+plan like a camera error does: chunks asked for before it are refused, and the next chunk
+is one asked for from the recovered arm's pose. A real arm (``Robot.checks_start_pose``)
+whose start pose lies outside the workspace box is refused before the first request.
+
 The loop counts and records nothing itself: it reports requests, replies (with the
 scheduler's :class:`~csp_client.scheduler.Verdict`), lost requests, link drops and ticks to
 its subscribers (:mod:`csp_client.subscribers`); :class:`EpisodeCounters` makes the
@@ -64,7 +73,7 @@ from .merges import MERGES, Merge, make_merge
 from .messages import PolicySpec, Ticket
 from .recorder import EpisodeRecorder
 from .results import EpisodeResult
-from .robots.base import Robot, StepResult
+from .robots.base import Robot, RobotFault, StepResult
 from .safety import SafetyConfig, SafetyFilter
 from .scheduler import ChunkScheduler
 from .subscribers import EpisodeCounters, EpisodeStart, Recording, Subscriber, Tick
@@ -284,17 +293,30 @@ class ControlLoop:
 
     # ----------------------------------------------------------------- episode
     def run_episode(self, seed: int, instruction: str | None = None) -> EpisodeResult:
-        """Run one episode; a server that does not answer fails it (``result.error``), not the run."""
-        ep = self._begin(seed, instruction)
+        """Run one episode; a server that does not answer fails it (``result.error``), not the run.
+
+        An arm fault ends it too (``result.fault``), before the start (while homing) or at any
+        tick; what to do next is the caller's (the runner stops the run)."""
         try:
-            ep.result.error = self._wait_first_chunk(ep)
-            if ep.result.error is None:
+            ep = self._begin(seed, instruction)
+        except RobotFault as fault:
+            return self._faulted_at_start(seed, fault)
+        try:
+            if self.stop.is_set():  # stopped while homing: nothing is asked for
+                ep.result.interrupted = True
+            else:
+                ep.result.error = self._check_start_pose(ep) or self._wait_first_chunk(ep)
+            if ep.result.error is None and not ep.result.interrupted:
                 self._start_clock(ep)
-            while ep.result.error is None and ep.tick < ep.max_steps:
+            while ep.result.error is None and not ep.result.interrupted and ep.tick < ep.max_steps:
                 if self.stop.is_set():
                     ep.result.interrupted = True
                     break
-                self._step(ep)
+                try:
+                    self._step(ep)
+                except RobotFault as fault:
+                    self._on_fault(ep, fault)
+                    break
                 if ep.step is not None and ep.step.done:
                     break
                 ep.result.error = self._server_gone(ep)
@@ -303,6 +325,35 @@ class ControlLoop:
         finally:
             self._halt(ep)
         return self._finish(ep)
+
+    # ----------------------------------------------------------------- faults
+    def _on_fault(self, ep: _Episode, fault: RobotFault) -> None:
+        ep.result.fault = fault.kind
+        ep.result.error = f"arm fault ({fault.kind}): {fault}"
+        ep.tick += 1  # the tick that faulted counts
+        log.error("episode %d: %s; the run stops (the arm needs an explicit reset)", ep.result.seed, fault)
+
+    def _faulted_at_start(self, seed: int, fault: RobotFault) -> EpisodeResult:
+        """The robot faulted in ``reset`` (homing): a failed episode of no steps, nothing recorded."""
+        log.error("episode %d: %s; the run stops (the arm needs an explicit reset)", seed, fault)
+        return EpisodeResult(seed, failure=True, fault=fault.kind, error=f"arm fault ({fault.kind}): {fault}")
+
+    def _check_start_pose(self, ep: _Episode) -> str | None:
+        """Why a real arm may not start here: its hand is outside the workspace box."""
+        if not self.robot.checks_start_pose:
+            return None
+        pos = self.robot.eef_pos(ep.obs)
+        box = self.safety.box
+        if pos is None or box is None:
+            return None
+        lo, hi = box
+        p = np.asarray(pos, dtype=np.float64)
+        if bool(np.all(p >= lo) and np.all(p <= hi)):
+            return None
+        return (
+            f"the start pose {np.round(p, 3).tolist()} m is outside the workspace box "
+            f"{lo.tolist()}..{hi.tolist()} m: move the arm (or --home) inside it, or widen --workspace"
+        )
 
     def _begin(self, seed: int, instruction: str | None) -> _Episode:
         """Pick and check the instruction, reset the robot, check its observation."""
@@ -515,6 +566,8 @@ class ControlLoop:
         cmd = safety.step(planned, robot.eef_pos(ep.obs), now)
         self.scheduler.record_executed(ep.tick, cmd)
         ep.step = robot.apply(cmd)
+        if ep.step.recovered:  # the arm restarted from rest: the plan is from before the error
+            self.scheduler.restart()
         t = self._tick
         t.index, t.now, t.t_rel, t.obs, t.state = ep.tick, now, now - ep.t0, ep.obs, state
         t.planned, t.cmd, t.step = planned, cmd, ep.step
@@ -559,6 +612,9 @@ class ControlLoop:
             r.success = bool(step.success)
             r.failure = bool(step.failure)
             r.precision_error = float(step.info.get("precision_error", r.precision_error))
+        fault = self.robot.fault
+        if fault is not None and r.fault is None:  # it came with the stop at the end
+            r.fault, r.error = fault.kind, f"arm fault ({fault.kind}): {fault}"
         if r.error is not None:
             r.success, r.failure = False, True
         r.requests_held = ep.requests_held

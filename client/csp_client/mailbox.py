@@ -44,6 +44,7 @@ from csp_core.ratelimit import RateLimitedLog
 
 from .link import Link, LinkError
 from .messages import Chunk, PolicySpec, Reply, ReplyError, Request, Stage, Ticket
+from .threads import start_thread
 
 __all__ = ["Mailbox", "MailboxStats"]
 
@@ -99,8 +100,7 @@ class Mailbox:
         spec = self.link.open(self, timeout_s)
         self.spec = spec
         if self._sender is None:
-            self._sender = threading.Thread(target=self._send_loop, name="Mailbox-send", daemon=True)
-            self._sender.start()
+            self._sender = start_thread(self._send_loop, name="Mailbox-send")
         return spec
 
     def request(

@@ -84,13 +84,17 @@ def read_token(path: str) -> str | None:
 
 
 def parse_home(text: str) -> tuple[float, ...]:
+    """``--home q1,...,q7``: 7 finite joint angles in radians inside every Franka arm's limits
+    (a ValueError naming the joint, suggesting radians when the values look like degrees)."""
+    from .robots.panda.joints import check_home
+
     try:
         q = tuple(float(v) for v in text.split(","))
     except ValueError:
         q = ()
     if len(q) != 7:
-        raise ValueError("must be 7 comma-separated joint angles")
-    return q
+        raise ValueError("must be 7 joint angles in radians, comma-separated")
+    return check_home(q)
 
 
 def record_path(text: str) -> str:
@@ -303,7 +307,28 @@ class ClientOptions:
         dest="home",
         parse=parse_home,
         metavar="q1,...,q7",
-        help="7 joint angles to move to before each episode",
+        help="7 joint angles (radians, inside the arm's limits) to move to before each episode;"
+        " one Ctrl-C stops the homing",
+        group="panda (real Franka)",
+    )
+    collision_force: float = option(
+        30.0,
+        above=0,
+        metavar="N",
+        help="reflex threshold of the Cartesian contact force (libfranka's collision behaviour, lower ="
+        " upper, as franky sets it), set on both backends",
+        group="panda (real Franka)",
+    )
+    collision_torque: float = option(
+        20.0,
+        above=0,
+        metavar="NM",
+        help="reflex threshold of each joint's external torque, set on both backends",
+        group="panda (real Franka)",
+    )
+    allow_no_realtime: bool = option(
+        False,
+        help="panda_py: run without a real-time kernel (a loud warning) instead of refusing",
         group="panda (real Franka)",
     )
     #: Emulated model time of the in-process ``fake://`` policy (tests, benchmarks).

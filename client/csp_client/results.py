@@ -43,8 +43,14 @@ class EpisodeResult:
     stale_ticks: int = 0
     camera_error_ticks: int = 0
     requests_held: int = 0
-    #: Why the episode ended early without an outcome (the server did not answer), else None.
+    #: Why the episode ended early without an outcome (the server did not answer, an arm
+    #: fault), else None.
     error: str | None = None
+    #: The arm's sticky fault that ended the episode (``contact``, ``user_stop``,
+    #: ``recoveries``, ``unknown``, ...), else None; and the automatic recoveries of
+    #: non-contact errors during it.
+    fault: str | None = None
+    recoveries: int = 0
     record: EpisodeRecord | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -68,6 +74,8 @@ class EpisodeResult:
             "requests_held": self.requests_held,
             "precision_error": self.precision_error if math.isfinite(self.precision_error) else None,
             "error": self.error,
+            "fault": self.fault,
+            "recoveries": self.recoveries,
         }
 
 
@@ -129,6 +137,9 @@ def summarize(results: list[EpisodeResult], spec: PolicySpec, **extra: Any) -> R
             "steps": int(sum(r.steps for r in results)),
             "interrupted": any(r.interrupted for r in results),
             "episode_errors": sum(r.error is not None for r in results),
+            "arm_faults": sum(r.fault is not None for r in results),
+            "fault": next((r.error for r in results if r.fault is not None), None),
+            "arm_recoveries": int(sum(r.recoveries for r in results)),
             "stale_ticks": int(sum(r.stale_ticks for r in results)),
             "camera_error_ticks": int(sum(r.camera_error_ticks for r in results)),
             "requests_held": int(sum(r.requests_held for r in results)),

@@ -83,8 +83,16 @@ def _camera_flags(opts: ClientOptions, spec: PolicySpec) -> dict[str, Any]:
     return given
 
 
-def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = False) -> Robot:
-    """The robot the options name, configured for the policy's rate and observations."""
+def build_robot(
+    opts: ClientOptions,
+    spec: PolicySpec,
+    *,
+    expose_state: bool = False,
+    stop: threading.Event | None = None,
+) -> Robot:
+    """The robot the options name, configured for the policy's rate and observations.
+
+    ``stop`` is the run's stop event: the real arm's homing polls it (one Ctrl-C stops it)."""
     if opts.robot == "mock":
         from .robots.mock import MockRobot
 
@@ -128,16 +136,28 @@ def build_robot(opts: ClientOptions, spec: PolicySpec, *, expose_state: bool = F
         )
     if opts.robot == "panda":
         from .robots.panda import PandaRobot, make_backend
+        from .robots.panda.common import CollisionThresholds
 
-        backend = make_backend(opts.panda_backend, opts.panda_host, dynamics_factor=opts.dynamics_factor)
-        return PandaRobot(
-            backend,
-            spec.control_hz,
-            max_steps=opts.loop.max_steps or 600,
-            home_q=opts.home_q,
-            instruction=opts.instruction,
-            max_stop_distance=opts.max_stop_distance,
+        backend = make_backend(
+            opts.panda_backend,
+            opts.panda_host,
+            dynamics_factor=opts.dynamics_factor,
+            collision=CollisionThresholds(torque=opts.collision_torque, force=opts.collision_force),
+            allow_no_realtime=opts.allow_no_realtime,
         )
+        try:
+            return PandaRobot(
+                backend,
+                spec.control_hz,
+                max_steps=opts.loop.max_steps or 600,
+                home_q=opts.home_q,
+                instruction=opts.instruction,
+                max_stop_distance=opts.max_stop_distance,
+                stop=stop,
+            )
+        except BaseException:
+            backend.close()
+            raise
     raise ValueError(f"unknown robot {opts.robot!r} (sim, panda, mock)")
 
 
@@ -313,7 +333,7 @@ def _run_episodes(
                 res.record = None
             if on_episode is not None:
                 on_episode(i, res)
-            if res.interrupted:
+            if res.interrupted or res.fault is not None:  # a fault: nothing moves until a reset
                 break
         if writer is not None and writer.count:
             record_path = writer.commit()
@@ -374,16 +394,22 @@ def run_client(
         spec = _connect(opts, mailbox)
         fake = link is None and parse_server_url(opts.servers[0]).scheme == "fake"
         _camera_flags(opts, spec)  # before anything moves or opens
-        robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim")
+        # Rerun's thread (not the client's own: it cannot leave real-time priority itself) is
+        # started before the robot, whose creation makes this thread real-time (libfranka).
+        rerun = _rerun(opts, spec)
+        try:
+            robot = build_robot(opts, spec, expose_state=fake and opts.robot == "sim", stop=stop)
+        except BaseException:
+            if rerun is not None:
+                rerun.close()
+            raise
         recorder = EpisodeRecorder(spec.action_dim, spec.chunk) if opts.record else None
         rig = None
-        rerun = None
         try:
             with robot:
                 rig = build_cameras(opts, spec, robot)
                 if rig is not None:
                     rig.start(wait_s=5.0)  # CameraError naming each camera without a first frame
-                rerun = _rerun(opts, spec)
                 if opts.instruction:
                     opts.loop.instruction = opts.instruction
                 loop = ControlLoop(

@@ -102,6 +102,8 @@ class SafetyFilter:
             None if config.workspace_high is None else np.asarray(config.workspace_high, dtype=np.float64)
         )
         self._g_lo, self._g_hi = config.gripper_range
+        #: The workspace box (low, high) in metres, or None.
+        self.box = None if self._lo is None or self._hi is None else (self._lo, self._hi)
         self.cmd = np.zeros(action_dim)
         self._prev = np.zeros(action_dim)
         self._target = np.zeros(action_dim)

@@ -105,6 +105,7 @@ class EpisodeCounters(Subscriber):
         self.coarse_latencies_ms: list[float] = []
         self.stale_ticks = 0
         self.camera_error_ticks = 0
+        self.recoveries = 0
         self._watchdog = False
 
     def on_request(self, ticket: Ticket) -> None:
@@ -136,6 +137,7 @@ class EpisodeCounters(Subscriber):
         self._watchdog = tick.watchdog
         self.stale_ticks += tick.cameras_stale
         self.camera_error_ticks += tick.camera_error
+        self.recoveries += tick.step.recovered
 
     def on_episode_end(self, result: EpisodeResult) -> None:
         result.starvation_ticks = self.starvation_ticks
@@ -149,6 +151,7 @@ class EpisodeCounters(Subscriber):
         result.coarse_latencies_ms = self.coarse_latencies_ms
         result.stale_ticks = self.stale_ticks
         result.camera_error_ticks = self.camera_error_ticks
+        result.recoveries = self.recoveries
 
 
 class Recording(Subscriber):
@@ -174,7 +177,15 @@ class Recording(Subscriber):
     def on_episode_end(self, result: EpisodeResult) -> None:
         attrs = {"success": result.success, "steps": result.steps, "interrupted": result.interrupted}
         result.record = self.recorder.end(
-            {**attrs, "starvation_ticks": result.starvation_ticks, "merge": self.merge}
+            {
+                **attrs,
+                "starvation_ticks": result.starvation_ticks,
+                "merge": self.merge,
+                # the arm's sticky fault ("" when none) and why, and its automatic recoveries
+                "fault": result.fault or "",
+                "error": result.error or "",
+                "recoveries": result.recoveries,
+            }
         )
 
 

@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from ..threads import start_thread
 from .image import fit_to
 
 __all__ = ["CameraError", "CameraSource", "CameraState", "CameraStats", "Frame"]
@@ -166,8 +167,7 @@ class CameraSource(abc.ABC):
             raise CameraError(f"{self.describe} ({self.key}) is closed")
         if self._thread is None and self.threaded:
             self._state = CameraState.CONNECTING
-            self._thread = threading.Thread(target=self._run, name=f"camera-{self.key}", daemon=True)
-            self._thread.start()
+            self._thread = start_thread(self._run, name=f"camera-{self.key}")
         elif not self.threaded and self._state is CameraState.IDLE:
             self._state = CameraState.CONNECTING
         return self

@@ -15,11 +15,24 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Robot", "RobotError", "StepResult"]
+__all__ = ["Robot", "RobotError", "RobotFault", "StepResult"]
 
 
 class RobotError(RuntimeError):
     """The robot refused a command or lost its connection."""
+
+
+class RobotFault(RobotError):
+    """The arm stopped by itself (a reflex, a user stop) and stays stopped until an explicit reset.
+
+    The control loop ends the episode with it (``EpisodeResult.fault``) and the run stops;
+    the robot sends no motion until :meth:`Robot.clear_fault`. ``kind`` is ``contact``,
+    ``user_stop``, ``unknown`` or ``recoveries`` (too many automatic recoveries in a window).
+    """
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
 
 
 @dataclass
@@ -29,6 +42,9 @@ class StepResult:
     failure: bool = False
     reward: float = 0.0
     info: dict = field(default_factory=dict)
+    #: The robot recovered from an error this tick (the arm restarted from rest): the loop
+    #: drops its plan and waits for a chunk asked for after this tick.
+    recovered: bool = False
 
 
 class Robot(abc.ABC):
@@ -42,6 +58,9 @@ class Robot(abc.ABC):
     max_steps: int | None = None
     #: Default workspace box (low, high) in metres for the safety filter, or None.
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    #: A real arm: the loop refuses to start an episode whose start pose is outside the
+    #: safety filter's workspace box (a simulator's start is its task's business).
+    checks_start_pose: bool = False
 
     @abc.abstractmethod
     def reset(self, seed: int) -> dict[str, np.ndarray]:
@@ -66,6 +85,14 @@ class Robot(abc.ABC):
     def state(self) -> np.ndarray | None:
         """Full simulator state for exact replay, when the robot has one."""
         return None
+
+    @property
+    def fault(self) -> RobotFault | None:
+        """The sticky fault the robot is in (None: none), which only :meth:`clear_fault` clears."""
+        return None
+
+    def clear_fault(self) -> None:  # noqa: B027 - optional hook
+        """The explicit reset of a sticky fault (an operator's decision, never automatic)."""
 
     def end_episode(self, result: StepResult | None) -> None:  # noqa: B027 - optional hook
         """Called once after an episode (videos are finished here)."""

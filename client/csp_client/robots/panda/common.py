@@ -15,11 +15,14 @@ from typing import Protocol
 
 import numpy as np
 
+from .joints import JointLimits
+
 __all__ = [
     "DEFAULT_WORKSPACE",
     "FRANKY_LIMITS",
     "MAX_WIDTH",
     "CartesianLimits",
+    "CollisionThresholds",
     "GripperConfig",
     "GripperStatus",
     "PandaBackend",
@@ -49,9 +52,35 @@ class CartesianLimits:
     ang_jerk: float  # rad/s^3
 
 
-#: franky's defaults (``Robot.translation_acceleration_limit`` etc. in franky 1.x/2.0): the
-#: panda_py backend uses the same numbers, so ``--dynamics-factor`` means one thing on both.
-FRANKY_LIMITS = CartesianLimits(lin_accel=9.0, lin_jerk=4500.0, ang_accel=17.0, ang_jerk=8500.0)
+#: franky 2.0.0's defaults (``Robot.translation_acceleration_limit`` etc. of the PyPI wheel, the
+#: FR3's Cartesian limits; older builds had 9 m/s^2 and 4500 m/s^3): the panda_py backend uses
+#: the same numbers, so ``--dynamics-factor`` means one thing on both.
+FRANKY_LIMITS = CartesianLimits(lin_accel=13.0, lin_jerk=6500.0, ang_accel=25.0, ang_jerk=12500.0)
+
+
+@dataclass(frozen=True)
+class CollisionThresholds:
+    """libfranka's collision behaviour, set explicitly by both backends (franky's meaning).
+
+    franky's ``Robot(default_torque_threshold=20, default_force_threshold=30)`` calls
+    ``setCollisionBehavior`` with each value as both the lower (contact reported) and the
+    upper (reflex) threshold, for every joint (Nm) and every Cartesian axis (N). panda-py
+    sets none, so an arm kept whatever the last program left; the panda_py backend now sets
+    these, and the franky backend sets them too, so ``--collision-force`` means one thing.
+    """
+
+    torque: float = 20.0  # Nm, every joint
+    force: float = 30.0  # N (and Nm about the axes), every Cartesian axis
+
+    def __post_init__(self) -> None:
+        if not (self.torque > 0 and self.force > 0 and math.isfinite(self.torque + self.force)):
+            raise ValueError("collision thresholds must be positive and finite")
+
+    def torques(self) -> list[float]:
+        return [float(self.torque)] * 7
+
+    def forces(self) -> list[float]:
+        return [float(self.force)] * 6
 
 
 def gripper_width(command: float, max_width: float = MAX_WIDTH) -> float:
@@ -114,10 +143,19 @@ class PandaBackend(Protocol):
     ``send_twist`` gets the tick period and the expiry separately: the period is how far a
     twist carries the arm per renewal, the expiry (``hold_s``) how long a motion runs on
     without one. Mixing them up moved the panda_py arm three times faster than commanded.
+
+    Errors are the library's own exceptions, raised as they come (``send_twist``,
+    ``settle``, ``move_home``); :class:`~.robot.PandaRobot` reads them
+    (:func:`~.arm_errors.classify`) and decides: a sticky fault, or ``recover``.
+    ``settle`` waits for the running motion to end and raises what ended it; ``halt`` ends
+    control without sending a motion (after a reflex the arm has stopped by itself).
+    ``move_home`` returns False when ``should_stop()`` became true first (the arm then stands
+    where it was stopped); it polls ``should_stop`` while the arm moves.
     """
 
     name: str
     max_width: float
+    joint_limits: JointLimits
 
     def read(self) -> PandaState: ...
 
@@ -125,9 +163,13 @@ class PandaBackend(Protocol):
 
     def stop(self) -> None: ...
 
+    def settle(self) -> None: ...
+
+    def halt(self) -> None: ...
+
     def recover(self) -> None: ...
 
-    def move_home(self, q: Sequence[float]) -> None: ...
+    def move_home(self, q: Sequence[float], should_stop: Callable[[], bool]) -> bool: ...
 
     def gripper(self, width: float, grasp: bool) -> None: ...
 

@@ -3,16 +3,25 @@
 It needs neither franky nor panda-python, records every call, and integrates the last twist
 when told to (:meth:`FakePandaBackend.advance`). It does not model either library's rules;
 the tests that check those run the real backends against fakes of only the objects that
-need an arm (``tests/test_client_panda_fakes.py``).
+need an arm (``tests/test_client_panda_fakes.py``). Its errors carry libfranka's messages
+(a reflex by default, ``communication_constraints_violation`` with ``error=``), so
+:class:`~.robot.PandaRobot` reads them as it reads the real ones.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from .common import FRANKY_LIMITS, MAX_WIDTH, GripperStatus, PandaState, braking_distance
+from .joints import COMMON_LIMITS
+
+REFLEX = 'libfranka: Move command aborted: motion aborted by reflex! ["cartesian_reflex"]'
+REJECTED = 'libfranka: Move command rejected: command not possible in the current mode ("Reflex")!'
+COMMUNICATION = (
+    'libfranka: Move command aborted: motion aborted by reflex! ["communication_constraints_violation"]'
+)
 
 __all__ = ["FakePandaBackend"]
 
@@ -20,8 +29,9 @@ __all__ = ["FakePandaBackend"]
 class FakePandaBackend:
     """A recording stand-in (see the module doc).
 
-    ``fail_at`` lists call numbers of ``send_twist`` that raise (to exercise recovery); after
-    one, every call raises until :meth:`recover`, as a reflex does.
+    ``fail_at`` lists call numbers of ``send_twist`` that raise ``RuntimeError(error)`` (to
+    exercise faults and recovery); after one, every call raises until :meth:`recover`, as a
+    reflex does.
     """
 
     name = "fake"
@@ -31,7 +41,10 @@ class FakePandaBackend:
         fail_at: Sequence[int] = (),
         start: Sequence[float] = (0.45, 0.0, 0.3),
         dynamics_factor: float = 0.1,
+        error: str = REFLEX,
     ) -> None:
+        self.joint_limits = COMMON_LIMITS
+        self.error = error
         self.calls: list[tuple[str, tuple]] = []
         self.max_width = MAX_WIDTH
         self.dynamics_factor = float(dynamics_factor)
@@ -55,9 +68,9 @@ class FakePandaBackend:
         self.calls.append(("send_twist", (twist, float(period_s), float(hold_s))))
         if self._n_twist in self.fail_at:
             self.errored = True
-            raise RuntimeError("fake reflex: cartesian_reflex")
+            raise RuntimeError(self.error)
         if self.errored:
-            raise RuntimeError("robot is in error state; recover first")
+            raise RuntimeError(REJECTED)
         self.last_twist = twist
 
     def advance(self, dt: float) -> None:
@@ -68,13 +81,23 @@ class FakePandaBackend:
         self.calls.append(("stop", ()))
         self.last_twist = np.zeros(6)
 
+    def settle(self) -> None:
+        self.calls.append(("settle", ()))
+
+    def halt(self) -> None:
+        self.calls.append(("halt", ()))
+        self.last_twist = np.zeros(6)
+
     def recover(self) -> None:
         self.calls.append(("recover", ()))
         self.errored = False
 
-    def move_home(self, q: Sequence[float]) -> None:
+    def move_home(self, q: Sequence[float], should_stop: Callable[[], bool]) -> bool:
         self.calls.append(("move_home", (tuple(q),)))
+        if should_stop():
+            return False
         self.q = np.asarray(q, dtype=np.float64).copy()
+        return True
 
     def gripper(self, width: float, grasp: bool) -> None:
         self.calls.append(("gripper", (float(width), bool(grasp))))

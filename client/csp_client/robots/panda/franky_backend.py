@@ -1,4 +1,4 @@
-"""franky-control (``import franky``, >= 1.1) behind :class:`~.common.PandaBackend`.
+"""franky-control (``import franky``, >= 1.1.4) behind :class:`~.common.PandaBackend`.
 
 Every tick sends ``robot.move(CartesianVelocityMotion(Twist(v, w), Duration(hold)),
 asynchronous=True)``. franky holds the target for at most ``hold`` (its first waypoint's
@@ -15,7 +15,17 @@ What franky enforces and this backend therefore respects (franky 2.0 ``robot.hpp
 * an exception in an asynchronous motion (a reflex) is stored and rethrown by the next
   ``move`` or ``join_motion`` once the motion has ended;
 * ``recover_from_errors`` is libfranka's automatic error recovery, which libfranka refuses
-  while a control loop runs, so :meth:`recover` joins first.
+  while a control loop runs, so :meth:`recover` joins first; what ended the last motion is
+  read by :meth:`settle` (rethrown for :class:`~.robot.PandaRobot` to judge), never
+  swallowed on the way to a recovery.
+
+Homing is an asynchronous ``JointMotion`` joined in 50 ms slices: between two slices
+``should_stop()`` (the run's Ctrl-C) is polled, and a stop sends ``JointStopMotion`` (same
+control signal type, so it preempts at once) and waits for the arm to stand. A synchronous
+move would block the main thread in C++, where Python's signal handler cannot run.
+
+Collision thresholds are set explicitly (:class:`~.common.CollisionThresholds`, franky's
+own defaults: 20 Nm, 30 N) so both backends start from the same numbers.
 
 ``--dynamics-factor`` is ``robot.relative_dynamics_factor``. In velocity motions franky
 applies it to the acceleration and jerk limits only (the commanded twist is the speed), so
@@ -36,12 +46,14 @@ from .common import (
     FRANKY_LIMITS,
     MAX_WIDTH,
     CartesianLimits,
+    CollisionThresholds,
     GripperConfig,
     GripperStatus,
     PandaState,
     braking_distance,
 )
 from .gripper import ThreadGripperWorker, franky_width
+from .joints import COMMON_LIMITS
 
 __all__ = ["FrankyBackend", "import_franky"]
 
@@ -54,7 +66,7 @@ def import_franky() -> Any:
         import franky  # type: ignore[import-not-found]
     except ImportError as exc:
         raise RobotError(
-            "the franky backend needs franky-control >= 1.1 (pip install 'franky-control>=1.1' for an "
+            "the franky backend needs franky-control >= 1.1.4 (pip install 'franky-control>=1.1.4' for an "
             "FR3; a Panda on libfranka 0.9 needs franky's libfranka 0.9.2 wheels or --panda-backend "
             "panda_py)"
         ) from exc
@@ -82,6 +94,8 @@ class FrankyBackend:
         dynamics_factor: franky's relative dynamics factor in (0, 1].
         gripper: how gripper commands become calls.
         join_timeout_s: longest wait for a running motion to end before another type starts.
+        collision: libfranka's collision thresholds (set at connection).
+        poll_s: how often homing looks at ``should_stop``.
         robot_factory, gripper_factory: ``franky.Robot`` / ``franky.Gripper`` by default;
             tests pass fakes of these two (they need an arm) and nothing else, so every motion
             and twist is built with franky's own classes.
@@ -96,6 +110,8 @@ class FrankyBackend:
         dynamics_factor: float = 0.1,
         gripper: GripperConfig | None = None,
         join_timeout_s: float = 10.0,
+        collision: CollisionThresholds | None = None,
+        poll_s: float = 0.05,
         robot_factory: Callable[[str], Any] | None = None,
         gripper_factory: Callable[[str], Any] | None = None,
     ) -> None:
@@ -105,8 +121,13 @@ class FrankyBackend:
         self.dynamics_factor = float(dynamics_factor)
         self.join_timeout_s = float(join_timeout_s)
         self.max_width = MAX_WIDTH
+        #: franky drives a Panda or an FR3: a home pose must suit both.
+        self.joint_limits = COMMON_LIMITS
+        self.poll_s = float(poll_s)
+        self.collision = collision or CollisionThresholds()
         self.robot = (robot_factory or self.fr.Robot)(host)
         self.robot.relative_dynamics_factor = self.dynamics_factor
+        self.robot.set_collision_behavior(self.collision.torques(), self.collision.forces())
         self.limits = _limits(self.robot)
         #: Control signal type of the last motion sent ("velocity", "joint"), for the join rule.
         self._motion_type: str | None = None
@@ -141,22 +162,43 @@ class FrankyBackend:
         self._prepare("velocity")
         self.robot.move(self.fr.CartesianVelocityStopMotion(), asynchronous=True)
 
+    def settle(self) -> None:
+        """Let the running motion end; raises what ended it (franky's stored exception)."""
+        self._join()
+        self._motion_type = None
+
+    def halt(self) -> None:
+        """End a motion that still runs without a new one (``Robot.stop`` preempts it)."""
+        self._motion_type = None
+        if self.robot.is_in_control:
+            self.robot.stop()
+
     def recover(self) -> None:
-        """Let the running motion end, then run libfranka's automatic error recovery."""
+        """Let the running motion end, then run libfranka's automatic error recovery.
+
+        The caller has read the error being recovered from (the tick that raised it, or
+        :meth:`settle`); one that arrives in between is logged here.
+        """
         try:
             self._join()
         except RobotError:
             raise
-        except Exception as exc:  # the error that ended the motion: what we recover from
+        except Exception as exc:
             log.warning("franky: the last motion ended with %s: %s", type(exc).__name__, exc)
         self._motion_type = None
         if self.robot.recover_from_errors() is False:
             raise RobotError("franky: automatic error recovery failed (check Desk)")
 
-    def move_home(self, q: Sequence[float]) -> None:
-        """Joint motion to ``q``, synchronous, at the robot's dynamics factor."""
+    def move_home(self, q: Sequence[float], should_stop: Callable[[], bool]) -> bool:
+        """Joint motion to ``q`` at the robot's dynamics factor, stopped when ``should_stop()``."""
         self._prepare("joint")
-        self.robot.move(self.fr.JointMotion(np.asarray(q, dtype=np.float64)), asynchronous=False)
+        self.robot.move(self.fr.JointMotion(np.asarray(q, dtype=np.float64)), asynchronous=True)
+        while not self.robot.join_motion(self.poll_s):  # a reflex is rethrown here
+            if should_stop():
+                self.robot.move(self.fr.JointStopMotion(), asynchronous=True)
+                self._join()
+                return False
+        return True
 
     # ------------------------------------------------------------------ state
     def read(self) -> PandaState:

@@ -33,6 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from ...threads import demote_current_thread, start_thread
 from ..base import RobotError
 from .common import GripperConfig, GripperStatus
 
@@ -268,13 +269,9 @@ class ThreadGripperWorker(GripperWorker):
     ) -> None:
         self._tracker = _Tracker(cfg, clock)
         self._slot = _LatestSlot()
-        self._thread = threading.Thread(
-            target=serve,
-            args=(gripper, read_width, cfg, self._slot.take, self._tracker.report),
-            name=name,
-            daemon=True,  # a finger move must not keep a finished client alive
+        self._thread = start_thread(  # daemon: a finger move must not keep a finished client alive
+            serve, args=(gripper, read_width, cfg, self._slot.take, self._tracker.report), name=name
         )
-        self._thread.start()
         self._wait_ready(start_timeout_s)
 
     def command(self, width: float, grasp: bool) -> None:
@@ -295,6 +292,7 @@ def _child_main(
 ) -> None:
     """Entry point of the gripper process: a command pump thread and the serve loop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's; it closes us
+    demote_current_thread()  # spawned by a real-time thread, the process inherited its policy
     slot = _LatestSlot()
 
     def pump() -> None:
@@ -308,7 +306,7 @@ def _child_main(
             slot.put(msg)
         slot.close()
 
-    threading.Thread(target=pump, name="franka-gripper-commands", daemon=True).start()
+    start_thread(pump, name="franka-gripper-commands")
     try:
         gripper = gripper_factory(host)
     except Exception as exc:
@@ -350,8 +348,7 @@ class ProcessGripperWorker(GripperWorker):
         self._proc.start()
         cmd_r.close()
         rep_w.close()
-        self._reader = threading.Thread(target=self._read_reports, name=f"{name}-reports", daemon=True)
-        self._reader.start()
+        self._reader = start_thread(self._read_reports, name=f"{name}-reports")
         self._wait_ready(start_timeout_s)
 
     def _read_reports(self) -> None:

@@ -22,14 +22,27 @@ panda-py runs torque controllers on its own 1 kHz thread. This backend runs one
   Cartesian acceleration limits (franky's 9 m/s^2, 17 rad/s^2) the commanded twist may change
   by, here per renewal; and homing runs at ``speed_factor = dynamics_factor``.
 * **Errors and recovery.** A reflex ends panda-py's control thread; ``panda.raise_error()``
-  rethrows it once on the next renewal. ``panda.recover()`` reads the robot state, which
-  libfranka refuses while a controller runs, so :meth:`recover` stops the controller first.
+  rethrows it once on the next renewal (or in :meth:`settle`). ``panda.recover()`` reads the
+  robot state, which libfranka refuses while a controller runs, so :meth:`recover` stops the
+  controller first.
+* **Homing** runs panda-py's ``controllers.JointPosition`` along a minimum-jerk path
+  (peak joint speed ``dynamics_factor`` x the Panda's joint speed limits), renewed every
+  ``poll_s`` from this thread: between renewals a reflex surfaces (``raise_error``) and
+  ``should_stop()`` is polled; a stop holds the measured joints until the arm stands.
+  ``Panda.move_to_joint_position`` blocks in C++ until it ends, cannot be stopped, and
+  returns False on a reflex, after which the episode started wherever the arm was.
+* **Collision thresholds** are set at connection (``libfranka.Robot.set_collision_behavior``,
+  lower = upper, as franky does), so the arm does not keep whatever the last program left.
+* **Real time.** panda-py's ``Panda`` ignores a missing real-time kernel by default. This
+  backend asks libfranka to enforce it (``RealtimeConfig.kEnforce``) and refuses to connect
+  without one unless ``require_realtime=False`` (``--allow-no-realtime``), then warns loudly.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -40,6 +53,7 @@ from .common import (
     FRANKY_LIMITS,
     MAX_WIDTH,
     CartesianLimits,
+    CollisionThresholds,
     GripperConfig,
     GripperStatus,
     PandaState,
@@ -50,6 +64,7 @@ from .common import (
     quat_slerp,
 )
 from .gripper import ProcessGripperWorker, libfranka_width
+from .joints import PANDA_LIMITS
 
 __all__ = ["PandaPyBackend", "import_panda_py"]
 
@@ -60,6 +75,17 @@ log = logging.getLogger(__name__)
 #: spring is about 2 * sqrt(m / K) (~0.14 s).
 _STIFFNESS = 600.0
 _EFFECTIVE_MASS = 3.0
+#: The Panda's joint speed limits (rad/s, libfranka's ``kMaxJointVelocity``); homing peaks at
+#: ``dynamics_factor`` times these.
+_JOINT_SPEED = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+#: Homing has reached the pose within this many radians per joint (panda-py's default).
+_HOME_TOLERANCE = 0.01
+
+
+def _min_jerk(tau: float) -> tuple[float, float]:
+    """Minimum-jerk position and speed profile on [0, 1] (speed per unit of ``tau``)."""
+    tau = min(max(tau, 0.0), 1.0)
+    return 10 * tau**3 - 15 * tau**4 + 6 * tau**5, 30 * tau**2 - 60 * tau**3 + 30 * tau**4
 
 
 def import_panda_py() -> Any:
@@ -87,10 +113,16 @@ class PandaPyBackend:
         smoothing_s: time constant of the controller's target filter (None: one tick).
         limits: the acceleration limits the dynamics factor scales.
         gripper: how gripper commands become calls.
-        panda_factory, gripper_factory, controller_factory: ``panda_py.Panda``,
-            ``panda_py.libfranka.Gripper`` and ``panda_py.controllers.CartesianImpedance`` by
-            default. Tests fake the first two (they need an arm); the gripper factory is
-            called in the gripper process, so it must be picklable.
+        collision: libfranka's collision thresholds (set at connection).
+        require_realtime: refuse to connect without a real-time kernel (False: warn).
+        poll_s: the homing controller's renewal period.
+        panda_factory, gripper_factory, controller_factory, joint_controller_factory:
+            ``panda_py.Panda``, ``panda_py.libfranka.Gripper``,
+            ``panda_py.controllers.CartesianImpedance`` and ``...JointPosition`` by default.
+            Tests fake the first two (they need an arm); the gripper factory is called in
+            the gripper process, so it must be picklable.
+        realtime_kernel: ``panda_py.libfranka.has_realtime_kernel`` by default.
+        clock, sleep: the time homing runs on.
     """
 
     name = "panda_py"
@@ -105,9 +137,16 @@ class PandaPyBackend:
         smoothing_s: float | None = None,
         limits: CartesianLimits = FRANKY_LIMITS,
         gripper: GripperConfig | None = None,
-        panda_factory: Callable[[str], Any] | None = None,
+        collision: CollisionThresholds | None = None,
+        require_realtime: bool = True,
+        poll_s: float = 0.01,
+        panda_factory: Callable[..., Any] | None = None,
         gripper_factory: Callable[[str], Any] | None = None,
         controller_factory: Callable[..., Any] | None = None,
+        joint_controller_factory: Callable[..., Any] | None = None,
+        realtime_kernel: Callable[[], bool] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         if not 0.0 < dynamics_factor <= 1.0:
             raise ValueError("dynamics_factor must be in (0, 1]")
@@ -118,8 +157,29 @@ class PandaPyBackend:
         self.smoothing_s = smoothing_s
         self.limits = limits
         self.max_width = MAX_WIDTH
+        self.joint_limits = PANDA_LIMITS
+        self.collision = collision or CollisionThresholds()
+        self.poll_s = float(poll_s)
+        self._now, self._sleep = clock, sleep
         self._controller_factory = controller_factory or self.pp.controllers.CartesianImpedance
-        self.panda = (panda_factory or self.pp.Panda)(host)
+        self._joint_controller_factory = joint_controller_factory or self.pp.controllers.JointPosition
+        lf = self.pp.libfranka
+        self.realtime = bool((realtime_kernel or lf.has_realtime_kernel)())
+        if not self.realtime:
+            if require_realtime:
+                raise RobotError(
+                    "panda_py: this kernel is not real-time (libfranka's has_realtime_kernel() is False): "
+                    "the 1 kHz loop would miss deadlines (communication_constraints_violation); install a "
+                    "PREEMPT_RT kernel, or pass --allow-no-realtime to run anyway"
+                )
+            log.warning(
+                "panda_py: NO REAL-TIME KERNEL: running the 1 kHz control loop without real-time "
+                "scheduling (--allow-no-realtime); expect communication_constraints_violation under load"
+            )
+        config = lf.RealtimeConfig.kEnforce if self.realtime else lf.RealtimeConfig.kIgnore
+        self.panda = (panda_factory or self.pp.Panda)(host, realtime_config=config)
+        c = self.collision
+        self.panda.get_robot().set_collision_behavior(c.torques(), c.torques(), c.forces(), c.forces())
         self.panda.recover()
         self._ctrl: Any = None
         self._x = np.zeros(3)
@@ -182,21 +242,67 @@ class PandaPyBackend:
             self._v = np.zeros(6)
             self._ctrl.set_control(self._x, self._quat, self._nullspace)
 
+    def settle(self) -> None:
+        """Raise the error that ended panda-py's control thread, if one did (once)."""
+        self.panda.raise_error()
+
+    def halt(self) -> None:
+        """Stop the controller: no new target reaches the arm."""
+        self._stop_controller()
+
     def recover(self) -> None:
-        """Stop the controller (libfranka refuses to read state during control), then recover."""
+        """Stop the controller (libfranka refuses to read state during control), then recover.
+
+        The caller has read the error being recovered from; one that arrives in between is
+        logged here.
+        """
         self._stop_controller()
         try:
-            self.panda.raise_error()  # drop the stale error: it is what we recover from
+            self.panda.raise_error()
         except RuntimeError as exc:
             log.warning("panda_py: the controller ended with %s", exc)
         self.panda.recover()
 
-    def move_home(self, q: Sequence[float]) -> None:
-        """Joint motion to ``q``; ``q`` is the null-space posture from then on."""
+    def move_home(self, q: Sequence[float], should_stop: Callable[[], bool]) -> bool:
+        """Joint motion to ``q`` with a stoppable controller; ``q`` is the null-space posture after."""
         self._stop_controller()
-        self._posture = np.asarray(q, dtype=np.float64).reshape(7).copy()
-        if not self.panda.move_to_joint_position(self._posture, speed_factor=self.dynamics_factor):
-            log.warning("panda_py: homing ended away from the home posture")
+        target = np.asarray(q, dtype=np.float64).reshape(7).copy()
+        self._posture = target
+        q0 = _as(self.panda.q, 7)
+        delta = target - q0
+        duration = max(0.1, float(np.max(1.875 * np.abs(delta) / (self.dynamics_factor * _JOINT_SPEED))))
+        self._ctrl = ctrl = self._joint_controller_factory()
+        self.panda.start_controller(ctrl)
+        t0 = self._now()
+        try:
+            while True:
+                self.panda.raise_error()  # a reflex ends the homing here
+                if should_stop():
+                    self._hold(ctrl)
+                    return False
+                t = self._now() - t0
+                pos, speed = _min_jerk(t / duration)
+                ctrl.set_control(q0 + pos * delta, (speed / duration) * delta)
+                if t >= duration and float(np.max(np.abs(_as(self.panda.q, 7) - target))) < _HOME_TOLERANCE:
+                    return True
+                if t > duration + 5.0:
+                    raise RobotError("panda_py: homing did not reach the home pose within 5 s of its end")
+                self._sleep(self.poll_s)
+        finally:
+            self._stop_controller()
+
+    def _hold(self, ctrl: Any, timeout_s: float = 2.0) -> None:
+        """Hold the measured joints until the arm stands (moves < 0.1 mrad per renewal)."""
+        t_end = self._now() + timeout_s
+        last = _as(self.panda.q, 7)
+        while True:
+            ctrl.set_control(last, np.zeros(7))
+            self._sleep(self.poll_s)
+            self.panda.raise_error()
+            now_q = _as(self.panda.q, 7)
+            if float(np.max(np.abs(now_q - last))) < 1e-4 or self._now() > t_end:
+                return
+            last = now_q
 
     # ------------------------------------------------------------------ state
     def read(self) -> PandaState:
