@@ -84,7 +84,13 @@ services:
   zenoh-router:
     # Robots on the network connect here (host port 7448); the router connects to the server.
     image: eclipse/zenoh:1.10.2
-    command: ["-l", "tcp/0.0.0.0:7447", "-e", "tcp/server:7447", "--no-multicast-scouting"]
+    # docker/zenoh-router.json5 (listen, no multicast scouting; how to turn on TLS); -e: the backend
+    command: ["-c", "/etc/zenoh/router.json5", "-e", "tcp/server:7447", "--no-multicast-scouting"]
+    volumes:
+      - type: bind
+        source: ${CSP_ROUTER_CONFIG:-./zenoh-router.json5}
+        target: /etc/zenoh/router.json5
+        read_only: true
     ports:
       - "${CSP_ROUTER_ADDR:-0.0.0.0}:7448:7447"
     depends_on:
@@ -179,7 +185,12 @@ services:
   fleet-router:
     # the robots' Zenoh entry point in front of the gateway
     image: eclipse/zenoh:1.10.2
-    command: ["-l", "tcp/0.0.0.0:7447", "-e", "tcp/gateway:7447", "--no-multicast-scouting"]
+    command: ["-c", "/etc/zenoh/router.json5", "-e", "tcp/gateway:7447", "--no-multicast-scouting"]
+    volumes:
+      - type: bind
+        source: ${CSP_ROUTER_CONFIG:-./zenoh-router.json5}
+        target: /etc/zenoh/router.json5
+        read_only: true
     ports:
       - "${CSP_ROUTER_ADDR:-0.0.0.0}:7448:7447"
     depends_on:
