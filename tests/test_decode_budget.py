@@ -231,3 +231,17 @@ def test_truncated_and_scanless_jpegs_are_refused(forbid):
     _refused(good[:-2], pb.Image.JPEG, (64, 64, 3), r"truncated: no end-of-image marker")
     sos = good.index(b"\xff\xda")
     _refused(good[:sos] + b"\xff\xd9", pb.Image.JPEG, (64, 64, 3), r"\(no scan\)")
+
+
+def test_the_next_marker_is_found_wherever_the_search_windows_split_the_scan():
+    """Markers are searched for in growing numpy windows: one split across a window edge, or
+    after megabytes of FF 00 stuffing, is still found; a restart marker is not an end."""
+    good = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    sos = good.index(b"\xff\xda")
+    head = good[: sos + 2 + ((good[sos + 2] << 8) | good[sos + 3])]
+    edge = image_budget._MARKER_WINDOW
+    for pad in (0, 1, edge - 2, edge - 1, edge, edge + 1, 3 * edge - 1, 3 * edge):
+        assert image_budget.check_jpeg(head + bytes(pad) + b"\xff\xd9") == 1, pad
+    assert image_budget.check_jpeg(head + b"\xff\x00" * (2 * MIB) + b"\xff\xd0\xff\xd9") == 1
+    with pytest.raises(image_budget.ImageRefused, match="no end-of-image marker"):
+        image_budget.check_jpeg(head + b"\xff\x00" * edge + b"\xff\xd7")

@@ -59,6 +59,10 @@ _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0
 _JPEG_SOS = 0xDA
 _JPEG_EOI = 0xD9
 _JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0..7: no length
+#: Bytes of entropy-coded data searched for the next marker by the first numpy pass; each
+#: further pass doubles it, up to the max (a camera frame's scan is found in the first).
+_MARKER_WINDOW = 1 << 12
+_MARKER_WINDOW_MAX = 1 << 20
 
 
 class ImageRefused(ValueError):
@@ -165,13 +169,25 @@ def check_png(data: bytes, height: int, width: int, pixel_bytes: int) -> None:
 
 
 # -- JPEG -----------------------------------------------------------------------------------
-def _entropy_markers(data: bytes) -> np.ndarray:
-    """Offsets of the 0xFF that start a marker in entropy-coded data: not stuffing (FF 00),
-    not a restart (FF D0..D7), not fill (FF FF). Vectorised: a byte loop would hold the GIL."""
-    a = np.frombuffer(data, dtype=np.uint8)
-    nxt = a[1:]
-    mask = (a[:-1] == 0xFF) & (nxt != 0x00) & (nxt != 0xFF) & ((nxt < 0xD0) | (nxt > 0xD7))
-    return np.flatnonzero(mask)
+def _next_marker(data: bytes, start: int) -> int:
+    """Offset of the first 0xFF at or after ``start`` that begins a marker in entropy-coded
+    data: not stuffing (FF 00), not a restart (FF D0..D7), not fill (FF FF); -1 if none.
+
+    Vectorised over windows, so the cost is the bytes actually walked (a scan of a camera
+    frame is a few KiB), never a Python loop per byte (FF 00 repeated would hold the GIL).
+    """
+    n, window = len(data), _MARKER_WINDOW
+    while start < n - 1:
+        stop = min(n, start + window + 1)  # one byte of look-ahead past the window
+        window = min(window * 2, _MARKER_WINDOW_MAX)
+        a = np.frombuffer(data, dtype=np.uint8, count=stop - start, offset=start)
+        nxt = a[1:]
+        hit = (a[:-1] == 0xFF) & (nxt != 0x00) & (nxt != 0xFF) & ((nxt < 0xD0) | (nxt > 0xD7))
+        found = int(hit.argmax())
+        if hit[found]:
+            return start + found
+        start = stop - 1
+    return -1
 
 
 def _jpeg_walk(data: bytes, stop_at_frame: bool) -> tuple[int, int]:
@@ -181,7 +197,6 @@ def _jpeg_walk(data: bytes, stop_at_frame: bool) -> tuple[int, int]:
     if n < 4 or data[:2] != b"\xff\xd8":
         raise ImageRefused("no start-of-image marker")
     i, segments, scans, frame = 2, 0, 0, -1
-    markers: np.ndarray | None = None
     while True:
         j = i
         while j < n and data[j] == 0xFF:
@@ -222,12 +237,9 @@ def _jpeg_walk(data: bytes, stop_at_frame: bool) -> tuple[int, int]:
             scans += 1
             if scans > MAX_JPEG_SCANS:
                 raise ImageRefused(f"more than {MAX_JPEG_SCANS} scans")
-            if markers is None:
-                markers = _entropy_markers(data)
-            k = int(np.searchsorted(markers, end))
-            if k == len(markers):
+            end = _next_marker(data, end)
+            if end < 0:
                 raise ImageRefused("truncated: no end-of-image marker")
-            end = int(markers[k])
         i = end
 
 
