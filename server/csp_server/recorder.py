@@ -26,15 +26,28 @@ carries an MCAP metadata record ``csp`` (bundle, model version, server start, fi
 
 **Never slows the reply**: the request path only appends a reference to a bounded deque
 (no serialisation, no lock, no I/O); a writer thread serialises, compresses and writes. If
-the writer falls behind by ``queue_size`` items, new items are dropped and counted
-(``dropped`` in :meth:`Recorder.summary`), never waited for. **Bounded disk**: a file is
-closed at ``max_file_mb`` and the next one started (``csp-<start>-<n>.mcap``); the oldest
-files of this recorder are deleted while the total passes ``max_total_mb``.
+the writer falls behind by ``queue_size`` items or ``queue_mb`` of observations, new items
+are dropped and counted (``dropped`` in :meth:`Recorder.summary`), never waited for; a
+refused observation over 1 MiB is recorded as its error only (a flood of large refused
+messages kept them all in memory). **Bounded disk**: a file is closed at ``max_file_mb``
+and the next one started (``csp-<start>-<n>.mcap``); the oldest ``csp-*.mcap`` files in the
+folder, earlier servers' included, are deleted while the total passes ``max_total_mb``.
+
+**Every record is accounted for**: ``records`` offered = ``messages`` written +
+``dropped`` + ``write_failed``. The file on disk is readable while the server runs and after it
+is killed (``kill -9``): the MCAP header is written at once and the chunk in progress is
+flushed every ``flush_s`` (1 s), off the request path; only the summary section at the end
+is missing then (read such a file with ``mcap.reader.NonSeekingReader``). A write error
+(a full disk: ``ENOSPC``) is logged (at most once per 10 s, with the count), the records it
+lost are counted as ``write_failed``, and the next record starts a new file. Stopping writes
+what is queued; past the stop timeout what is left is counted as ``dropped``, never lost
+silently.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import itertools
 import logging
 import os
@@ -46,8 +59,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap_protobuf.writer import Writer
+from mcap.well_known import MessageEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as McapWriter
+from mcap_protobuf.schema import register_schema
 
+from csp_core.ratelimit import RateLimitedLog
 from csp_protos.codec import pb, to_tensor
 
 __all__ = ["TOPICS", "Recorder"]
@@ -61,6 +78,36 @@ TOPICS = {
     "error": "/csp/error",
 }
 _MB = 1 << 20
+#: A refused observation larger than this is recorded as its error record only.
+MAX_REFUSED_BYTES = 1 << 20
+
+
+class _ProtoMcap:
+    """mcap-protobuf's writer (schemas registered per topic) with the MCAP writer's public
+    ``flush()``, which mcap-protobuf's ``Writer`` does not expose: finishing the chunk in
+    progress is what makes a running or killed recording readable."""
+
+    def __init__(self, fh: Any, chunk_size: int) -> None:
+        self._w = McapWriter(fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(library="csp-server")
+        self._channels: dict[str, int] = {}
+
+    def write(self, topic: str, msg: Any, t: int, seq: int = 0) -> None:
+        channel = self._channels.get(topic)
+        if channel is None:
+            schema = register_schema(self._w, type(msg))
+            channel = self._w.register_channel(topic, MessageEncoding.Protobuf, schema)
+            self._channels[topic] = channel
+        self._w.add_message(channel, log_time=t, data=msg.SerializeToString(), publish_time=t, sequence=seq)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._w.add_metadata(name, data)
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def finish(self) -> None:
+        self._w.finish()
 
 
 class Recorder:
@@ -76,6 +123,9 @@ class Recorder:
         max_file_mb: float = 256.0,
         max_total_mb: float = 4096.0,
         queue_size: int = 8192,
+        queue_mb: float = 256.0,
+        flush_s: float = 1.0,
+        opener: Any = open,
     ) -> None:
         self.dir = Path(directory)
         if not self.dir.is_dir():
@@ -88,34 +138,59 @@ class Recorder:
         self.max_file = int(max_file_mb * _MB)
         self.max_total = int(max_total_mb * _MB)
         self.queue_size = int(queue_size)
-        self._q: collections.deque[tuple[Any, ...]] = collections.deque()
+        self.queue_bytes = int(queue_mb * _MB)
+        self.flush_s = float(flush_s)
+        self._opener = opener  # how files are opened (tests: one whose writes fail like a full disk)
+        # (bytes, item); bytes counted in by the request path, out by the writer thread, so
+        # each counter has one writer and no lock is needed
+        self._q: collections.deque[tuple[int, tuple[Any, ...]]] = collections.deque()
+        self._bytes_in = 0
+        self._bytes_out = 0
         self._seq = itertools.count(1)
         self._req_seq: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
         self._stamp = time.strftime("%Y%m%d-%H%M%S")
         self._files: list[Path] = []
         self._file_no = 0
         self._fh: Any = None
-        self._writer: Writer | None = None
-        self.messages = 0
-        self.dropped = 0
+        self._writer: _ProtoMcap | None = None
+        self.records = 0  # offered by the request path
+        self.messages = 0  # written and flushed to the file
+        self._dropped_full = 0  # refused by a full queue or after close (request path)
+        self._dropped_stop = 0  # still queued when the stop timeout passed (writer thread)
+        self.write_failed = 0  # lost to a write error
+        self._unflushed = 0  # handed to the MCAP writer since the last flush
+        self._flushed_at = time.monotonic()
+        self._closed = False
+        self._fail_log = RateLimitedLog(log)
         self.deleted = 0
         self.bytes_closed = 0
         self._stop = threading.Event()
+        self._abandon = threading.Event()
         self._thread = threading.Thread(target=self._run, name="csp-recorder", daemon=True)
         self._thread.start()
 
     # -- request path (cheap: an append) -------------------------------------------------------
-    def _put(self, item: tuple[Any, ...]) -> None:
-        if len(self._q) >= self.queue_size:
-            self.dropped += 1
+    @property
+    def dropped(self) -> int:
+        return self._dropped_full + self._dropped_stop
+
+    def _put(self, item: tuple[Any, ...], nbytes: int = 0) -> None:
+        self.records += 1
+        if (
+            self._closed
+            or len(self._q) >= self.queue_size
+            or self._bytes_in - self._bytes_out + nbytes > self.queue_bytes
+        ):
+            self._dropped_full += 1
             return
-        self._q.append(item)
+        self._bytes_in += nbytes
+        self._q.append((nbytes, item))
 
     def observed(self, req: Any, msg: pb.Observation, transport: str, default_session: str = "") -> None:
         """An observation that passed validation and goes to the model as ``req``."""
         seq = next(self._seq)
         self._req_seq[req] = seq
-        self._put(("obs", seq, time.time_ns(), msg, default_session, transport))
+        self._put(("obs", seq, time.time_ns(), msg, default_session, transport), msg.ByteSize())
 
     def observed_mapping(
         self, req: Any, obs: Mapping[str, Any], session_id: str, instruction: str, transport: str
@@ -123,14 +198,20 @@ class Recorder:
         """An openpi observation (a dict of arrays): recorded as an ``Observation``."""
         seq = next(self._seq)
         self._req_seq[req] = seq
-        self._put(("map", seq, time.time_ns(), dict(obs), session_id, instruction))
+        nbytes = sum(np.asarray(v).nbytes for v in obs.values())
+        self._put(("map", seq, time.time_ns(), dict(obs), session_id, instruction), nbytes)
 
     def refused(self, msg: pb.Observation | None, err: Any, default_session: str = "") -> None:
         """An observation refused before it reached the model (``err``: a ServeError)."""
         seq = next(self._seq)
         now = time.time_ns()
         if msg is not None:
-            self._put(("obs", seq, now, msg, default_session, ""))
+            size = msg.ByteSize()
+            if size <= MAX_REFUSED_BYTES:
+                self._put(("obs", seq, now, msg, default_session, ""), size)
+            else:  # the error keeps its ids; the message itself is not kept in memory
+                ids = pb.Observation(request_id=msg.request_id, session_id=msg.session_id[:256])
+                msg = ids
         self._put(("err", seq, now, err, msg, default_session))
 
     def replied(self, req: Any, res: Any, model_version: str) -> None:
@@ -147,32 +228,86 @@ class Recorder:
     def _open(self) -> None:
         path = self.dir / f"csp-{self._stamp}-{self._file_no:04d}.mcap"
         self._file_no += 1
-        self._fh = open(path, "wb")  # noqa: SIM115 - closed in _close
-        # chunks are flushed as they fill: small enough that the file size tracks what was written
-        self._writer = Writer(self._fh, chunk_size=max(4096, min(1 << 20, self.max_file // 8)))
+        self._fh = self._opener(path, "wb")
         self._files.append(path)
+        # chunks are flushed as they fill: small enough that the file size tracks what was written
+        self._writer = _ProtoMcap(self._fh, chunk_size=max(4096, min(1 << 20, self.max_file // 8)))
         self._writer.add_metadata("csp", {**self.info, "file_index": str(self._file_no - 1)})
         if self.spec is not None:
-            now = time.time_ns()
-            self._writer.write_message(TOPICS["spec"], self.spec, log_time=now, publish_time=now)
+            self._writer.write(TOPICS["spec"], self.spec, time.time_ns())
+        self._writer.flush()  # the header is on disk at once: a new file is never 0 bytes
+        self._flushed_at = time.monotonic()
+
+    def _flush(self) -> None:
+        """Finish the chunk in progress and hand it to the OS (a killed server's file keeps it)."""
+        if self._writer is not None and self._unflushed:
+            self._writer.flush()
+            self.messages += self._unflushed
+            self._unflushed = 0
+        self._flushed_at = time.monotonic()
 
     def _close(self) -> None:
         if self._writer is not None:
-            self._writer.finish()
-            self._fh.close()
-            self.bytes_closed += self._files[-1].stat().st_size
+            writer, fh = self._writer, self._fh
             self._writer = None
             self._fh = None
+            try:
+                writer.finish()
+                fh.close()
+            except OSError as exc:
+                self._lost(exc)
+                with contextlib.suppress(OSError):
+                    fh.close()
+                return
+            self.messages += self._unflushed
+            self._unflushed = 0
+            with contextlib.suppress(OSError):
+                self.bytes_closed += self._files[-1].stat().st_size
+
+    def _lost(self, exc: OSError, also: int = 0) -> None:
+        """A write failed: what the writer held since its last flush is lost with ``also``
+        more; counted, logged (rate-limited), and the file is given up (the next record opens
+        a new one)."""
+        self.write_failed += self._unflushed + also
+        self._unflushed = 0
+        fh, self._writer, self._fh = self._fh, None, None
+        if fh is not None:
+            with contextlib.suppress(OSError):
+                fh.close()
+        self._fail_log.warning(
+            "write",
+            "recorder: writing failed in %s: %s (%d records lost so far)",
+            self.dir,
+            exc,
+            self.write_failed,
+        )
 
     def _enforce_disk(self) -> None:
-        total = sum(p.stat().st_size for p in self._files if p.exists())
-        while len(self._files) > 1 and total > self.max_total:
-            old = self._files.pop(0)
-            size = old.stat().st_size if old.exists() else 0
-            old.unlink(missing_ok=True)
+        """Delete the oldest recordings in the folder, any server's, while they pass the budget
+        (the file being written is never deleted)."""
+        current = self._files[-1] if self._writer is not None and self._files else None
+        found = []
+        for p in self.dir.glob("csp-*.mcap"):
+            with contextlib.suppress(OSError):
+                st = p.stat()
+                found.append((st.st_mtime, p.name, p, st.st_size))
+        found.sort()
+        total = sum(f[3] for f in found)
+        for _, name, path, size in found:
+            if total <= self.max_total:
+                break
+            if path == current:
+                continue
+            try:
+                path.unlink()
+            except FileNotFoundError:
+                pass
+            except OSError as exc:
+                log.warning("recorder: cannot delete %s: %s", name, exc)
+                continue
             total -= size
             self.deleted += 1
-            log.info("recorder: deleted %s (over the %d MiB budget)", old.name, self.max_total // _MB)
+            log.info("recorder: deleted %s (over the %d MiB budget)", name, self.max_total // _MB)
 
     def _message(self, item: tuple[Any, ...]) -> tuple[str, Any, int, int]:
         kind, seq, t = item[0], item[1], item[2]
@@ -223,41 +358,69 @@ class Recorder:
         return TOPICS["error"], e, seq, t
 
     def _write(self, item: tuple[Any, ...]) -> None:
-        topic, msg, seq, t = self._message(item)
-        if self._writer is None:
-            self._open()
-        assert self._writer is not None
-        self._writer.write_message(topic, msg, log_time=t, publish_time=t, sequence=seq)
-        self.messages += 1
-        if self._fh.tell() >= self.max_file:
-            self._close()
-            self._enforce_disk()
+        try:
+            topic, msg, seq, t = self._message(item)
+        except Exception:  # a bad item must not end the recording
+            self.write_failed += 1
+            log.exception("recorder: cannot write a %s record", item[0])
+            return
+        try:
+            if self._writer is None:
+                self._open()
+            assert self._writer is not None
+            self._writer.write(topic, msg, t, seq)
+            self._unflushed += 1
+            if self._fh.tell() >= self.max_file:
+                self._close()
+                self._enforce_disk()
+        except OSError as exc:
+            self._lost(exc, also=1)
 
     def _run(self) -> None:
+        self._enforce_disk()  # earlier servers' files count against the budget from the start
         try:
             self._open()
-        except Exception:
-            log.exception("recorder: cannot open a file in %s", self.dir)
+        except OSError as exc:
+            self._lost(exc)
         while True:
+            if self._abandon.is_set():  # the stop timeout passed: count, do not write, the rest
+                self._dropped_stop += len(self._q)
+                self._q.clear()
+                break
             try:
-                item = self._q.popleft()
+                nbytes, item = self._q.popleft()
             except IndexError:
                 if self._stop.is_set():
                     break
+                if self._unflushed and time.monotonic() - self._flushed_at >= self.flush_s:
+                    self._flush_safely()
                 time.sleep(0.002)
                 continue
-            try:
-                self._write(item)
-            except Exception:  # a bad item must not end the recording
-                log.exception("recorder: cannot write a %s record", item[0])
+            self._bytes_out += nbytes
+            self._write(item)
+            if self._unflushed and time.monotonic() - self._flushed_at >= self.flush_s:
+                self._flush_safely()
         self._close()
         self._enforce_disk()
 
+    def _flush_safely(self) -> None:
+        try:
+            self._flush()
+        except OSError as exc:
+            self._lost(exc)
+
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self, timeout: float = 10.0) -> None:
-        """Write what is queued, finish the file, stop the thread."""
+        """Write what is queued (for up to ``timeout``; what is left then is counted as
+        dropped), finish the file, stop the thread. Records offered afterwards are dropped."""
+        self._closed = True
         self._stop.set()
         self._thread.join(timeout)
+        if self._thread.is_alive():
+            self._abandon.set()
+            self._thread.join(timeout)
+        self._dropped_stop += len(self._q)  # appended while the writer was finishing
+        self._q.clear()
 
     @property
     def files(self) -> list[Path]:
@@ -267,8 +430,10 @@ class Recorder:
         return {
             "dir": str(self.dir),
             "files": [p.name for p in self.files],
+            "records": self.records,
             "messages": self.messages,
             "dropped": self.dropped,
+            "write_failed": self.write_failed,
             "deleted_files": self.deleted,
             "bytes": sum(p.stat().st_size for p in self.files),
         }
