@@ -443,3 +443,51 @@ def test_a_flood_of_unmatched_and_unverified_replies_is_one_log_line_per_kind(ca
     assert caplog.messages[0] == "refused a chunk for request 1000000000, which is not pending (a replay?)"
     assert caplog.messages[1] == "refused an unauthenticated reply: bad tag"
     assert caplog.messages[2].endswith("(and 49 more like it in the last 0.2 s)")
+
+
+class _RecoveringRobot(MockRobot):
+    """The mock arm, reporting an automatic recovery at chosen ticks (as PandaRobot does)."""
+
+    def __init__(self, *a, recover_at=(), fault_at=None, **kw):
+        super().__init__(*a, **kw)
+        self.recover_at = set(recover_at)
+        self.fault_at = fault_at
+        self.n = 0
+        self.stops = 0
+
+    def apply(self, action):
+        from csp_client.robots.base import RobotFault
+
+        self.n += 1
+        if self.fault_at is not None and self.n >= self.fault_at:
+            raise RobotFault("contact", "motion: contact: cartesian_reflex")
+        step = super().apply(action)
+        step.recovered = self.n in self.recover_at
+        return step
+
+
+def test_after_a_recovery_the_plan_is_dropped_and_only_a_fresh_chunk_runs():
+    """Issue 22: after a recovery that took seconds the client resumed a stale plan."""
+    mb, _link, _robot, _loop, spec = setup(steps=80)
+    robot = _RecoveringRobot(HZ, max_steps=80, tolerance=0.0, goal=(0.6, 0.1, 0.25), recover_at=(20,))
+    planned: list[bool] = []
+    loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=80),
+                       subscribers=[OnTick(lambda t: planned.append(t.planned is not None))])  # fmt: skip
+    with mb:
+        res = loop.run_episode(0)
+    assert res.steps == 80 and res.recoveries == 1 and res.fault is None
+    assert all(planned[:20]) and planned[20] is False  # the plan is gone the tick after
+    assert any(planned[21:])  # and a chunk asked for after the recovery runs again
+    assert res.as_dict()["recoveries"] == 1
+
+
+def test_a_robot_fault_ends_the_episode_with_it_and_nothing_is_applied_after():
+    mb, _link, _robot, _loop, spec = setup(steps=80)
+    robot = _RecoveringRobot(HZ, max_steps=80, tolerance=0.0, goal=(0.6, 0.1, 0.25), fault_at=15)
+    loop = ControlLoop(robot, mb, spec, LoopConfig(max_steps=80))
+    with mb:
+        res = loop.run_episode(0)
+    assert res.fault == "contact" and res.failure and "cartesian_reflex" in res.error
+    assert res.steps == 15 and robot.n == 15  # the faulted tick counts; nothing after it
+    s = summarize([res], spec).as_dict()
+    assert s["arm_faults"] == 1 and "cartesian_reflex" in s["fault"]
