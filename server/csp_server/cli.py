@@ -46,6 +46,10 @@ async def _serve(cfg: ServerConfig, as_json: bool) -> int:
     # that much to every batch under load. Process-wide, so only the server process sets it.
     if cfg.gil_switch_ms > 0:
         sys.setswitchinterval(cfg.gil_switch_ms / 1000.0)
+    # freed message buffers go back to the system, not to glibc's heap (csp_server.memory)
+    from csp_server.memory import tune_allocator
+
+    tune_allocator()
     app = ServerApp(cfg)
     recorder = None
     if cfg.record.directory:

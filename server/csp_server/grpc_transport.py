@@ -44,6 +44,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from csp_core.settings import option
 from csp_protos.codec import pb
 from csp_server.errors import ServeError
+from csp_server.memory import released_large
 from csp_server.service import PolicyService
 
 __all__ = ["GrpcOptions", "GrpcTransport"]
@@ -154,6 +155,7 @@ class _Servicer:
             )
             res = await self.service.final(req, "grpc")
         except ServeError as exc:
+            released_large(len(request))  # a large refused message's memory goes back
             await self._abort(context, exc, "grpc")
             raise  # unreachable: abort raises
         return self.service.chunk_message(res, msg)
@@ -184,6 +186,7 @@ class _Servicer:
                 async for res in self.service.results(req, "grpc_stream"):
                     out.put_nowait(pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
             except ServeError as exc:
+                released_large(len(data))
                 err = self.service.failed("grpc_stream", exc)
                 out.put_nowait(pb.StreamReply(error=self.service.error_message(err, msg, default_session)))
             finally:
