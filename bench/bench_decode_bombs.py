@@ -133,12 +133,12 @@ def _camera_robot(target: str, msg: Any, stop: threading.Event, out: list[float]
             time.sleep(0.005)
 
 
-def attack(srv: Server, bundle: str, data: bytes, n: int) -> dict[str, Any]:
+def attack(srv: Server, bundle: str, kind: str, data: bytes, n: int) -> dict[str, Any]:
     """One run: prober and camera robot running, ``n`` bombs sent at once, until all answered."""
     state, images = sample_inputs(read_manifest(bundle))
     genuine = make_observation(state, images, instruction="press the C key", image_encoding="png")
     genuine.session_id = "camera-robot"
-    bomb = make_observation(state, images, instruction="press the C key", image_encoding="png")
+    bomb = make_observation(state, images, instruction="press the C key", image_encoding=kind)
     bomb.session_id = "bomber"
     bomb.images["cam"].data = data
     target = f"127.0.0.1:{srv.grpc_port}"
@@ -204,7 +204,7 @@ def main() -> None:
         try:
             for name in args.scenarios.split(","):
                 kind, n = name.rstrip("0123456789"), int(name[len(name.rstrip("0123456789")) :] or 1)
-                runs = [attack(srv, d, bombs[kind], n) for _ in range(args.repeats)]
+                runs = [attack(srv, d, kind, bombs[kind], n) for _ in range(args.repeats)]
                 med = {
                     k: statistics.median(r[k] for r in runs) for k in runs[0] if isinstance(runs[0][k], float)
                 }
