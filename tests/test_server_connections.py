@@ -177,6 +177,10 @@ def test_http_probes_answer_head_and_a_huge_header_gets_431(bundle):
         assert http.head("/readyz").status_code == 200
         big = http.get("/livez", headers={"X-Big": "a" * (1 << 20)})
         assert big.status_code == 431
+        bad = socket.create_connection(hostport(srv.endpoints["http"]), timeout=5)
+        bad.sendall(b"NOT HTTP\r\n\r\n")  # malformed, not too large: still a 400
+        assert bad.recv(100).startswith(b"HTTP/1.1 400")
+        bad.close()
         # Location is relative: an attacker's Host header does not end up in it
         r = http.get("/metrics/", headers={"Host": "evil.example"}, follow_redirects=False)
         assert r.status_code == 307 and r.headers["location"] == "/metrics"

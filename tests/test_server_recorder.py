@@ -173,3 +173,16 @@ def test_the_disk_budget_counts_earlier_servers_files(tmp_path):
     assert not old[0].exists() and not old[1].exists()  # the oldest went first
     assert any(p not in old for p in left)  # this server's own file is kept
     assert (tmp_path / "notes.txt").exists()
+
+
+def test_the_file_being_written_is_never_deleted_for_the_budget(tmp_path):
+    # another server in the same folder writes a newer file that alone fills the budget
+    other = tmp_path / "csp-29990101-000000-0000.mcap"
+    other.write_bytes(b"\0" * (2 << 20))
+    os.utime(other, (4_000_000_000, 4_000_000_000))
+    rec = Recorder(tmp_path, max_file_mb=1, max_total_mb=2, flush_s=0.0)
+    for i in range(5):
+        rec.observed(_Req(), obs(i), "grpc")
+    rec.close()
+    mine = [p for p in tmp_path.glob("csp-*.mcap") if p != other]
+    assert len(mine) == 1 and count_messages(mine[0], TOPICS["observation"]) == 5

@@ -284,8 +284,8 @@ class Recorder:
 
     def _enforce_disk(self) -> None:
         """Delete the oldest recordings in the folder, any server's, while they pass the budget
-        (the file being written is never deleted)."""
-        current = self._files[-1] if self._writer is not None and self._files else None
+        (this recorder's newest file, being written or just finished, is never deleted)."""
+        current = self._files[-1] if self._files else None
         found = []
         for p in self.dir.glob("csp-*.mcap"):
             with contextlib.suppress(OSError):
