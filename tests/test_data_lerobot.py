@@ -486,3 +486,20 @@ def test_per_frame_groups_are_declared_not_guessed_from_the_first_demo(tmp_path)
     with pytest.raises(DatasetError, match=r"client/chunk_start_tick has 2 rows, not one per frame \(9\)"):
         guess.add(**kw, groups={"client": client})
     guess.abort()
+
+
+def test_actions_and_states_keep_their_own_stored_dtypes(tmp_path):
+    """float32 actions beside float64 states: each converts with its own dtype, both ways."""
+    src = tmp_path / "mixed.hdf5"
+    with DatasetFile(write_hdf5(src, episodes=1, t=5, cameras=())) as f:
+        assert f.stored_dtype("demo_0", "states") == np.float64
+    with h5py.File(src, "a") as f:
+        a = f["data/demo_0/actions"][()]
+        del f["data/demo_0/actions"]
+        f["data/demo_0/actions"] = a.astype(np.float32)
+    hdf5_to_lerobot([src], tmp_path / "v3")
+    feats = LeRobotDataset(tmp_path / "v3").features
+    assert feats["action"]["dtype"] == "float32" and feats["sim.state"]["dtype"] == "float64"
+    lerobot_to_hdf5(tmp_path / "v3", tmp_path / "back.hdf5")
+    with h5py.File(tmp_path / "back.hdf5") as f:
+        assert f["data/demo_0/actions"].dtype == np.float32 and f["data/demo_0/states"].dtype == np.float64
