@@ -144,7 +144,8 @@ def test_openpi_answers_hostile_frames_with_error_frames(server, bundle):
     values = st.recursive(
         st.none()
         | st.booleans()
-        | st.integers()
+        # msgpack's integer range: a wider one fails in the test's own packb, not in the server
+        | st.integers(-(2**63), 2**64 - 1)
         | st.floats()
         | st.text(max_size=10)
         | st.binary(max_size=10),
