@@ -22,6 +22,7 @@ from csp_core.bundle import (
     MAX_MANIFEST_BYTES,
     BundleError,
     Manifest,
+    check_graph_shapes,
     load_language_table,
     load_text_encoder,
     read_manifest,
@@ -240,3 +241,51 @@ def test_resolve_inside_follows_symlinks_and_loops(tmp_path):
         resolve_inside(tmp_path / "root", "out/elsewhere", "f")
     with pytest.raises(UnsafePathError):
         resolve_inside(tmp_path / "root", "loop/x", "f")
+
+
+def _tiny_graph(path: Path, a: int) -> None:
+    """A fused graph whose declared ``actions`` output is (B, 16, a)."""
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper
+
+    zeros = helper.make_tensor("z", TensorProto.FLOAT, [1, 16, a], [0.0] * (16 * a))
+    graph = helper.make_graph(
+        [helper.make_node("Constant", [], ["actions"], value=zeros)],
+        "tiny",
+        [
+            helper.make_tensor_value_info("obs.robot0_eef_pos", TensorProto.FLOAT, ["B", 3]),
+            helper.make_tensor_value_info("lang", TensorProto.FLOAT, ["B", 4]),
+        ],
+        [helper.make_tensor_value_info("actions", TensorProto.FLOAT, ["B", 16, a])],
+    )
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+
+
+@pytest.mark.parametrize(("graph_a", "ok"), [(7, True), (9, False), (5, False)])
+def test_graph_shapes_declared_by_onnxruntime_must_match_the_manifest(tmp_path, graph_a, ok):
+    ort = pytest.importorskip("onnxruntime")
+    _tiny_graph(tmp_path / "policy.onnx", graph_a)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), opts, providers=["CPUExecutionProvider"])
+    declared = {a.name: a.shape for a in (*sess.get_inputs(), *sess.get_outputs())}
+    assert declared["actions"][1:] == [16, graph_a]  # onnxruntime's view of the graph
+    if ok:
+        check_graph_shapes(_manifest(), "fused", declared)
+    else:
+        with pytest.raises(
+            BundleError, match=rf"'fused' declares actions as \[1, 16, {graph_a}\].*\['B', 16, 7\]"
+        ):
+            check_graph_shapes(_manifest(), "fused", declared)
+
+
+def test_graph_shape_ranks_and_observation_dims_are_compared():
+    m = _manifest()
+    check_graph_shapes(m, "fused", {"obs.robot0_eef_pos": [None, 3], "other": [5]})  # unknown names ignored
+    with pytest.raises(BundleError, match=r"obs\.robot0_eef_pos as \[1, 4\]"):
+        check_graph_shapes(m, "fused", {"obs.robot0_eef_pos": [1, 4]})
+    with pytest.raises(BundleError, match=r"coeff_low as \['B', 4\]"):
+        check_graph_shapes(m, "low", {"coeff_low": ["B", 4]})  # rank 2 for (B, split, S)
+    check_graph_shapes(m, "low", {"coeff_low": ["B", 4, 6], "gripper": ["B", 16, 1]})
+    with pytest.raises(BundleError, match=r"lang as \['B', 8\]"):
+        check_graph_shapes(m, "high", {"lang": ["B", 8]})

@@ -39,6 +39,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -79,6 +80,7 @@ __all__ = [
     "BundleError",
     "Manifest",
     "bundle_path",
+    "check_graph_shapes",
     "load_language_table",
     "load_text_encoder",
     "read_manifest",
@@ -316,6 +318,46 @@ def read_manifest(bundle_dir: str | os.PathLike[str]) -> Manifest:
             if not bundle_path(root, m.language[key], f"language.{key}").is_file():
                 raise BundleError(f"{root}: language.{key} {m.language[key]!r} is missing")
     return m
+
+
+def check_graph_shapes(
+    manifest: Manifest,
+    role: str,
+    declared: Mapping[str, Sequence[int | str | None]],
+    where: str = "bundle",
+) -> None:
+    """The dimensions a graph fixes must be the manifest's (names and layouts: module doc).
+
+    ``declared`` maps a graph input or output name to its declared shape, as onnxruntime
+    reports it (``NodeArg.shape``: ints for fixed dims, strings or None for symbolic ones).
+    The batch dim and symbolic dims are not compared; a fixed dim that differs, or a rank
+    that differs, is a :class:`BundleError`: a manifest that claims ``action_dim`` 1024
+    for a graph that returns 7 is refused at load, not at the first decode.
+    """
+    k, s = manifest.chunk, len(manifest.spectral_dims)
+    want: dict[str, tuple[int | None, ...]] = {f"obs.{o.key}": (None, *o.shape) for o in manifest.observation}
+    if "dim" in manifest.language:
+        want["lang"] = (None, int(manifest.language["dim"]))
+    if role.startswith("fused"):
+        want["actions"] = (None, k, manifest.action_dim)
+    if manifest.split is not None:
+        want["coeff_low"] = (None, manifest.split, s)
+        want["coeff_high"] = (None, k - manifest.split, s)
+    want["gripper"] = (None, k, len(manifest.gripper_dims))
+    for name, shape in declared.items():
+        expect = want.get(name)
+        if expect is None:
+            continue
+        dims = list(shape)
+        bad = len(dims) != len(expect) or any(
+            e is not None and isinstance(d, int) and not isinstance(d, bool) and d != e
+            for d, e in zip(dims, expect, strict=False)
+        )
+        if bad:
+            shown = ["B" if e is None else e for e in expect]
+            raise BundleError(
+                f"{where}: graph {role!r} declares {name} as {dims[:8]}, the manifest says {shown}"
+            )
 
 
 def _npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
