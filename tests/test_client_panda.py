@@ -141,7 +141,7 @@ def test_a_reflex_read_at_the_next_reset_is_a_fault_not_a_recovery():
             (0.0, -0.785, 0.0, -2.356, 0.0, 0.2, 0.785),
             r"joint 6 is 0\.2 rad, outside the Panda and FR3 limits",
         ),
-        ((0.0,) * 6, "must be 7 joint angles"),
+        ((0.0,) * 6, "must be 7 (comma-separated )?joint angles"),
     ],
 )
 def test_a_bad_home_pose_is_refused_before_any_motion(home, match):

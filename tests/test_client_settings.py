@@ -130,7 +130,7 @@ def test_client_flags_build_the_nested_options_without_copying():
     assert opts.safety.to_config() == SafetyConfig()  # one set of defaults for the filter too
     argv = ["--robot", "panda", "--server", "grpc://a:1,grpc://b:2", "--max-steps", "30", "--link-timeout-ms",
             "400", "--watchdog-ms", "100", "--max-lin-speed", "0.1", "--workspace", "0,0,0,1,1,1",
-            "--inject-latency-ms", "20", "--threshold", "4", "--home", "0,0,0,0,0,0,0",
+            "--inject-latency-ms", "20", "--threshold", "4", "--home", "0,-0.785,0,-2.356,0,1.571,0.785",
             "--max-stop-distance", "0.05", "--dynamics-factor", "0.3", "--zenoh-prefix", "fleet/a",
             "--first-chunk-timeout", "2"]  # fmt: skip
     opts = _options(build_parser().parse_args(argv))
@@ -139,7 +139,11 @@ def test_client_flags_build_the_nested_options_without_copying():
     assert opts.loop.first_chunk_timeout_s == 2.0
     assert opts.safety == SafetyLimits(max_lin_speed=0.1, workspace=((0, 0, 0), (1, 1, 1)), watchdog_s=0.1)
     assert opts.faults == FaultOptions(latency_s=0.02)
-    assert (opts.home_q, opts.max_stop_distance, opts.dynamics_factor) == ((0.0,) * 7, 0.05, 0.3)
+    assert (opts.home_q, opts.max_stop_distance, opts.dynamics_factor) == (
+        (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
+        0.05,
+        0.3,
+    )
     assert opts.zenoh_prefix == "fleet/a"
     cfg = opts.safety.to_config(((0.2, 0.2, 0.2), (0.4, 0.4, 0.4)))
     assert cfg.workspace_low == (0, 0, 0)  # the flag's box, not the robot's

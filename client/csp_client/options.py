@@ -93,7 +93,7 @@ def parse_home(text: str) -> tuple[float, ...]:
     except ValueError:
         q = ()
     if len(q) != 7:
-        raise ValueError("must be 7 joint angles in radians, comma-separated")
+        raise ValueError("must be 7 comma-separated joint angles (radians)")
     return check_home(q)
 
 
