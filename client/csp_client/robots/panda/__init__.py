@@ -5,8 +5,10 @@ so the client installs and runs without either:
 
 ==========================  ==========================================================
 ``common``                  state, the backend interface, limits, gripper types, math
+``joints``                  joint limits (Panda, FR3) and the home pose check
+``arm_errors``              what an error of the arm means: a sticky fault or a recovery
 ``gripper``                 the gripper off the control thread (thread or process)
-``franky_backend``          :class:`FrankyBackend`: franky-control >= 1.1 (FR3; Panda wheels)
+``franky_backend``          :class:`FrankyBackend`: franky-control >= 1.1.4 (FR3; Panda wheels)
 ``panda_py_backend``        :class:`PandaPyBackend`: panda-python (Panda, libfranka 0.9.2)
 ``fake``                    :class:`FakePandaBackend`: library-free dry runs
 ``robot``                   :class:`PandaRobot` and :func:`make_backend`

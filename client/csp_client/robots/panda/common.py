@@ -1,7 +1,8 @@
 """What every Franka backend shares: state, the backend interface, limits, gripper types, math.
 
-This module imports nothing from its sibling modules, and they import only from it (never
-from the package ``__init__`` or from :mod:`.robot`). That is what keeps the package free of
+This module imports nothing from its sibling modules but :mod:`.joints` (the joint limits,
+which import nothing), and they import only from these two (never from the package
+``__init__`` or from :mod:`.robot`). That is what keeps the package free of
 import cycles: :mod:`.robot` builds backends, the backends need :class:`PandaState` and the
 quaternion helpers, so those live here rather than next to :class:`~.robot.PandaRobot`.
 """
