@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -72,8 +73,22 @@ def _check_task(task: str, variant: str | None) -> None:
         raise cli.UsageError(f"unknown variant {variant!r} for task {task}; choose from {choices}")
 
 
+def _resume_command(args: argparse.Namespace, out: Path) -> str:
+    """The command that continues this recording (the settings a resume must repeat)."""
+    words = ["csp-sim", "record", "--task", args.task]
+    if args.variant is not None:
+        words += ["--variant", args.variant]
+    words += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--noise", args.noise]
+    words += ["--out", str(out), "--format", args.format]
+    if args.cameras:
+        words += ["--cameras", args.cameras, "--image-size", str(args.image_size)]
+    if args.workers > 1:
+        words += ["--workers", str(args.workers)]
+    return shlex.join([*words, "--resume"])
+
+
 def cmd_record(args: argparse.Namespace) -> int:
-    from csp_sim.record import record_dataset
+    from csp_sim.record import RecordError, RecordUsageError, record_dataset
 
     _check_task(args.task, args.variant)
     out = _writable_out(args.out, "--out")
@@ -102,10 +117,24 @@ def cmd_record(args: argparse.Namespace) -> int:
             workers=args.workers,
             on_episode=tick,
             format=args.format,
+            resume=args.resume,
         )
+    except RecordUsageError as exc:
+        raise cli.UsageError(str(exc)) from None
+    except RecordError as exc:
+        raise cli.CliError(str(exc)) from None
     finally:
         bar.close()
     s = summary.to_json()
+    if summary.interrupted:
+        kept = f"{summary.episodes_kept} demo(s) written to {out}" if summary.episodes_kept else "no demo yet"
+        print(
+            f"interrupted after {summary.episodes_attempted}/{summary.episodes_requested} episodes: {kept};"
+            f" continue with: {_resume_command(args, out)}",
+            file=sys.stderr,
+        )
+        cli.emit(s, args.json)
+        return 130
     if args.rerun is not None:  # the demos as recorded: actions, observations, camera frames
         try:
             from csp_data.view import default_target, view
@@ -261,6 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ADDR|FILE.rrd",
         help="show the recorded demos in Rerun: a viewer (no value; without a display NAME.rrd),"
         " an address, or a .rrd file",
+    )
+    r.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted recording of --out (its OUT.journal) with the same settings",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     cli.add_common_flags(r)
