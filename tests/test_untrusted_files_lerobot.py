@@ -250,3 +250,40 @@ def test_our_writer_output_still_reads_and_converts_back(victim, tmp_path):
     assert out["episodes"] == 2
     with h5py.File(tmp_path / "back.hdf5") as f:
         assert f["data/demo_0/actions"].shape == (6, 7)
+
+
+# -- dtypes and shapes named by the metadata --------------------------------------------------
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"dtype": "U1000000000"}, r"features\.action\.dtype' is 'U1000000000'; expected a number type"),
+        ({"dtype": "object"}, r"features\.action\.dtype' is 'object'"),
+        ({"shape": [0]}, r"features\.action\.shape' must be a list of positive integers"),
+        ({"shape": [1 << 14, 1 << 14]}, r"with at most 67108864 elements, got '\[16384, 16384\]'"),
+        ({"shape": "7"}, r"features\.action\.shape' must be a list"),
+    ],
+)
+def test_feature_dtypes_and_shapes_in_info_json_are_checked_on_open(victim, change, match):
+    p = victim / "meta/info.json"
+    info = json.loads(p.read_text())
+    info["features"]["action"].update(change)
+    p.write_text(json.dumps(info))
+    with pytest.raises(LeRobotFormatError, match=match):
+        LeRobotDataset(victim)
+
+
+def test_a_string_dtype_in_csp_json_never_becomes_an_allocation(victim):
+    """``meta/csp.json`` maps a column back to an HDF5 dtype; ``U1000000000`` would make
+    ``astype`` allocate 4 GB per value."""
+    p = victim / "meta/csp.json"
+    meta = json.loads(p.read_text())
+    meta["features"]["action"]["dtype"] = "U1000000000"
+    p.write_text(json.dumps(meta))
+    with pytest.raises(
+        LeRobotFormatError, match=r"features\.action: dtype 'U1000000000' is not a number type"
+    ):
+        LeRobotDemoFile(victim).load("demo_0")
+    meta["features"]["action"].update(dtype="float64", shape=[8])
+    p.write_text(json.dumps(meta))
+    with pytest.raises(LeRobotFormatError, match=r"features\.action: shape \[8\] does not fit the column"):
+        LeRobotDemoFile(victim).load("demo_0")

@@ -55,6 +55,7 @@ from csp_core.dataset import (
 )
 from csp_core.formats.lerobot import (
     INFO_PATH,
+    NUMERIC_DTYPES,
     LeRobotDataset,
     LeRobotFormatError,
     LeRobotWriter,
@@ -457,10 +458,26 @@ class LeRobotDemoFile:
         return int(self.ds.features["action"]["shape"][0])
 
     def _restore(self, feature: str, arr: np.ndarray) -> np.ndarray:
+        """A column back to its HDF5 shape and dtype, as ``meta/csp.json`` records them; that
+        file is content too, so the dtype must be a number type (never ``"U1000000000"``)
+        and the shape must hold exactly the column's values."""
         m = self.map[feature]
+        where = f"{self.path / CSP_META_PATH}: features.{feature}"
         t = arr.shape[0]
-        out = arr.reshape(t, *m["shape"]) if self.ds.features[feature]["dtype"] != "video" else arr
-        return out.astype(m["dtype"], copy=False) if "dtype" in m else out
+        if self.ds.features[feature]["dtype"] == "video":
+            out = arr
+        else:
+            try:
+                out = arr.reshape(t, *(int(d) for d in m["shape"]))
+            except (TypeError, ValueError):
+                raise LeRobotFormatError(
+                    f"{where}: shape {m['shape']!r} does not fit the column ({arr.shape})"
+                ) from None
+        if "dtype" not in m:
+            return out
+        if m["dtype"] not in NUMERIC_DTYPES:
+            raise LeRobotFormatError(f"{where}: dtype {str(m['dtype'])[:40]!r} is not a number type")
+        return out.astype(m["dtype"], copy=False)
 
     def load(self, name: str, obs_keys: Sequence[str] | None = None, *, require_states: bool = False) -> Demo:
         i = self._index(name)

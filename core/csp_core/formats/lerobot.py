@@ -107,6 +107,37 @@ _MB = 1024**2
 _TEMPLATE_TOKEN = re.compile(r"\{([a-z_]+)(?::(0?[1-9]?d))?\}")
 
 
+#: Feature dtypes a reader converts columns to: LeRobot's numeric ones and its non-array kinds.
+#: Anything else (``"U1000000000"``, ``"V…"``, object) would make ``astype`` the allocation.
+NUMERIC_DTYPES = frozenset(
+    {"bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64"}
+    | {"float16", "float32", "float64"}
+)
+OTHER_DTYPES = frozenset(["video", "image", "string", "language"])
+#: Elements of one feature per frame (a 4096 x 4096 x 3 camera fits).
+MAX_FEATURE_ELEMENTS = 1 << 26
+
+
+def _check_feature(name: str, ft: Mapping[str, Any], where: Path) -> None:
+    """A feature's dtype is a known one and its shape positive ints of bounded product."""
+    dtype, shape = ft["dtype"], ft["shape"]
+    if not isinstance(dtype, str) or dtype not in NUMERIC_DTYPES | OTHER_DTYPES:
+        raise LeRobotFormatError(
+            f"{where}: field 'features.{name}.dtype' is {_short(str(dtype))}; expected a number type"
+            f" ({', '.join(sorted(NUMERIC_DTYPES))}) or one of {', '.join(sorted(OTHER_DTYPES))}"
+        )
+    if (
+        not isinstance(shape, list)
+        or not shape
+        or any(isinstance(d, bool) or not isinstance(d, int) or d < 1 for d in shape)
+        or math.prod(shape) > MAX_FEATURE_ELEMENTS
+    ):
+        raise LeRobotFormatError(
+            f"{where}: field 'features.{name}.shape' must be a list of positive integers with at most"
+            f" {MAX_FEATURE_ELEMENTS} elements, got {_short(str(shape))}"
+        )
+
+
 def _short(text: str, n: int = 120) -> str:
     """A file's string for an error message, cut: a hostile value is never echoed whole."""
     return repr(text) if len(text) <= n else repr(text[:n]) + f"... ({len(text)} characters)"
@@ -746,6 +777,7 @@ class LeRobotDataset:
         for name, ft in self.features.items():
             if not isinstance(ft, dict) or "dtype" not in ft or "shape" not in ft:
                 raise LeRobotFormatError(f"{info_path}: field 'features.{name}' needs 'dtype' and 'shape'")
+            _check_feature(name, ft, info_path)
         for name in DEFAULT_FEATURES:
             if name not in self.features:
                 raise LeRobotFormatError(f"{info_path}: field 'features.{name}' is missing")
