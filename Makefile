@@ -97,3 +97,20 @@ paper-table: $(STAMP)
 
 clean:
 	rm -rf $(VENV) demo_out demo_vision_out .pytest_cache .ruff_cache
+
+# Containers (docker/README.md). docker-up: the CPU server + Zenoh router on demo_out/bundle
+# (`make demo`; CSP_BUNDLE_DIR=/abs/path for another). docker-down: everything the project
+# started, the exited sim client too. docker-test: opt-in, never part of `make test` or CI: it
+# installs what is missing (root, Debian), builds the images and runs the stack for real.
+.PHONY: docker-up docker-down docker-test
+docker-up:
+	@test -f "$${CSP_BUNDLE_DIR:-$(DEMO)/bundle}/manifest.json" || { \
+		echo "error: no bundle at $${CSP_BUNDLE_DIR:-$(DEMO)/bundle} (no manifest.json): run 'make demo'," \
+		     "or csp-export --checkpoint CKPT --out DIR and CSP_BUNDLE_DIR=/abs/DIR" >&2; exit 1; }
+	docker compose up -d --wait
+
+docker-down:
+	docker compose --profile '*' down
+
+docker-test: $(STAMP)
+	$(PY) tools/docker_test.py $(DOCKER_TEST_ARGS)

@@ -1,4 +1,3 @@
-# syntax=docker/dockerfile:1
 # csp-server on CPU: onnxruntime, gRPC, Zenoh, HTTP; no torch, no mujoco. With the Triton client
 # (extra "triton") the same image is the fleet's gateway: CSP_SERVER_ENGINE=triton://HOST:8001.
 # Build from the repository root:  docker build -f docker/Dockerfile -t csp-server .
@@ -20,10 +19,17 @@ COPY server/ server/
 COPY client/ client/
 COPY sim_robot/ sim_robot/
 COPY training/ training/
-RUN python -m venv /opt/venv \
+COPY data/ data/
+# pip's index and CA come from build secrets, never from the image (docker/README.md, "Builds behind a
+# proxy or a mirror"): pip_conf, a pip.conf (index-url, extra-index-url, trusted-host), and pip_ca,
+# a PEM bundle. Absent secrets are simply not mounted.
+RUN --mount=type=secret,id=pip_conf --mount=type=secret,id=pip_ca \
+    if [ -s /run/secrets/pip_conf ]; then export PIP_CONFIG_FILE=/run/secrets/pip_conf; fi \
+ && if [ -s /run/secrets/pip_ca ]; then export PIP_CERT=/run/secrets/pip_ca; fi \
+ && python -m venv /opt/venv \
  && /opt/venv/bin/pip install --upgrade pip \
  && /opt/venv/bin/pip install -c constraints/dev.txt ".[server,triton]" \
- && /opt/venv/bin/python -c "import csp_protos.v1.policy_pb2_grpc, csp_server.app, csp_server.triton.backend, onnxruntime, tritonclient.grpc" \
+ && /opt/venv/bin/python -c "import csp_protos.v1.policy_pb2_grpc, csp_data.cli, csp_server.app, csp_server.triton.backend, onnxruntime, tritonclient.grpc" \
  && ! /opt/venv/bin/python -c "import torch" 2>/dev/null
 
 FROM python:3.11-slim

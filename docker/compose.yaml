@@ -1,21 +1,27 @@
-# csp stack: the policy server, a Zenoh router in front of it, the sim robot client, and a
-# fleet (NVIDIA Triton computing, csp-server as the robots' gateway).
+# csp on one CPU host: the policy server, the Zenoh router in front of it (the robots' entry
+# point), and the sim robot client. From the repository root (the root compose.yaml includes
+# this file and names the project `csp`):
 #
-#   docker compose up server                        # CPU server (from the repository root too:
-#                                                   #  the root compose.yaml includes this file)
-#   docker compose --profile sim up                 # server + Zenoh router + sim client
-#   docker compose --profile gpu up                 # the onnxruntime-gpu server (+ nothing else)
-#   docker compose --profile fleet up               # Triton on the GPU + gateway + Zenoh router
+#   docker compose up server            # the server alone
+#   docker compose up -d --wait         # server + Zenoh router  (make docker-up)
+#   docker compose --profile sim up     # + the sim client: one peg_insert episode, its video in
+#                                       #   demo_out/compose, owned by the checkout's owner
+#   docker compose down                 # stops and removes everything `up` started
+#   docker compose --profile '*' down   # also the exited sim client's container (make docker-down)
 #
-# Every service has a profile, and each profile runs one server, so the host ports never clash:
-# `docker compose up server` still works without --profile (a service named on the command line
-# enables its profile). The bundle directory (what csp-export wrote) is mounted read-only at
-# /bundle: CSP_BUNDLE_DIR (default demo_out/bundle, what `make demo` writes). The fleet's Triton
-# serves CSP_TRITON_REPO (default demo_out/triton), written from the same bundle with
-#   csp-triton repo --bundle demo_out/bundle --out demo_out/triton
-# Server ports are published on the host's loopback only; the Zenoh router, the robots' entry
-# point, on CSP_ROUTER_ADDR (default all interfaces). Before exposing anything, set a token:
-# CSP_TOKEN_FILE and the commented `secrets` lines. Paths here are relative to this file.
+# Only the one-shot sim client has a profile: every service that keeps running has none, so a
+# plain `down` stops them all. The GPU server and the fleet (Triton + gateway) are separate
+# projects with their own files (compose.gpu.yaml, compose.fleet.yaml), so no profile can put
+# two servers on the same host ports.
+#
+# The bundle (what csp-export wrote) is mounted read-only at /bundle from CSP_BUNDLE_DIR
+# (default demo_out/bundle, what `make demo` writes; an absolute path, or relative to docker/).
+# A missing folder is refused before anything starts (nothing is created on the host); a folder
+# without manifest.json is refused by bundle-check, which says how to make one, and the server
+# is not started. Host ports come from CSP_*_PORT (defaults below); the server's ports and the
+# router are published on the host's loopback only: set CSP_ROUTER_ADDR=0.0.0.0 for robots on
+# the network, after setting a token (CSP_SERVER_TOKEN_FILE and the commented `secrets` lines).
+# Image builds take pip's index and CA from build secrets (CSP_PIP_CONF, CSP_PIP_CA; README).
 name: csp
 
 x-server-env: &server-env
@@ -24,22 +30,29 @@ x-server-env: &server-env
   CSP_SERVER_MAX_WAIT_MS: "1.0"
   # CSP_SERVER_TOKEN_FILE: /run/secrets/csp_token
 
+x-build-secrets: &build-secrets [pip_conf, pip_ca]
+
+x-bundle: &bundle
+  type: bind
+  source: ${CSP_BUNDLE_DIR:-../demo_out/bundle}
+  target: /bundle
+  read_only: true
+  bind:
+    create_host_path: false # a missing bundle is an error, never an empty root-owned folder
+
 x-server: &server
   environment: *server-env
   # The image's user is 10001:10001. Compose mounts a file secret as the host file is (owner,
   # mode 0600): set CSP_UID/CSP_GID to its owner (`id -u`, `id -g`) so the server can read it.
   user: "${CSP_UID:-10001}:${CSP_GID:-10001}"
   volumes:
-    - type: bind
-      source: ${CSP_BUNDLE_DIR:-../demo_out/bundle}
-      target: /bundle
-      read_only: true
+    - *bundle
   # secrets: [csp_token]
   ports:
-    - "127.0.0.1:50051:50051" # gRPC  csp.v1.PolicyService + grpc.health.v1
-    - "127.0.0.1:8000:8000" # HTTP  /livez /readyz /healthz /metrics /v1/spec
-    - "127.0.0.1:8001:8001" # openpi-compatible WebSocket
-    - "127.0.0.1:7447:7447" # Zenoh (tcp)
+    - "127.0.0.1:${CSP_GRPC_PORT:-50051}:50051" # gRPC  csp.v1.PolicyService + grpc.health.v1
+    - "127.0.0.1:${CSP_HTTP_PORT:-8000}:8000" # HTTP  /livez /readyz /healthz /metrics /v1/spec
+    - "127.0.0.1:${CSP_OPENPI_PORT:-8001}:8001" # openpi-compatible WebSocket
+    - "127.0.0.1:${CSP_ZENOH_PORT:-7447}:7447" # Zenoh (tcp)
   healthcheck:
     # straight to the server's own HTTP port (CSP_SERVER_HTTP), never through an http_proxy
     test:
@@ -53,37 +66,41 @@ x-server: &server
     start_period: 60s
   stop_signal: SIGTERM
   stop_grace_period: 20s
-  restart: unless-stopped
-
-x-gpu: &gpu
-  deploy:
-    resources:
-      reservations:
-        devices:
-          - driver: nvidia
-            count: 1
-            capabilities: [gpu]
+  # restarted after a crash, a bounded number of times: a bundle that fails to load stops
+  # instead of looping forever
+  restart: ${CSP_RESTART:-on-failure:5}
+  depends_on:
+    bundle-check:
+      condition: service_completed_successfully
 
 services:
-  server:
-    <<: *server
-    profiles: [cpu, sim, router]
-    build:
+  bundle-check:
+    # Runs before the server and exits: no manifest.json under /bundle is refused at once, with
+    # how to make a bundle, and the server is not started (no restart loop).
+    build: &server-build
       context: ..
       dockerfile: docker/Dockerfile
-    image: causal-spectral-policy/server:latest
+      secrets: *build-secrets
+    image: &server-image ${CSP_IMAGE_REPO:-causal-spectral-policy}/server:${CSP_IMAGE_TAG:-latest}
+    user: "${CSP_UID:-10001}:${CSP_GID:-10001}"
+    entrypoint:
+      - python
+      - -c
+      - "import pathlib, sys; sys.exit(0 if pathlib.Path('/bundle/manifest.json').is_file() else 'error: no policy bundle: the folder mounted at /bundle (CSP_BUNDLE_DIR, default demo_out/bundle) has no manifest.json. Make one with `make demo` (writes demo_out/bundle), or `csp-export --checkpoint CKPT --out DIR` and set CSP_BUNDLE_DIR to DIR (an absolute path).')"
+    volumes:
+      - *bundle
+    restart: "no"
 
-  server-gpu:
-    <<: [*server, *gpu]
-    profiles: [gpu]
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile.gpu
-    image: causal-spectral-policy/server-gpu:latest
+  server:
+    <<: *server
+    build: *server-build
+    image: *server-image
 
   zenoh-router:
-    # Robots on the network connect here (host port 7448); the router connects to the server.
-    image: eclipse/zenoh:1.10.2
+    # Robots connect here (host port CSP_ROUTER_PORT, default 7448); the router connects to the
+    # server. CSP_ZENOH_IMAGE: the image (where eclipse/zenoh cannot be pulled, the stand-in
+    # docker/zenohd/Dockerfile takes the same flags).
+    image: ${CSP_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
     # docker/zenoh-router.json5 (listen, no multicast scouting; how to turn on TLS); -e: the backend
     command: ["-c", "/etc/zenoh/router.json5", "-e", "tcp/server:7447", "--no-multicast-scouting"]
     volumes:
@@ -91,12 +108,14 @@ services:
         source: ${CSP_ROUTER_CONFIG:-./zenoh-router.json5}
         target: /etc/zenoh/router.json5
         read_only: true
+        bind:
+          create_host_path: false
     ports:
-      - "${CSP_ROUTER_ADDR:-0.0.0.0}:7448:7447"
+      - "${CSP_ROUTER_ADDR:-127.0.0.1}:${CSP_ROUTER_PORT:-7448}:7447"
     depends_on:
       server:
         condition: service_healthy
-    profiles: [sim, router]
+    stop_grace_period: 10s
     restart: unless-stopped
 
   sim-client:
@@ -104,8 +123,20 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile.client
-    image: causal-spectral-policy/client:latest
-    user: "${CSP_UID:-10001}:${CSP_GID:-10001}"
+      secrets: *build-secrets
+    image: ${CSP_IMAGE_REPO:-causal-spectral-policy}/client:${CSP_IMAGE_TAG:-latest}
+    # Starts as root only so that csp-run-as-owner (docker/run-as-owner.sh) can make the output
+    # folder CSP_CLIENT_ROOT/CSP_CLIENT_OUT as the owner of CSP_CLIENT_ROOT (the checkout by
+    # default; CSP_UID/CSP_GID when set) and run csp-client as that owner: the videos belong to
+    # whoever cloned the repository, and no root-owned folder is left behind.
+    user: "0:0"
+    cap_drop: [ALL]
+    cap_add: [SETUID, SETGID] # to drop to the owner, nothing else
+    security_opt: ["no-new-privileges:true"]
+    environment:
+      CSP_UID: ${CSP_UID:-}
+      CSP_GID: ${CSP_GID:-}
+    entrypoint: [csp-run-as-owner, /out, "${CSP_CLIENT_OUT:-demo_out/compose}", csp-client]
     command:
       - --robot
       - sim
@@ -116,89 +147,23 @@ services:
       - --episodes
       - "1"
       - --video
-      - /data/episode-{episode}.mp4
+      - episode-{episode}.mp4
     volumes:
       - type: bind
-        source: ${CSP_CLIENT_OUT:-../demo_out/compose}
-        target: /data
+        source: ${CSP_CLIENT_ROOT:-..}
+        target: /out
         bind:
-          create_host_path: true
+          create_host_path: false
     depends_on:
       server:
         condition: service_healthy
+    restart: "no"
 
-  # -- fleet: NVIDIA Triton computes, csp-server is the robots' gateway ------------------------
-  triton:
-    <<: *gpu
-    profiles: [fleet]
-    # any release with the ONNX Runtime backend; the repository is the `onnxruntime` kind
-    image: nvcr.io/nvidia/tritonserver:${CSP_TRITON_TAG:-25.08-py3}
-    command:
-      - tritonserver
-      - --model-repository=/models
-      - --model-control-mode=poll # a new version written into the repository is loaded
-      - --repository-poll-secs=10
-      - --grpc-port=8001
-      - --http-port=8000
-      - --metrics-port=8002
-      - --exit-timeout-secs=20
-    volumes:
-      - type: bind
-        source: ${CSP_TRITON_REPO:-../demo_out/triton}
-        target: /models
-        read_only: true
-    shm_size: 1gb
-    ulimits:
-      memlock: -1
-      stack: 67108864
-    ports:
-      - "127.0.0.1:8002:8002" # Triton's Prometheus metrics (GPU utilisation, queue times)
-    healthcheck:
-      test:
-        - CMD
-        - python3
-        - -c
-        - "import sys, urllib.request as u; sys.exit(0 if u.build_opener(u.ProxyHandler({})).open('http://127.0.0.1:8000/v2/health/ready', timeout=2).status == 200 else 1)"
-      interval: 5s
-      timeout: 3s
-      retries: 10
-      start_period: 120s
-    stop_grace_period: 30s
-    restart: unless-stopped
-
-  gateway:
-    <<: *server
-    profiles: [fleet]
-    image: causal-spectral-policy/server:latest
-    build:
-      context: ..
-      dockerfile: docker/Dockerfile
-    environment:
-      <<: *server-env
-      # more GPU hosts: triton://gpu-a:8001,triton://gpu-b:8001 (failover between them)
-      CSP_SERVER_ENGINE: triton://triton:8001
-      CSP_SERVER_MAX_BATCH: "16"
-    depends_on:
-      triton:
-        condition: service_healthy
-
-  fleet-router:
-    # the robots' Zenoh entry point in front of the gateway
-    image: eclipse/zenoh:1.10.2
-    command: ["-c", "/etc/zenoh/router.json5", "-e", "tcp/gateway:7447", "--no-multicast-scouting"]
-    volumes:
-      - type: bind
-        source: ${CSP_ROUTER_CONFIG:-./zenoh-router.json5}
-        target: /etc/zenoh/router.json5
-        read_only: true
-    ports:
-      - "${CSP_ROUTER_ADDR:-0.0.0.0}:7448:7447"
-    depends_on:
-      gateway:
-        condition: service_healthy
-    profiles: [fleet]
-    restart: unless-stopped
-
-# secrets:
+secrets:
+  # build secrets for pip (docker/README.md "Builds behind a proxy or a mirror"); /dev/null: none
+  pip_conf:
+    file: ${CSP_PIP_CONF:-/dev/null}
+  pip_ca:
+    file: ${CSP_PIP_CA:-/dev/null}
 #   csp_token:
 #     file: ${CSP_TOKEN_FILE:-../artifacts/token}

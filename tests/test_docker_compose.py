@@ -1,12 +1,17 @@
 """Docker and Kubernetes files, checked without a Docker engine or a cluster: structure, ports,
-profiles, healthchecks (run for real against a server), settings names, commands the CLIs accept.
+profiles, healthchecks (run for real against a server), settings names, commands the CLIs accept,
+and the defects a real engine found (issue 26), each by construction: a sim client that cannot
+write its output, a missing bundle that crash-loops, a ``down`` that stops nothing, the
+project's name, hard-coded host ports, the ``# syntax`` line, the build context filter.
 
-What this cannot check (no engine here): that the images build and the containers start.
+The images and containers themselves run in ``make docker-test`` (tools/docker_test.py), which
+needs an engine and is not part of ``make test``.
 """
 
-import itertools
+import importlib.util
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,93 +30,228 @@ DOCKER = ROOT / "docker"
 K8S = DOCKER / "k8s"
 FIELDS = {leaf.dest for leaf in settings.leaves(ServerConfig)}
 SERVERS = ("server", "server-gpu", "gateway")
+FILES = ("compose.yaml", "compose.gpu.yaml", "compose.fleet.yaml")
+DOCKERFILES = ("Dockerfile", "Dockerfile.gpu", "Dockerfile.client", "zenohd/Dockerfile")
+DEFAULT = re.compile(r"\$\{([A-Z_]+):-([^}]*)\}")
+
+
+def load(name):
+    return yaml.safe_load((DOCKER / name).read_text())
+
+
+def merge(base, override):
+    """Compose's `extends` merge for what these files use: mappings merged, the rest replaced."""
+    out = dict(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def services(name="compose.yaml"):
+    """A file's services with `extends` resolved (the file it names, relative to docker/)."""
+    raw = load(name)["services"]
+    out = {}
+    for n, s in raw.items():
+        if "extends" in s:
+            ext = s["extends"]
+            base = services(ext["file"])[ext["service"]] if "file" in ext else raw[ext["service"]]
+            s = merge(base, {k: v for k, v in s.items() if k != "extends"})
+        out[n] = s
+    return out
 
 
 def compose():
-    return yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    return load("compose.yaml")
 
 
 def k8s(name):
     return list(yaml.safe_load_all((K8S / name).read_text()))
 
 
+def resolved(text):
+    return DEFAULT.sub(r"\2", text)
+
+
 def host_ports(service):
     """Host (address, port) pairs a service publishes, ${VAR:-default} resolved to the default."""
     out = []
     for p in service.get("ports", []):
-        text = re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", p)
-        *addr, host, _container = text.split(":")
+        *addr, host, _container = resolved(p).split(":")
         out.append((addr[0] if addr else "0.0.0.0", host))
     return out
 
 
-def test_root_compose_includes_the_stack():
+def bundle_mounts(service):
+    return [v for v in service.get("volumes", []) if isinstance(v, dict) and v["target"] == "/bundle"]
+
+
+# -- the project, its files and profiles ------------------------------------------------------------
+def test_the_project_is_csp_from_the_repository_root():
+    """An included file's `name:` is not the project's: the root file must name it."""
     root = yaml.safe_load((ROOT / "compose.yaml").read_text())
-    assert root["include"] == ["docker/compose.yaml"]
+    assert root["name"] == "csp" and root["include"] == ["docker/compose.yaml"]
+    names = [load(f)["name"] for f in FILES]
+    assert names[0] == "csp" and len(set(names)) == len(names), "one project per file: no shared orphans"
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_down_stops_everything_by_construction(name):
+    """A plain `down` acts on the services no profile hides: every service that keeps running
+    has none. Only one-shot jobs (restart "no", nothing waits for them to be healthy) may."""
+    svcs = services(name)
+    waited_healthy = {
+        dep
+        for s in svcs.values()
+        for dep, c in s.get("depends_on", {}).items()
+        if c["condition"] == "service_healthy"
+    }
+    for n, s in svcs.items():
+        if s.get("profiles"):
+            assert s.get("restart") == "no" and n not in waited_healthy and "healthcheck" not in s, n
+
+
+def test_make_docker_down_also_removes_the_one_shot_jobs():
+    text = (ROOT / "Makefile").read_text()
+    down = re.search(r"^docker-down:.*\n((?:\t.*\n)+)", text, re.M).group(1)
+    assert "docker compose --profile '*' down" in down
+    up = re.search(r"^docker-up:.*\n((?:\t.*\n)+)", text, re.M).group(1)
+    assert "manifest.json" in up and "make demo" in up  # a missing bundle is said before compose runs
+    test = re.search(r"^test:(.*)$", text, re.M).group(1)
+    assert "docker" not in test, "make docker-test is opt-in, never part of make test"
+    assert re.search(r"^docker-test:.*\n\t.*tools/docker_test.py", text, re.M)
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_each_project_runs_one_server_and_no_host_port_twice(name):
+    svcs = services(name)
+    assert len(set(svcs) & set(SERVERS)) == 1, sorted(svcs)
+    seen = [hp for n in sorted(svcs) for hp in host_ports(svcs[n])]
+    ports = [p for _, p in seen]
+    assert len(ports) == len(set(ports)), f"{name} publishes a host port twice: {seen}"
+    for n, s in svcs.items():  # every dependency is in the file, and as visible as its dependant
+        for dep in s.get("depends_on", {}):
+            assert dep in svcs, (n, dep)
+            assert set(svcs[dep].get("profiles", [])) <= set(s.get("profiles", [])), (n, dep)
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_every_host_port_comes_from_an_environment_variable(name):
+    """A second stack on the host needs only other values, never an override file."""
+    spec = re.compile(
+        r"^(?:127\.0\.0\.1|\$\{CSP_[A-Z_]+_ADDR:-127\.0\.0\.1\}):\$\{(CSP_[A-Z_]+_PORT):-(\d+)\}:(\d+)$"
+    )
+    variables = {}
+    for n, s in services(name).items():
+        for p in s.get("ports", []):
+            m = spec.match(p)
+            assert m, f"{name} {n}: {p!r} is not 127.0.0.1:${{CSP_..._PORT:-N}}:N"
+            var, default, _container = m.groups()
+            assert variables.setdefault(var, default) == default, f"{var} has two defaults"
+    defaults = list(variables.values())
+    assert len(defaults) == len(set(defaults))
+
+
+def test_routers_are_published_on_loopback_unless_asked():
+    """Both routers sit in front of a server that may have no token: loopback by default."""
+    for name, router in (("compose.yaml", "zenoh-router"), ("compose.fleet.yaml", "fleet-router")):
+        svc = services(name)[router]
+        assert host_ports(svc) == [("127.0.0.1", "7448")], (name, svc["ports"])
+        assert svc["ports"][0].startswith("${CSP_ROUTER_ADDR:-127.0.0.1}:")
+        assert "--no-multicast-scouting" in svc["command"]
+        assert svc["image"] == "${CSP_ZENOH_IMAGE:-eclipse/zenoh:1.10.2}"
+    assert "tcp/server:7447" in services()["zenoh-router"]["command"]
+    assert "tcp/gateway:7447" in services("compose.fleet.yaml")["fleet-router"]["command"]
 
 
 def test_server_service_ports_healthcheck_and_bundle():
-    services = compose()["services"]
-    assert {"server", "server-gpu", "zenoh-router", "sim-client", "triton", "gateway", "fleet-router"} <= set(
-        services
-    )
-    server = services["server"]
-    assert server["build"] == {"context": "..", "dockerfile": "docker/Dockerfile"}
+    svcs = services()
+    assert set(svcs) == {"bundle-check", "server", "zenoh-router", "sim-client"}
+    server = svcs["server"]
+    assert server["build"]["context"] == ".." and server["build"]["dockerfile"] == "docker/Dockerfile"
     published = {p.split(":")[-1]: p for p in server["ports"]}
     for port in ("50051", "8000", "8001", "7447"):  # gRPC, HTTP, openpi, Zenoh
-        assert published[port] == f"127.0.0.1:{port}:{port}", "publish on the host's loopback only"
+        assert resolved(published[port]) == f"127.0.0.1:{port}:{port}", "publish on the host's loopback only"
     check = " ".join(server["healthcheck"]["test"])
     assert "/readyz" in check and server["healthcheck"]["test"][0] == "CMD"
     compile(server["healthcheck"]["test"][-1], "healthcheck", "exec")
     (volume,) = server["volumes"]
     assert volume["target"] == "/bundle" and volume["read_only"]
     assert server["stop_signal"] == "SIGTERM"
-    # `docker compose up server` needs no --profile: a service named on the command line
-    # enables its profile (compose spec, "profiles"); `up` without a profile starts nothing
-    assert "cpu" in server["profiles"]
+    assert "profiles" not in server  # `docker compose up` and `down` need no --profile
 
 
-def enabled(services, profiles):
-    return {
-        n for n, s in services.items() if set(s.get("profiles", [])) & set(profiles) or not s.get("profiles")
-    }
+# -- a missing bundle -----------------------------------------------------------------------------
+@pytest.mark.parametrize("name", FILES)
+def test_a_missing_bundle_is_never_created_and_the_server_waits_for_the_check(name):
+    svcs = services(name)
+    for n, s in svcs.items():
+        for m in bundle_mounts(s):  # the daemon would create an empty root-owned folder
+            assert m["bind"]["create_host_path"] is False and m["read_only"], n
+    (server,) = set(svcs) & set(SERVERS)
+    assert svcs[server]["depends_on"]["bundle-check"]["condition"] == "service_completed_successfully"
+    assert bundle_mounts(svcs["bundle-check"]) == bundle_mounts(svcs[server])
+    assert svcs["bundle-check"]["image"] == svcs[server]["image"]
+    for s in svcs.values():  # no bind mount that the daemon would create as root
+        for v in s.get("volumes", []):
+            assert isinstance(v, dict) and v["bind"]["create_host_path"] is False, v
 
 
-@pytest.mark.parametrize("profile", ["cpu", "sim", "router", "gpu", "fleet"])
-def test_each_profile_runs_one_server_and_no_host_port_twice(profile):
-    services = compose()["services"]
-    names = enabled(services, [profile])
-    assert len(names & set(SERVERS)) == 1, names
-    seen = [hp for n in sorted(names) for hp in host_ports(services[n])]
-    ports = [p for _, p in seen]
-    assert len(ports) == len(set(ports)), f"--profile {profile} up publishes a host port twice: {seen}"
-    for n in names:  # every dependency is enabled by the same profile (else compose refuses)
-        assert set(services[n].get("depends_on", {})) <= names, n
+def test_the_servers_restarts_are_bounded():
+    """`unless-stopped` restarted a server that cannot load its bundle every few seconds, forever."""
+    restart = resolved(services()["server"]["restart"])
+    kind, _, count = restart.partition(":")
+    assert kind == "on-failure" and 1 <= int(count) <= 10
+    for name in FILES[1:]:
+        assert (
+            services(name)[{"compose.gpu.yaml": "server-gpu", "compose.fleet.yaml": "gateway"}[name]][
+                "restart"
+            ]
+            == services()["server"]["restart"]
+        )
 
 
-def test_gpu_router_and_sim_client_services():
-    services = compose()["services"]
-    gpu = services["server-gpu"]
-    assert gpu["build"]["dockerfile"] == "docker/Dockerfile.gpu" and gpu["profiles"] == ["gpu"]
-    assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
-    router = services["zenoh-router"]
-    assert "tcp/server:7447" in router["command"] and "--no-multicast-scouting" in router["command"]
-    assert router["depends_on"]["server"]["condition"] == "service_healthy"
-    # robots on the network reach the router: published on all interfaces unless CSP_ROUTER_ADDR says
-    assert host_ports(router) == [("0.0.0.0", "7448")]
-    sim = services["sim-client"]
-    assert sim["command"][:4] == ["--robot", "sim", "--server", "grpc://server:50051"]
+def run_bundle_check(folder: Path) -> subprocess.CompletedProcess:
+    code = services()["bundle-check"]["entrypoint"]
+    assert code[:2] == ["python", "-c"]
+    return subprocess.run(
+        [sys.executable, "-c", code[2].replace("'/bundle/", f"'{folder}/")], capture_output=True, text=True
+    )
+
+
+def test_bundle_check_refuses_an_empty_folder_with_how_to_make_a_bundle(tmp_path):
+    from support import FixtureConfig, build_bundle
+
+    run = run_bundle_check(tmp_path)
+    assert run.returncode == 1 and "make demo" in run.stderr and "CSP_BUNDLE_DIR" in run.stderr
+    (tmp_path / "manifest.json").mkdir()  # a folder by that name is no manifest either
+    assert run_bundle_check(tmp_path).returncode == 1
+    bundle = tmp_path / "b"
+    build_bundle(bundle, FixtureConfig(hidden=8))
+    assert run_bundle_check(bundle).returncode == 0
+
+
+# -- the sim client writes as the checkout's owner ---------------------------------------------
+def test_sim_client_runs_as_the_owner_of_its_output_folder():
+    sim = services()["sim-client"]
+    assert sim["profiles"] == ["sim"] and sim["restart"] == "no"
+    assert sim["user"] == "0:0" and sim["cap_drop"] == ["ALL"] and set(sim["cap_add"]) == {"SETUID", "SETGID"}
+    assert "no-new-privileges:true" in sim["security_opt"]
+    assert sim["entrypoint"][0] == "csp-run-as-owner" and sim["entrypoint"][-1] == "csp-client"
+    (out,) = sim["volumes"]
+    assert out["target"] == sim["entrypoint"][1] and resolved(out["source"]) == ".."
+    assert resolved(sim["entrypoint"][2]) == "demo_out/compose"
+    assert "/" not in sim["command"][sim["command"].index("--video") + 1]  # relative: in the output folder
+    client = (DOCKER / "Dockerfile.client").read_text()
+    assert "COPY docker/run-as-owner.sh /usr/local/bin/csp-run-as-owner" in client
+    assert os.access(DOCKER / "run-as-owner.sh", os.X_OK)
     assert sim["depends_on"]["server"]["condition"] == "service_healthy"
-    assert sim["volumes"][0]["target"] == "/data"
 
 
 def test_sim_client_command_is_accepted_by_csp_client():
     """The compose command parses: csp-client --robot sim refuses to start without --task."""
     from csp_client.cli import build_parser
 
-    command = [
-        re.sub(r"\$\{[A-Z_]+:-([^}]*)\}", r"\1", c) for c in compose()["services"]["sim-client"]["command"]
-    ]
+    command = [resolved(c) for c in compose()["services"]["sim-client"]["command"]]
     args = build_parser().parse_args(command)
     assert args.robot == "sim" and args.task == "peg_insert" and args.server == "grpc://server:50051"
     from csp_sim.tasks import get_task_class
@@ -119,9 +259,78 @@ def test_sim_client_command_is_accepted_by_csp_client():
     assert get_task_class(args.task)
 
 
-def test_fleet_profile_triton_gateway_and_router():
-    services = compose()["services"]
-    triton, gateway, router = services["triton"], services["gateway"], services["fleet-router"]
+needs_root = pytest.mark.skipif(
+    os.geteuid() != 0 or shutil.which("setpriv") is None, reason="changing user needs root and setpriv"
+)
+
+
+def run_as_owner(root, sub, *cmd, env=None):
+    return subprocess.run(
+        ["sh", str(DOCKER / "run-as-owner.sh"), str(root), sub, *cmd],
+        capture_output=True,
+        text=True,
+        env={"PATH": os.environ["PATH"], **(env or {})},
+        timeout=30,
+    )
+
+
+@needs_root
+def test_run_as_owner_makes_the_folder_and_runs_as_the_roots_owner(tmp_path):
+    root = tmp_path / "checkout"
+    root.mkdir()
+    os.chown(root, 12345, 23456)
+    run = run_as_owner(root, "demo_out/compose", "sh", "-c", 'id -u; id -g; id -G; pwd; touch "video.mp4"')
+    assert run.returncode == 0, run.stderr
+    uid, gid, groups, cwd, *_ = run.stdout.split("\n")
+    assert (uid, gid, groups) == ("12345", "23456", "23456")  # no root group left
+    assert cwd == str(root / "demo_out" / "compose")
+    for p in (root / "demo_out", root / "demo_out" / "compose", root / "demo_out" / "compose" / "video.mp4"):
+        assert (p.stat().st_uid, p.stat().st_gid) == (12345, 23456), p
+    root.chmod(0o777)  # CSP_UID/CSP_GID win over the owner (a folder that user can write)
+    run = run_as_owner(root, "x", "id", "-u", env={"CSP_UID": "4242", "CSP_GID": "4243"})
+    assert run.returncode == 0 and run.stdout.strip() == "4242", run.stderr
+    assert ((root / "x").stat().st_uid, (root / "x").stat().st_gid) == (4242, 4243)
+
+
+@needs_root
+@pytest.mark.parametrize(
+    "sub,env",
+    [("../escaped", {}), ("a/../../escaped", {}), ("ok", {"CSP_UID": "0;id"}), ("ok", {"CSP_GID": "x"})],
+)
+def test_run_as_owner_refuses_escapes_and_odd_ids(tmp_path, sub, env):
+    root = tmp_path / "checkout"
+    root.mkdir()
+    os.chown(root, 12345, 12345)
+    run = run_as_owner(root, sub, "true", env=env)
+    assert run.returncode == 2 and "error:" in run.stderr
+    assert not (tmp_path / "escaped").exists() and not (root / "ok").exists()
+
+
+@needs_root
+def test_run_as_owner_needs_an_existing_root(tmp_path):
+    run = run_as_owner(tmp_path / "missing", "out", "true")
+    assert run.returncode == 2 and not (tmp_path / "missing").exists()
+
+
+# -- GPU and fleet ----------------------------------------------------------------------------------
+def test_gpu_project_is_the_cpu_server_on_the_gpu_image():
+    gpu = services("compose.gpu.yaml")["server-gpu"]
+    cpu = services()["server"]
+    assert gpu["build"]["dockerfile"] == "docker/Dockerfile.gpu" and gpu["image"].split("/")[-1].startswith(
+        "server-gpu:"
+    )
+    assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    assert gpu["ports"] == cpu["ports"] and gpu["volumes"] == cpu["volumes"]
+    assert (
+        gpu["healthcheck"]["test"] == cpu["healthcheck"]["test"]
+        and gpu["healthcheck"]["start_period"] == "120s"
+    )
+    assert services("compose.gpu.yaml")["bundle-check"]["image"] == gpu["image"]
+
+
+def test_fleet_project_triton_gateway_and_router():
+    svcs = services("compose.fleet.yaml")
+    triton, gateway, router = svcs["triton"], svcs["gateway"], svcs["fleet-router"]
     assert triton["image"].startswith("nvcr.io/nvidia/tritonserver:")
     assert triton["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
     assert "--model-repository=/models" in triton["command"] and "--grpc-port=8001" in triton["command"]
@@ -129,13 +338,143 @@ def test_fleet_profile_triton_gateway_and_router():
     assert "/v2/health/ready" in triton["healthcheck"]["test"][-1]
     compile(triton["healthcheck"]["test"][-1], "healthcheck", "exec")
     env = gateway["environment"]
-    assert env["CSP_SERVER_ENGINE"] == "triton://triton:8001" and env["CSP_SERVER_BUNDLE"] == "/bundle"
+    assert (
+        resolved(env["CSP_SERVER_ENGINE"]) == "triton://triton:8001" and env["CSP_SERVER_BUNDLE"] == "/bundle"
+    )
     assert gateway["depends_on"]["triton"]["condition"] == "service_healthy"
     assert "deploy" not in gateway  # the gateway needs no GPU
-    assert "tcp/gateway:7447" in router["command"]
+    assert router["depends_on"] == {"gateway": {"condition": "service_healthy"}}
     from csp_server.triton.backend import parse_engine_url
 
-    assert parse_engine_url(env["CSP_SERVER_ENGINE"]).hosts == ["triton:8001"]
+    assert parse_engine_url(resolved(env["CSP_SERVER_ENGINE"])).hosts == ["triton:8001"]
+
+
+def test_the_zenohd_stand_in_takes_the_routers_command():
+    """Where eclipse/zenoh cannot be pulled, the stand-in runs the same services unchanged."""
+    spec = importlib.util.spec_from_file_location("zenohd_standin", DOCKER / "zenohd" / "zenohd.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for name, router in (("compose.yaml", "zenoh-router"), ("compose.fleet.yaml", "fleet-router")):
+        args = mod.build_parser().parse_args(services(name)[router]["command"])  # exits on an unknown flag
+        assert args.config == "/etc/zenoh/router.json5" and args.no_multicast_scouting
+    args = mod.build_parser().parse_args(services()["zenoh-router"]["command"])
+    args.config = str(DOCKER / "zenoh-router.json5")  # what the container mounts there
+    ns = args
+    import json
+
+    cfg = mod.build_config(ns)
+    got = {k: json.loads(cfg.get_json(k)) for k in ("mode", "connect/endpoints", "listen/endpoints")}
+    assert got == {
+        "mode": "router",
+        "connect/endpoints": ["tcp/server:7447"],
+        "listen/endpoints": ["tcp/0.0.0.0:7447"],
+    }
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+
+
+# -- images: build context, build secrets, syntax line ---------------------------------------------------
+@pytest.mark.parametrize("name", DOCKERFILES)
+def test_no_dockerfile_fetches_a_frontend(name):
+    """`# syntax=` makes every BuildKit build pull a frontend image: offline builds fail on it."""
+    assert not re.search(r"^#\s*syntax\s*=", (DOCKER / name).read_text(), re.M | re.I)
+
+
+def dockerignore_excludes(patterns, path):
+    """Docker's .dockerignore matching (filepath.Match per segment, `**` any depth, a matched
+    folder excludes what is inside, `!` re-includes), enough for these patterns."""
+
+    def regex(p):
+        out = ""
+        for part in re.split(r"(\*\*/|\*\*|\*|\?)", p.strip("/")):
+            out += {"**/": "(?:.*/)?", "**": ".*", "*": "[^/]*", "?": "[^/]"}.get(part, re.escape(part))
+        return re.compile(out + "(?:/.*)?$")
+
+    excluded = False
+    for p in patterns:
+        negate = p.startswith("!")
+        if regex(p.lstrip("!")).match(path):
+            excluded = not negate
+    return excluded
+
+
+def dockerignore():
+    lines = (ROOT / ".dockerignore").read_text().splitlines()
+    return [x.strip() for x in lines if x.strip() and not x.startswith("#")]
+
+
+def test_the_root_dockerignore_keeps_a_checkout_out_of_every_build():
+    """The classic builder, podman and buildah read only the context's .dockerignore."""
+    pats = dockerignore()
+    for path in (
+        ".venv/lib/python3.11/site-packages/torch/__init__.py",
+        "client/.venv/bin/python",
+        "demo_out/bundle/manifest.json",
+        "demo_vision_out/checkpoint/checkpoint.json",
+        "protos/csp_protos/v1/policy_pb2.py",
+        "protos/csp_protos/v1/policy_pb2_grpc.py",
+        "protos/csp_protos/v1/policy_pb2.pyi",
+        "server/csp_server/__pycache__/app.cpython-311.pyc",
+        ".git/HEAD",
+        "causal_spectral_policy.egg-info/PKG-INFO",
+        "artifacts/token",
+    ):
+        assert dockerignore_excludes(pats, path), path
+    # one filter: a Dockerfile-specific one would win over it for BuildKit and drift from it
+    assert not list(DOCKER.rglob("*.dockerignore"))
+
+
+@pytest.mark.parametrize("name", DOCKERFILES)
+def test_every_copied_source_passes_the_dockerignore(name):
+    pats = dockerignore()
+    for line in (DOCKER / name).read_text().splitlines():
+        if line.startswith("COPY") and "--from" not in line:
+            for src in line.split()[1:-1]:
+                assert not dockerignore_excludes(pats, src.rstrip("/")), f"{name}: COPY {src} is ignored"
+                if (ROOT / src).is_dir():
+                    kept = [
+                        f
+                        for f in (ROOT / src).rglob("*")
+                        if f.is_file() and "_pb2" not in f.name and "__pycache__" not in f.parts
+                    ]
+                    assert kept and not any(
+                        dockerignore_excludes(pats, str(f.relative_to(ROOT))) for f in kept
+                    ), src
+
+
+@pytest.mark.parametrize("name", DOCKERFILES)
+def test_pip_index_and_ca_come_from_build_secrets_never_the_image(name):
+    text = (DOCKER / name).read_text()
+    runs = re.findall(r"^RUN (.*?)(?<!\\)\n", text, re.M | re.S)
+    pip_runs = [r for r in runs if "pip install" in r]
+    assert pip_runs
+    for r in pip_runs:
+        assert "--mount=type=secret,id=pip_conf" in r and "--mount=type=secret,id=pip_ca" in r
+        assert "PIP_CONFIG_FILE=/run/secrets/pip_conf" in r and "PIP_CERT=/run/secrets/pip_ca" in r
+    # nothing that would stay in the image or its history
+    assert not re.search(
+        r"^(ENV|ARG)\b.*\bPIP_(INDEX_URL|EXTRA_INDEX_URL|CERT|CONFIG_FILE|TRUSTED_HOST)", text, re.M
+    )
+    assert not re.search(r"^COPY .*(pip\.conf|\.crt|\.pem)", text, re.M)
+
+
+@pytest.mark.parametrize("name", FILES)
+def test_compose_passes_the_build_secrets_and_defaults_to_none(name):
+    data = load(name)
+    for n, s in services(name).items():
+        if "build" in s:
+            assert s["build"]["secrets"] == ["pip_conf", "pip_ca"], n
+    assert data["secrets"]["pip_conf"]["file"] == "${CSP_PIP_CONF:-/dev/null}"
+    assert data["secrets"]["pip_ca"]["file"] == "${CSP_PIP_CA:-/dev/null}"
+
+
+def test_images_ship_csp_data():
+    """`csp-data` is a console script of the one distribution: its package must be in the image."""
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["csp-data"].startswith("csp_data.")
+    for name in ("Dockerfile", "Dockerfile.gpu", "Dockerfile.client"):
+        text = (DOCKER / name).read_text()
+        assert re.search(r"^COPY data/ data/$", text, re.M), name
+        assert "csp_data.cli" in text, f"{name}: the import check leaves csp_data out"
 
 
 def env_names(text):
@@ -144,7 +483,7 @@ def env_names(text):
 
 def test_every_csp_server_setting_named_in_docker_files_exists():
     c = compose()
-    names = set(c["x-server-env"]) | set(c["services"]["gateway"]["environment"])
+    names = set(c["x-server-env"]) | set(services("compose.fleet.yaml")["gateway"]["environment"])
     for dockerfile in ("Dockerfile", "Dockerfile.gpu"):
         names |= {ENV_PREFIX + n for n in env_names((DOCKER / dockerfile).read_text())}
     names |= {
@@ -184,7 +523,7 @@ def test_dockerfiles_copy_every_tracked_module(name):
         if line.startswith("COPY") and "--from" not in line:
             sources += line.split()[1:-1]
     tracked = subprocess.run(
-        ["git", "ls-files", "core", "protos/csp_protos", "server", "client", "sim_robot", "training"],
+        ["git", "ls-files", "core", "protos/csp_protos", "server", "client", "sim_robot", "training", "data"],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -264,7 +603,8 @@ def test_k8s_files_parse_and_kustomize_lists_them():
     assert set(kust["resources"]) == {p.name for p in K8S.glob("*.yaml")} - {"kustomization.yaml"}
     for name in kust["resources"]:
         for doc in k8s(name):
-            assert doc["apiVersion"] and doc["kind"] in ("Deployment", "Service") and doc["metadata"]["name"]
+            assert doc["apiVersion"] and doc["metadata"]["name"]
+            assert doc["kind"] in ("Deployment", "Service", "PodDisruptionBudget", "NetworkPolicy")
             if doc["kind"] == "Deployment":
                 labels = doc["spec"]["template"]["metadata"]["labels"]
                 assert doc["spec"]["selector"]["matchLabels"].items() <= labels.items()
@@ -323,9 +663,66 @@ def test_k8s_gateway_probes_security_and_engine():
     assert {p["targetPort"] for p in svc["spec"]["ports"]} <= set(ports)
 
 
-def test_no_two_services_in_any_profile_combination_share_a_container_name():
-    services = compose()["services"]
-    names = [s.get("container_name") for s in services.values() if s.get("container_name")]
-    assert len(names) == len(set(names))
-    for a, b in itertools.combinations(SERVERS, 2):
-        assert set(services[a]["profiles"]).isdisjoint(services[b]["profiles"]), (a, b)
+def test_k8s_gateway_image_must_be_built_and_pushed():
+    """`causal-spectral-policy/server:latest` could not be pulled as written: the manifests name
+    a placeholder that kustomize replaces, and until it is set it names a registry that never
+    resolves (an ErrImagePull that says so), never someone else's image."""
+    kust = k8s("kustomization.yaml")[0]
+    (entry,) = kust["images"]
+    (dep,) = [d for d in k8s("gateway.yaml") if d["kind"] == "Deployment"]
+    assert container(dep)["image"] == entry["name"] == "csp-server"
+    assert entry["newName"].split("/")[0].endswith(".invalid")
+    text = (K8S / "kustomization.yaml").read_text()
+    assert "docker build -f docker/Dockerfile" in text and "kustomize edit set image csp-server=" in text
+
+
+def all_k8s():
+    return [d for n in k8s("kustomization.yaml")[0]["resources"] for d in k8s(n)]
+
+
+def test_k8s_disruption_budgets_cover_gateway_and_triton():
+    docs = all_k8s()
+    pdbs = [d for d in docs if d["kind"] == "PodDisruptionBudget"]
+    deployments = [d for d in docs if d["kind"] == "Deployment"]
+    for dep in deployments:
+        labels = dep["spec"]["template"]["metadata"]["labels"]
+        covering = [p for p in pdbs if p["spec"]["selector"]["matchLabels"].items() <= labels.items()]
+        assert len(covering) == 1, dep["metadata"]["name"]
+        assert covering[0]["spec"]["maxUnavailable"] == 1
+    # one budget over both Triton hosts: a drain never takes the gateway's last one
+    (triton,) = [p for p in pdbs if p["metadata"]["name"] == "csp-triton"]
+    assert (
+        sum(
+            triton["spec"]["selector"]["matchLabels"].items()
+            <= d["spec"]["template"]["metadata"]["labels"].items()
+            for d in deployments
+        )
+        >= 2
+    )
+
+
+def test_k8s_network_policies_let_only_the_gateway_reach_triton():
+    docs = all_k8s()
+    policies = {d["metadata"]["name"]: d for d in docs if d["kind"] == "NetworkPolicy"}
+    triton, gateway = policies["csp-triton"], policies["csp-gateway"]
+    assert set(triton["spec"]["policyTypes"]) == {"Ingress", "Egress"} and triton["spec"]["egress"] == []
+    grpc_rule = [r for r in triton["spec"]["ingress"] if {"protocol": "TCP", "port": 8001} in r["ports"]]
+    assert grpc_rule == [
+        {
+            "from": [{"podSelector": {"matchLabels": {"app.kubernetes.io/name": "csp-gateway"}}}],
+            "ports": [{"protocol": "TCP", "port": 8001}],
+        }
+    ]
+    (gw_dep,) = [d for d in docs if d["kind"] == "Deployment" and d["metadata"]["name"] == "csp-gateway"]
+    ports = {p["containerPort"] for p in container(gw_dep)["ports"]}
+    allowed = {p["port"] for r in gateway["spec"]["ingress"] for p in r["ports"]}
+    assert allowed == ports  # every port the gateway serves, no other
+    egress_ports = {p["port"] for r in gateway["spec"]["egress"] for p in r["ports"]}
+    assert egress_ports == {8001, 53}
+    for pol in policies.values():
+        sel = pol["spec"]["podSelector"]["matchLabels"]
+        assert any(
+            sel.items() <= d["spec"]["template"]["metadata"]["labels"].items()
+            for d in docs
+            if d["kind"] == "Deployment"
+        )

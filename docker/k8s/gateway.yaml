@@ -29,7 +29,9 @@ spec:
         seccompProfile: {type: RuntimeDefault}
       containers:
         - name: gateway
-          image: causal-spectral-policy/server:latest
+          # A name, not a pullable image: build docker/Dockerfile, push it to your registry, and
+          # name it in kustomization.yaml's `images` (kubectl apply -k does the replacing)
+          image: csp-server
           env:
             - {name: CSP_SERVER_BUNDLE, value: /bundle}
             - {name: CSP_SERVER_ENGINE, value: "triton://csp-triton-a:8001,triton://csp-triton-b:8001"}
