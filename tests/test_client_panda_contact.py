@@ -264,12 +264,14 @@ def test_a_stop_while_homing_interrupts_the_run_before_any_request(kind):
 
 
 @pytest.mark.slow
-def test_a_start_pose_outside_the_workspace_is_refused_before_any_motion():
-    """Finding 4: homing ignored the workspace box; here the arm starts 20 cm beyond it."""
+@pytest.mark.parametrize("start", [(0.95, 0.0, 0.3), (0.45, 0.0, -0.05)], ids=["beyond", "under-the-table"])
+def test_a_start_pose_outside_the_workspace_is_refused_before_any_motion(start):
+    """Finding 4: homing ignored the workspace box; here the arm starts 20 cm beyond it, or
+    5 cm under its floor."""
     made: list = []
     opts = ClientOptions(robot="panda", server="fake://", panda_backend="franky", panda_host="10.0.0.2",
                          episodes=1, loop=LoopConfig(max_steps=40))  # fmt: skip
-    with patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0, start=(0.95, 0.0, 0.3))):
+    with patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0, start=start)):
         out = run_client(opts, **_served(push_policy, arm_spec()))
     res = out.results[0]
     assert "outside the workspace box" in (res.error or "") and res.steps == 0 and res.requests == 0

@@ -1219,3 +1219,61 @@ def test_grasp_window_and_finger_travel():
     empty = FakeFrankyGripper("h", object_width=None, time_scale=0.0)
     assert empty.grasp(0.0, 0.05, 20.0, epsilon_inner=0.005, epsilon_outer=0.08)  # libfranka says yes...
     assert empty._d == 0.0  # ...but the fingers met nothing
+
+
+def test_franky_fake_wall_reflexes_at_the_force_threshold_and_user_stop_refuses_while_held():
+    clk = ManualClock()
+    r = FakeFrankyRobot("h", clock=clk, wall_x=0.46)
+    r.set_collision_behavior(20.0, 10.0)
+    push = franky.CartesianVelocityMotion(franky.Twist([0.05, 0, 0], [0, 0, 0]), franky.Duration(150))
+    raised = []
+    for _ in range(40):
+        try:
+            r.move(push, asynchronous=True)
+        except franky.ControlException as exc:  # the next move rethrows what ended the last one
+            raised.append(str(exc))
+            break
+        clk.advance(0.05)
+    assert r.has_errors and 10.0 < r.contact.max_force < 11.0  # 20 kN/m: 0.5 mm past the wall
+    assert len(raised) == 1 and "cartesian_reflex" in raised[0]
+    assert r.recover_from_errors()
+    r.contact.wall_x = None  # the obstacle is taken away
+    r.move(push, asynchronous=True)
+    r.press_user_stop()
+    with pytest.raises(franky.ControlException, match="User Stop pressed"):
+        r.join_motion(1.0)
+    r.move(push, asynchronous=True)  # held: rejected, reported on the next call
+    with pytest.raises(franky.ControlException, match="User stopped"):
+        r.join_motion(1.0)
+    with pytest.raises(franky.CommandException, match="User stopped"):
+        r.recover_from_errors()
+    r.release_user_stop()
+    r.move(push, asynchronous=True)  # released: the arm moves again without any recovery
+    assert r.is_in_control
+
+
+def test_panda_fake_wall_reflexes_at_the_threshold_it_was_given_and_user_stop_ends_control():
+    clk = ManualClock()
+    p = FakePanda("h", clock=clk)
+    x0 = p.get_position()
+    p = FakePanda("h", clock=clk, wall_x=float(x0[0]) + 0.005)
+    assert p.force_threshold == 100.0  # panda-py sets none: the last program's (here 100 N)
+    p.get_robot().set_collision_behavior([20.0] * 7, [20.0] * 7, [8.0] * 6, [8.0] * 6)
+    ctrl = RecordingCartesianImpedance(filter_coeff=1.0)
+    p.start_controller(ctrl)
+    ctrl.set_control(x0 + np.array([0.02, 0.0, 0.0]), p.get_orientation(), np.asarray(HOME_Q))
+    clk.advance(2.0)
+    with pytest.raises(RuntimeError, match="cartesian_reflex"):
+        p.raise_error()
+    assert p.contact.max_force > 8.0
+    with pytest.raises(TypeError):
+        p.get_robot().set_collision_behavior([1.0] * 6, [1.0] * 7, [1.0] * 6, [1.0] * 6)
+    p.stop_controller()
+    p.start_controller(RecordingCartesianImpedance(filter_coeff=1.0))
+    p.press_user_stop()
+    with pytest.raises(RuntimeError, match="User Stop pressed"):
+        p.raise_error()
+    with pytest.raises(RuntimeError, match="User stopped"):
+        p.recover()
+    p.release_user_stop()
+    p.recover()
