@@ -18,7 +18,7 @@ from csp_data.replay import read_recording, replay
 from csp_protos.codec import from_tensor, make_observation, pb
 from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 from csp_server.config import ServerConfig
-from csp_server.recorder import TOPICS, Recorder
+from csp_server.recorder import CAMERA_TOPIC, TOPICS, Recorder
 
 mcap_reader = pytest.importorskip("mcap.reader")
 
@@ -60,9 +60,12 @@ def test_recorder_writes_readable_mcap_with_csp_schemas(tmp_path):
         reader = mcap_reader.make_reader(f)
         summary = reader.get_summary()
         schemas = {s.name for s in summary.schemas.values()}
-        assert schemas == {"csp.v1.PolicySpec", "csp.v1.Observation", "csp.v1.ActionChunk", "csp.v1.Error"}
-        assert all(s.encoding == "protobuf" for s in summary.schemas.values())
-        assert {c.topic for c in summary.channels.values()} == set(TOPICS.values())
+        assert schemas == {
+            "csp.v1.PolicySpec", "csp.v1.Observation", "csp.v1.ActionChunk", "csp.v1.Error",
+            "foxglove.RawImage", "csp.plot.Observation", "csp.plot.ActionChunk",
+        }  # fmt: skip
+        assert {s.encoding for s in summary.schemas.values()} == {"protobuf", "jsonschema"}
+        assert {c.topic for c in summary.channels.values()} == {*TOPICS.values(), CAMERA_TOPIC + "cam"}
         meta = list(reader.iter_metadata())
         assert meta[0].name == "csp" and meta[0].metadata["model_version"] == "m-1"
     records, specs = read_recording([path])
@@ -237,3 +240,89 @@ def test_server_cli_record_flags(tmp_path):
         )
     cfg = load_config({"bundle": "b"}, {"CSP_SERVER_RECORD": str(tmp_path)})
     assert cfg.record.directory == str(tmp_path)
+
+
+def _camera_obs(tick, data=b"\xff\xd8\xff\xe0jpeg-bytes"):
+    m = _obs("s", tick)
+    m.images["cam"].CopyFrom(pb.Image(encoding=pb.Image.JPEG, data=data))
+    m.images["other"].CopyFrom(pb.Image(encoding=pb.Image.PNG, data=b"png"))  # not in the spec
+    return m
+
+
+def test_camera_frames_are_foxglove_images_and_numbers_are_plottable(tmp_path):
+    import json
+
+    from mcap_protobuf.decoder import DecoderFactory
+
+    rec = Recorder(tmp_path, image_keys={"cam"})
+    r = _Req()
+    rec.observed(r, _camera_obs(1), "grpc")
+    rec.replied(r, _chunk("FINAL", v=0.5), "m")
+    rec.close()
+    (path,) = rec.files
+    got: dict[str, list] = {}
+    factory = DecoderFactory()
+    with open(path, "rb") as f:
+        for schema, ch, m in mcap_reader.make_reader(f).iter_messages():
+            if ch.message_encoding == "json":
+                got.setdefault(ch.topic, []).append((schema.name, json.loads(m.data)))
+            else:  # decoded from the schema the file carries, not from our classes
+                got.setdefault(ch.topic, []).append(
+                    (schema.name, factory.decoder_for("protobuf", schema)(m.data))
+                )
+    ((name, img),) = got[CAMERA_TOPIC + "cam"]
+    assert name == "foxglove.CompressedImage"
+    assert img.format == "jpeg" and img.data.startswith(b"\xff\xd8") and img.frame_id == "cam"
+    assert img.timestamp.seconds > 1_600_000_000
+    assert CAMERA_TOPIC + "other" not in got  # a client's key never becomes a topic
+    ((_, o),) = got[TOPICS["observation"]]
+    assert "cam" not in o.images and "other" in o.images  # each spec frame kept once
+    ((_, plot_obs),) = got[TOPICS["plot_observation"]]
+    assert plot_obs["state"]["q"] == [0.0, 0.0] and plot_obs["tick"] == 1
+    ((_, plot_act),) = got[TOPICS["plot_action"]]
+    assert plot_act["first_action"] == [0.5, 0.5, 0.5] and len(plot_act["steps"]) == 4
+    assert plot_act["total_ms"] == pytest.approx(1.2)
+    records, _ = read_recording([path])  # replay puts the frame back where the robot sent it
+    img = records[0].observation.images["cam"]
+    assert img.encoding == pb.Image.JPEG and img.data == b"\xff\xd8\xff\xe0jpeg-bytes"
+
+
+def _killed_copy(tmp_path, n=12):
+    """A recording as a killed server leaves it: the flushed chunks, no summary, and half a
+    record at the end."""
+    (tmp_path / "run").mkdir()
+    rec = Recorder(tmp_path / "run", flush_s=0.0, image_keys={"cam"})
+    for i in range(n):
+        r = _Req()
+        rec.observed(r, _camera_obs(i), "grpc")
+        rec.replied(r, _chunk("FINAL"), "m")
+    deadline = time.monotonic() + 5
+    while rec.messages < 2 * n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    (path,) = rec.files
+    running = path.read_bytes()
+    rec.close()
+    finished = path.read_bytes()
+    killed = tmp_path / "killed.mcap"
+    killed.write_bytes(running + finished[len(running) : len(running) + 21])
+    return killed
+
+
+def test_replay_and_view_read_a_killed_servers_file(tmp_path, capsys):
+    killed = _killed_copy(tmp_path)
+    import struct
+
+    from mcap.exceptions import McapError
+
+    with open(killed, "rb") as f, pytest.raises((McapError, struct.error)):
+        mcap_reader.make_reader(f).get_summary()  # what the seeking reader does with it
+    records, _ = read_recording([killed])
+    assert len(records) == 12 and all(r.final is not None for r in records)
+    assert all(r.observation.images["cam"].data.startswith(b"\xff\xd8") for r in records)
+    from csp_data.view import view
+
+    rr_chunk = pytest.importorskip("rerun.chunk")
+    out = view(killed, str(tmp_path / "k.rrd"))
+    assert out["recovered_messages"] >= 12 * 2
+    entities = {str(c.entity_path) for c in rr_chunk.RrdReader(str(tmp_path / "k.rrd")).stream().to_chunks()}
+    assert {"/csp/observation", "/csp/action", CAMERA_TOPIC + "cam"} <= entities

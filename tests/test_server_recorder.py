@@ -6,6 +6,7 @@ import json
 import logging
 import os
 import signal
+import struct
 import subprocess
 import sys
 import time
@@ -34,7 +35,7 @@ def count_messages(path, topic=None):
         try:
             for _, channel, _ in mcap_reader.NonSeekingReader(f).iter_messages(log_time_order=False):
                 n += topic is None or channel.topic == topic
-        except (mcap_exceptions.EndOfFile, mcap_exceptions.McapError):
+        except (mcap_exceptions.EndOfFile, mcap_exceptions.McapError, struct.error):
             pass  # a truncated tail: what came before it is still read
     return n
 
@@ -118,9 +119,9 @@ def test_a_full_disk_is_logged_and_counted(tmp_path, caplog):
     assert s["records"] == 300
     assert s["write_failed"] > 0 and s["messages"] > 0
     assert s["messages"] + s["dropped"] + s["write_failed"] == 300
-    lines = [r.getMessage() for r in caplog.records if "writing failed" in r.getMessage()]
-    assert lines and "No space left on device" in lines[0]
-    assert len(lines) <= 2  # rate-limited, not one per record
+    lines = [r.getMessage() for r in caplog.records if r.name == "csp_server.recorder"]
+    assert len(lines) == 1 and "stopped: No space left on device" in lines[0]  # once, not per record
+    assert s["stopped"].startswith("No space left on device")
     written = sum(count_messages(p, TOPICS["observation"]) for p in tmp_path.glob("csp-*.mcap"))
     assert written == s["messages"]  # what the summary calls written is on disk
 
@@ -186,3 +187,102 @@ def test_the_file_being_written_is_never_deleted_for_the_budget(tmp_path):
     rec.close()
     mine = [p for p in tmp_path.glob("csp-*.mcap") if p != other]
     assert len(mine) == 1 and count_messages(mine[0], TOPICS["observation"]) == 5
+
+
+def test_a_full_disk_stops_recording_and_the_rest_is_counted_not_written(tmp_path, caplog):
+    rooms = [100, 6000]  # the start's write probe, then the first file; then the disk stays full
+
+    def opener(p, m):
+        return FullDisk(p, m, room=rooms.pop(0) if rooms else 0)
+
+    with caplog.at_level(logging.WARNING, logger="csp_server.recorder"):
+        rec = Recorder(tmp_path, flush_s=0.0, opener=opener, max_file_mb=1, max_total_mb=8)
+        for i in range(200):
+            rec.observed(_Req(), obs(i), "grpc")
+            if i % 20 == 0:
+                time.sleep(0.02)
+        deadline = time.monotonic() + 5
+        while rec.recording and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert not rec.recording
+        rec.observed(_Req(), obs(999), "grpc")  # after the stop: counted as dropped at once
+        rec.close()
+    s = rec.summary()
+    assert s["stopped"] and "No space left on device" in s["stopped"]
+    assert s["records"] == 201 and s["messages"] + s["dropped"] + s["write_failed"] == 201
+    assert s["dropped"] >= 1 and s["write_failed"] >= 1
+    errors = [r for r in caplog.records if r.levelno == logging.ERROR]
+    assert len(errors) == 1 and "recording into" in errors[0].getMessage()
+    assert len(list(tmp_path.glob("csp-*.mcap"))) == 1  # no file after file on the full disk
+
+
+def test_recording_refuses_to_start_on_a_read_only_folder_or_a_full_disk(tmp_path):
+    from csp_server.recorder import RecorderError
+
+    def read_only(p, m):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(p))
+
+    with pytest.raises(RecorderError, match=r"--record .*: not writable \(Permission denied\)"):
+        Recorder(tmp_path, opener=read_only)
+    with pytest.raises(
+        RecorderError,
+        match=r"--record .*: cannot start recording: 50 MiB free, less than --record-min-free-mb 100",
+    ):
+        Recorder(tmp_path, min_free_mb=100, free_bytes=lambda d: 50 << 20)
+    with pytest.raises(RecorderError, match="no such directory"):
+        Recorder(tmp_path / "none")
+    assert not list(tmp_path.iterdir())  # the probe file is gone, nothing was created
+    Recorder(tmp_path, min_free_mb=100, free_bytes=lambda d: 100 << 20).close()  # exactly the margin: starts
+
+
+def test_the_free_space_margin_mid_run_stops_with_a_finished_file(tmp_path):
+    free = {"bytes": 500 << 20}
+    rec = Recorder(tmp_path, flush_s=0.0, min_free_mb=100, free_bytes=lambda d: free["bytes"])
+    for i in range(20):
+        rec.observed(_Req(), obs(i), "grpc")
+    deadline = time.monotonic() + 5
+    while rec.messages < 20 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    free["bytes"] = 99 << 20
+    rec.observed(_Req(), obs(20), "grpc")
+    while rec.recording and time.monotonic() < deadline:
+        time.sleep(0.01)
+    rec.observed(_Req(), obs(21), "grpc")
+    rec.close()
+    s = rec.summary()
+    assert "99 MiB free, less than --record-min-free-mb 100" in s["stopped"]
+    assert s["messages"] + s["dropped"] + s["write_failed"] == 22 and s["write_failed"] == 0
+    (path,) = tmp_path.glob("csp-*.mcap")
+    with open(path, "rb") as f:  # finished before the disk filled: a summary, any reader opens it
+        summary = mcap_reader.make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.channel_message_counts
+    assert count_messages(path, TOPICS["observation"]) == s["messages"]
+
+
+def test_rotation_by_size_keeps_every_record_across_files(tmp_path):
+    rec = Recorder(tmp_path, flush_s=0.0, max_file_mb=0.02, max_total_mb=64)
+    big = [pb.Observation(session_id="s", request_id=i, instruction="x" * 300) for i in range(400)]
+    for m in big:
+        rec.observed(_Req(), m, "grpc")
+        time.sleep(0.0005)
+    rec.close()
+    s = rec.summary()
+    assert len(s["files"]) >= 3 and s["dropped"] == 0
+    ids = []
+    for p in sorted(tmp_path.glob("csp-*.mcap")):
+        with open(p, "rb") as f:
+            for _, ch, m in mcap_reader.make_reader(f).iter_messages():
+                if ch.topic == TOPICS["observation"]:
+                    ids.append(pb.Observation.FromString(m.data).request_id)
+    assert ids == list(range(400)) and s["messages"] == 400
+
+
+def test_rotation_by_time_starts_a_new_file_after_max_file_s(tmp_path):
+    rec = Recorder(tmp_path, flush_s=0.0, max_file_s=0.1)
+    for i in range(6):
+        rec.observed(_Req(), obs(i), "grpc")
+        time.sleep(0.06)
+    rec.close()
+    files = sorted(tmp_path.glob("csp-*.mcap"))
+    assert len(files) >= 2
+    assert sum(count_messages(p, TOPICS["observation"]) for p in files) == 6 == rec.summary()["messages"]

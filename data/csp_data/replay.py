@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from csp_core.cli import CliError, UsageError
+from csp_data.mcap_read import iter_messages
 
 __all__ = ["Record", "read_recording", "replay"]
 
@@ -48,19 +49,47 @@ class Record:
         return None
 
 
+TOPIC_CAMERA = "/csp/camera/"  # + key: foxglove.CompressedImage / RawImage, same sequence as its observation
+
+
+def _image_from_foxglove(schema_name: str, m: Any) -> Any:
+    """A recorded camera frame back as the csp.v1 Image the robot sent."""
+    from csp_protos.codec import pb
+
+    if schema_name == "foxglove.CompressedImage":
+        enc = pb.Image.PNG if m.format == "png" else pb.Image.JPEG
+        return pb.Image(encoding=enc, data=m.data)
+    channels = {"mono8": 1, "rgb8": 3, "rgba8": 4}.get(m.encoding, m.step // max(1, m.width))
+    return pb.Image(encoding=pb.Image.RAW, data=m.data, height=m.height, width=m.width, channels=channels)
+
+
 def _messages(path: Path) -> Iterator[tuple[str, int, int, Any]]:
     from google.protobuf.message import DecodeError
     from mcap.exceptions import McapError
-    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     from csp_protos.codec import pb
 
-    # parsed with our own csp.v1 classes (the embedded schemas are the same .proto)
+    # parsed with our own csp.v1 classes (the embedded schemas are the same .proto); the
+    # Foxglove images with the schema the file carries
     classes = {f"csp.v1.{n}": getattr(pb, n) for n in ("Observation", "ActionChunk", "Error", "PolicySpec")}
+    images = ("foxglove.CompressedImage", "foxglove.RawImage")
+    factory = DecoderFactory()
+    decoders: dict[int, Any] = {}
     try:
         with open(path, "rb") as f:
-            for schema, channel, message in make_reader(f).iter_messages():
-                cls = classes.get(schema.name if schema is not None else "")
+            for schema, channel, message in iter_messages(f):
+                name = schema.name if schema is not None else ""
+                if name in images and channel.topic.startswith(TOPIC_CAMERA):
+                    if schema.id not in decoders:
+                        decoders[schema.id] = factory.decoder_for(channel.message_encoding, schema)
+                    decode = decoders[schema.id]
+                    if decode is None:  # not protobuf-encoded: not a frame this reader wrote
+                        continue
+                    frame = _image_from_foxglove(name, decode(message.data))
+                    yield channel.topic, message.sequence, message.log_time, frame
+                    continue
+                cls = classes.get(name)
                 if cls is None:
                     continue
                 yield channel.topic, message.sequence, message.log_time, cls.FromString(message.data)
@@ -69,7 +98,8 @@ def _messages(path: Path) -> Iterator[tuple[str, int, int, Any]]:
 
 
 def read_recording(paths: Sequence[str | os.PathLike[str]]) -> tuple[list[Record], list[Any]]:
-    """The observations of one or more recording files (their order), and the specs seen."""
+    """The observations of one or more recording files (their order), and the specs seen;
+    camera frames recorded on their own topics are put back into their observations."""
     records: dict[int, Record] = {}
     specs: list[Any] = []
     order: list[int] = []
@@ -86,6 +116,8 @@ def read_recording(paths: Sequence[str | os.PathLike[str]]) -> tuple[list[Record
                     records[seq] = Record(seq, t, msg)
                 else:  # the refused-observation record comes with its error on the same sequence
                     records[seq].observation = msg
+            elif topic.startswith(TOPIC_CAMERA) and seq in records:
+                records[seq].observation.images[topic.removeprefix(TOPIC_CAMERA)].CopyFrom(msg)
             elif topic == TOPIC_ACTION and seq in records:
                 records[seq].chunks.append(msg)
             elif topic == TOPIC_ERROR and seq in records:

@@ -33,6 +33,27 @@ def _names(n: int, names: Sequence[str] | None) -> list[str]:
     return [str(x) for x in names] if names is not None and len(names) == n else [str(i) for i in range(n)]
 
 
+def _view_mcap(rec: Any, path: Path, target: str) -> dict[str, Any]:
+    """Rerun's importer needs the summary section a killed server's file lacks: such a file is
+    copied, finished, into a temporary file first (every readable message kept)."""
+    import tempfile
+
+    from csp_data.mcap_read import finished_copy, has_summary
+
+    with open(path, "rb") as f:
+        finished = has_summary(f)
+    out: dict[str, Any] = {"dataset": str(path), "target": target, "kind": "mcap"}
+    with tempfile.TemporaryDirectory(prefix="csp-view-") as tmp:
+        source = path
+        if not finished:
+            source = Path(tmp) / path.name
+            out["recovered_messages"] = finished_copy(path, source)
+        rec.log_file_from_path(source)
+        rec.flush()
+        rec.disconnect()
+    return out
+
+
 def view(
     dataset: str | os.PathLike[str],
     target: str,
@@ -46,10 +67,7 @@ def view(
     path = Path(dataset)
     rec = connect(target, app_id="csp-data", recording_name=path.name)
     if path.suffix == ".mcap":
-        rec.log_file_from_path(path)
-        rec.flush()
-        rec.disconnect()
-        return {"dataset": str(path), "target": target, "kind": "mcap"}
+        return _view_mcap(rec, path, target)
     frames = 0
     shown = []
     with open_dataset(path) as f:

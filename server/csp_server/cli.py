@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 
 from csp_core import settings
-from csp_core.cli import add_common_flags, parser, run
+from csp_core.cli import CliError, add_common_flags, parser, run
 from csp_server.config import GROUPS, ServerConfig, load_config
 
 __all__ = ["build_parser", "main"]
@@ -53,18 +53,24 @@ async def _serve(cfg: ServerConfig, as_json: bool) -> int:
     app = ServerApp(cfg)
     recorder = None
     if cfg.record.directory:
-        from csp_server.recorder import Recorder
+        from csp_server.recorder import Recorder, RecorderError
 
         svc = app.service
-        recorder = Recorder(
-            cfg.record.directory,
-            spec=svc.spec,
-            info={"bundle": str(cfg.bundle), "model_version": app.engine.manifest.model_version},
-            image_keys={f.key for f in svc.policy.observation if f.is_image},
-            max_file_mb=cfg.record.max_file_mb,
-            max_total_mb=cfg.record.max_total_mb,
-        )
+        try:
+            recorder = Recorder(
+                cfg.record.directory,
+                spec=svc.spec,
+                info={"bundle": str(cfg.bundle), "model_version": app.engine.manifest.model_version},
+                image_keys={f.key for f in svc.policy.observation if f.is_image},
+                max_file_mb=cfg.record.max_file_mb,
+                max_total_mb=cfg.record.max_total_mb,
+                max_file_s=cfg.record.max_file_s,
+                min_free_mb=cfg.record.min_free_mb,
+            )
+        except RecorderError as exc:  # not writable, too little free space: before any port is bound
+            raise CliError(str(exc)) from None
         svc.recorder = recorder
+        app.metrics.track_recorder(recorder.stats)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -80,6 +80,18 @@ class Transports:
     grpc: str = option("127.0.0.1:50051", metavar="HOST:PORT", help="gRPC address")
     http: str = option("127.0.0.1:8000", metavar="HOST:PORT", help="HTTP health/metrics/spec address")
     openpi: str = option("127.0.0.1:8001", metavar="HOST:PORT", help="openpi-compatible WebSocket address")
+    openpi_aliases: str | None = option(
+        None,
+        metavar="FILE",
+        help='JSON {"client key": "bundle key"} for openpi clients that send their own keys'
+        " (LIBERO/DROID: observation/image, observation/state, ...); checked against the bundle at start",
+    )
+    metrics: str = option(
+        "off",
+        metavar="HOST:PORT",
+        help="also serve /metrics, and only /metrics, here without the token (for Prometheus);"
+        " /metrics on --http stays behind the token",
+    )
     no_zenoh: bool = option(False, help="do not start the Zenoh transport", group="zenoh")
 
     def enabled(self, transport: str) -> bool:
@@ -88,7 +100,7 @@ class Transports:
         return str(getattr(self, transport)).strip().lower() not in OFF
 
     def address(self, transport: str) -> tuple[str, int]:
-        """``(host, port)`` of ``grpc``, ``http`` or ``openpi``; a UsageError naming the flag."""
+        """``(host, port)`` of ``grpc``, ``http``, ``openpi`` or ``metrics``; a UsageError naming the flag."""
         return parse_hostport(getattr(self, transport), f"--{transport}")
 
 
@@ -164,6 +176,21 @@ class RecordOptions:
         metavar="MB",
         help="disk budget of the recordings; the oldest files go",
     )
+    max_file_s: float = option(
+        0.0,
+        minimum=0,
+        flag="--record-max-file-s",
+        metavar="S",
+        help="also start a new file after this many seconds (0: by size only)",
+    )
+    min_free_mb: float = option(
+        100.0,
+        minimum=0,
+        flag="--record-min-free-mb",
+        metavar="MB",
+        help="free disk space to keep: the server refuses to start recording below it, and stops"
+        " recording (with the file finished, and an error in the log) when it falls below it",
+    )
 
 
 @dataclass
@@ -230,9 +257,11 @@ class ServerConfig:
         """Checks across fields and of addresses (each leaf's own bounds are checked as it is read)."""
         if not self.bundle:
             raise UsageError("--bundle is required (or CSP_SERVER_BUNDLE, or 'bundle' in --config)")
-        for name in ("grpc", "http", "openpi"):
+        for name in ("grpc", "http", "openpi", "metrics"):
             if self.transports.enabled(name):
                 self.transports.address(name)
+        if self.transports.openpi_aliases and not Path(self.transports.openpi_aliases).is_file():
+            raise UsageError(f"--openpi-aliases {self.transports.openpi_aliases}: no such file")
         tls = self.tls
         if bool(tls.tls_cert) != bool(tls.tls_key):
             raise UsageError("--tls-cert and --tls-key go together")

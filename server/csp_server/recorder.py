@@ -48,13 +48,16 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import errno
 import itertools
+import json
 import logging
 import os
+import shutil
 import threading
 import time
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -65,9 +68,11 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.schema import register_schema
 
 from csp_core.ratelimit import RateLimitedLog
-from csp_protos.codec import pb, to_tensor
+from csp_protos.codec import from_tensor, pb, to_tensor
+from csp_server import foxglove
+from csp_server.metrics import RecorderStats
 
-__all__ = ["TOPICS", "Recorder"]
+__all__ = ["CAMERA_TOPIC", "TOPICS", "Recorder", "RecorderError"]
 
 log = logging.getLogger("csp_server.recorder")
 
@@ -76,10 +81,20 @@ TOPICS = {
     "observation": "/csp/observation",
     "action": "/csp/action",
     "error": "/csp/error",
+    "plot_observation": "/csp/plot/observation",  # JSON: state as float arrays
+    "plot_action": "/csp/plot/action",  # JSON: the chunk's actions as float arrays
 }
+#: + the observation key: one camera's frames as foxglove.CompressedImage (or RawImage)
+CAMERA_TOPIC = "/csp/camera/"
+#: Write errors that mean the disk (or the quota) is full: recording stops, the server goes on.
+_FULL = (errno.ENOSPC, errno.EDQUOT)
 _MB = 1 << 20
 #: A refused observation larger than this is recorded as its error record only.
 MAX_REFUSED_BYTES = 1 << 20
+
+
+class RecorderError(Exception):
+    """The recording cannot start (folder missing or not writable, too little free space)."""
 
 
 class _ProtoMcap:
@@ -99,6 +114,16 @@ class _ProtoMcap:
             channel = self._w.register_channel(topic, MessageEncoding.Protobuf, schema)
             self._channels[topic] = channel
         self._w.add_message(channel, log_time=t, data=msg.SerializeToString(), publish_time=t, sequence=seq)
+
+    def write_json(self, topic: str, schema: dict[str, Any], obj: dict[str, Any], t: int, seq: int) -> None:
+        """A JSON message with a JSON schema (what Foxglove's Plot panel reads by path)."""
+        channel = self._channels.get(topic)
+        if channel is None:
+            sid = self._w.register_schema(str(schema["title"]), "jsonschema", json.dumps(schema).encode())
+            channel = self._w.register_channel(topic, "json", sid)
+            self._channels[topic] = channel
+        data = json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+        self._w.add_message(channel, log_time=t, data=data, publish_time=t, sequence=seq)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)
@@ -125,13 +150,24 @@ class Recorder:
         queue_size: int = 8192,
         queue_mb: float = 256.0,
         flush_s: float = 1.0,
+        max_file_s: float = 0.0,
+        min_free_mb: float = 0.0,
         opener: Any = open,
+        free_bytes: Callable[[Path], int] | None = None,
     ) -> None:
         self.dir = Path(directory)
         if not self.dir.is_dir():
-            raise NotADirectoryError(f"--record {directory}: no such directory")
+            raise RecorderError(f"--record {directory}: no such directory")
         if max_file_mb <= 0 or max_total_mb < max_file_mb:
             raise ValueError("record limits: need 0 < max_file_mb <= max_total_mb")
+        if max_file_s < 0 or min_free_mb < 0:
+            raise ValueError("record limits: max_file_s and min_free_mb must be >= 0")
+        self.max_file_s = float(max_file_s)  # 0: files rotate by size only
+        self.min_free = int(min_free_mb * _MB)
+        self._opener = opener  # how files are opened (tests: one whose writes fail like a full disk)
+        self._free_bytes = free_bytes or (lambda d: shutil.disk_usage(d).free)
+        self._check_writable()
+        self._check_free("cannot start recording")
         self.spec = spec
         self.info = {k: str(v) for k, v in (info or {}).items()}
         self.image_keys = set(image_keys or ())
@@ -140,7 +176,6 @@ class Recorder:
         self.queue_size = int(queue_size)
         self.queue_bytes = int(queue_mb * _MB)
         self.flush_s = float(flush_s)
-        self._opener = opener  # how files are opened (tests: one whose writes fail like a full disk)
         # (bytes, item); bytes counted in by the request path, out by the writer thread, so
         # each counter has one writer and no lock is needed
         self._q: collections.deque[tuple[int, tuple[Any, ...]]] = collections.deque()
@@ -161,6 +196,9 @@ class Recorder:
         self._unflushed = 0  # handed to the MCAP writer since the last flush
         self._flushed_at = time.monotonic()
         self._closed = False
+        self._opened_at = time.monotonic()
+        self._dropped_halted = 0  # offered or queued after the recording stopped (writer thread)
+        self.stopped: str | None = None  # why recording stopped before close() (a full disk)
         self._fail_log = RateLimitedLog(log)
         self.deleted = 0
         self.bytes_closed = 0
@@ -169,13 +207,59 @@ class Recorder:
         self._thread = threading.Thread(target=self._run, name="csp-recorder", daemon=True)
         self._thread.start()
 
+    def _check_writable(self) -> None:
+        """A probe file is created and removed: a read-only folder (or mount) fails here, at
+        start, not on the first record."""
+        probe = self.dir / f".csp-write-probe-{os.getpid()}"
+        try:
+            fh = self._opener(probe, "wb")
+            try:
+                fh.write(b"csp")
+                fh.flush()
+            finally:
+                fh.close()
+        except OSError as exc:
+            raise RecorderError(f"--record {self.dir}: not writable ({exc.strerror or exc})") from None
+        finally:
+            with contextlib.suppress(OSError):
+                probe.unlink()
+
+    def free_mb(self) -> float:
+        """Free space where the recordings go, MiB (-1 when it cannot be read)."""
+        try:
+            return self._free_bytes(self.dir) / _MB
+        except OSError:
+            return -1.0
+
+    def _short_of_space(self) -> str | None:
+        """Why there is too little free space to record on (None: enough, or no margin set)."""
+        if not self.min_free:
+            return None
+        free = self.free_mb() * _MB
+        if 0 <= free < self.min_free:
+            return f"{free / _MB:.0f} MiB free, less than --record-min-free-mb {self.min_free / _MB:g}"
+        return None
+
+    def _check_free(self, what: str) -> None:
+        why = self._short_of_space()
+        if why is not None:
+            raise RecorderError(f"--record {self.dir}: {what}: {why}")
+
     # -- request path (cheap: an append) -------------------------------------------------------
     @property
     def dropped(self) -> int:
-        return self._dropped_full + self._dropped_stop
+        return self._dropped_full + self._dropped_stop + self._dropped_halted
+
+    @property
+    def recording(self) -> bool:
+        """False once recording stopped (a full disk) or was closed."""
+        return self.stopped is None and not self._closed
 
     def _put(self, item: tuple[Any, ...], nbytes: int = 0) -> None:
         self.records += 1
+        if self.stopped is not None:
+            self._dropped_halted += 1
+            return
         if (
             self._closed
             or len(self._q) >= self.queue_size
@@ -236,15 +320,20 @@ class Recorder:
         if self.spec is not None:
             self._writer.write(TOPICS["spec"], self.spec, time.time_ns())
         self._writer.flush()  # the header is on disk at once: a new file is never 0 bytes
-        self._flushed_at = time.monotonic()
+        self._flushed_at = self._opened_at = time.monotonic()
 
     def _flush(self) -> None:
-        """Finish the chunk in progress and hand it to the OS (a killed server's file keeps it)."""
+        """Finish the chunk in progress and hand it to the OS (a killed server's file keeps it);
+        then, with the disk's free space under ``min_free``, stop recording with the file
+        finished (readable by any MCAP reader) rather than wait for the disk to be full."""
         if self._writer is not None and self._unflushed:
             self._writer.flush()
             self.messages += self._unflushed
             self._unflushed = 0
         self._flushed_at = time.monotonic()
+        if self._writer is not None and (why := self._short_of_space()) is not None:
+            self._close()
+            self._halt(why)
 
     def _close(self) -> None:
         if self._writer is not None:
@@ -267,18 +356,36 @@ class Recorder:
     def _lost(self, exc: OSError, also: int = 0) -> None:
         """A write failed: what the writer held since its last flush is lost with ``also``
         more; counted, logged (rate-limited), and the file is given up (the next record opens
-        a new one)."""
+        a new one). A full disk (``ENOSPC``, ``EDQUOT``) stops the recording instead: opening
+        file after file on a full disk would lose every record and fill the log."""
         self.write_failed += self._unflushed + also
         self._unflushed = 0
         fh, self._writer, self._fh = self._fh, None, None
         if fh is not None:
             with contextlib.suppress(OSError):
                 fh.close()
+        if exc.errno in _FULL:
+            self._halt(f"{exc.strerror or exc} ({self.free_mb():.0f} MiB free)")
+            return
         self._fail_log.warning(
             "write",
             "recorder: writing failed in %s: %s (%d records lost so far)",
             self.dir,
             exc,
+            self.write_failed,
+        )
+
+    def _halt(self, why: str) -> None:
+        """Stop recording for good (the server goes on serving); said once, at ERROR."""
+        if self.stopped is not None:
+            return
+        self.stopped = why
+        log.error(
+            "recorder: recording into %s stopped: %s; %d records written, %d lost to write errors;"
+            " the server goes on without recording (free space, then restart to record again)",
+            self.dir,
+            why,
+            self.messages,
             self.write_failed,
         )
 
@@ -310,6 +417,7 @@ class Recorder:
             log.info("recorder: deleted %s (over the %d MiB budget)", name, self.max_total // _MB)
 
     def _message(self, item: tuple[Any, ...]) -> tuple[str, Any, int, int]:
+        """The csp.v1 record of ``item``: ``(topic, message, seq, log_time)``."""
         kind, seq, t = item[0], item[1], item[2]
         if kind == "obs":
             msg, default_session = item[3], item[4]
@@ -357,9 +465,83 @@ class Recorder:
             e.session_id = msg.session_id or default_session
         return TOPICS["error"], e, seq, t
 
+    def _cameras(self, msg: pb.Observation, t: int) -> tuple[pb.Observation, list[tuple[str, Any]]]:
+        """The spec's camera frames of ``msg`` as Foxglove image messages, and ``msg`` without
+        them (each frame is kept once: ``csp-data replay`` puts it back by the sequence number).
+        Keys the spec does not name stay in the observation (a client's keys never become
+        topics)."""
+        keys = [k for k in msg.images if k in self.image_keys]
+        if not keys:
+            return msg, []
+        frames: list[tuple[str, Any]] = []
+        for key in keys:
+            img = msg.images[key]
+            if img.encoding == pb.Image.RAW:
+                c = img.channels or 3
+                fm = foxglove.RawImage(
+                    frame_id=key,
+                    width=img.width,
+                    height=img.height,
+                    encoding={1: "mono8", 3: "rgb8", 4: "rgba8"}.get(c, f"8UC{c}"),
+                    step=img.width * c,
+                    data=img.data,
+                )
+            else:
+                fmt = "png" if img.encoding == pb.Image.PNG else "jpeg"
+                fm = foxglove.CompressedImage(frame_id=key, data=img.data, format=fmt)
+            foxglove.timestamp(fm, t)
+            frames.append((CAMERA_TOPIC + key, fm))
+        rest = pb.Observation()
+        rest.CopyFrom(msg)
+        for key in keys:
+            del rest.images[key]
+        return rest, frames
+
+    @staticmethod
+    def _floats(tensor: Any) -> list[float] | None:
+        """A tensor's values as a flat list of finite floats; None when it cannot be plotted."""
+        try:
+            arr = from_tensor(tensor, "state").astype(np.float64).ravel()
+        except Exception:  # a refused observation's tensor may be anything
+            return None
+        if arr.size > 4096 or not np.isfinite(arr).all():
+            return None
+        return arr.tolist()
+
+    def _plot(self, topic: str, msg: Any) -> dict[str, Any] | None:
+        """The plottable JSON of a csp.v1 record (None for records with nothing to plot)."""
+        if topic == TOPICS["observation"]:
+            state = {k: v for k, v in ((k, self._floats(t)) for k, t in msg.state.items()) if v is not None}
+            return {
+                "session_id": msg.session_id,
+                "request_id": msg.request_id,
+                "tick": msg.tick,
+                "state": state,
+            }
+        if topic == TOPICS["action"]:
+            a = from_tensor(msg.actions, "actions").astype(np.float64)
+            a = a.reshape(a.shape[0], -1) if a.ndim else a.reshape(1, 1)
+            if not np.isfinite(a).all():
+                return None
+            tm = msg.timings
+            return {
+                "stage": "COARSE" if msg.stage == pb.COARSE else "FINAL",
+                "first_action": a[0].tolist() if len(a) else [],
+                "steps": [{"action": row} for row in a.tolist()],
+                "queue_ms": tm.queue_ms,
+                "infer_ms": tm.infer_ms,
+                "total_ms": tm.total_ms,
+                "batch_size": tm.batch_size,
+            }
+        return None
+
     def _write(self, item: tuple[Any, ...]) -> None:
         try:
             topic, msg, seq, t = self._message(item)
+            frames: list[tuple[str, Any]] = []
+            if topic == TOPICS["observation"]:
+                msg, frames = self._cameras(msg, t)
+            plot = self._plot(topic, msg)
         except Exception:  # a bad item must not end the recording
             self.write_failed += 1
             log.exception("recorder: cannot write a %s record", item[0])
@@ -369,10 +551,24 @@ class Recorder:
                 self._open()
             assert self._writer is not None
             self._writer.write(topic, msg, t, seq)
+            for frame_topic, frame in frames:
+                self._writer.write(frame_topic, frame, t, seq)
+            if plot is not None:
+                schema = (
+                    foxglove.OBSERVATION_PLOT_SCHEMA
+                    if topic == TOPICS["observation"]
+                    else foxglove.ACTION_PLOT_SCHEMA
+                )
+                plot_topic = TOPICS["plot_observation" if topic == TOPICS["observation"] else "plot_action"]
+                self._writer.write_json(plot_topic, schema, plot, t, seq)
             self._unflushed += 1
-            if self._fh.tell() >= self.max_file:
+            if self._fh.tell() >= self.max_file or (
+                self.max_file_s and time.monotonic() - self._opened_at >= self.max_file_s
+            ):
                 self._close()
                 self._enforce_disk()
+                if (why := self._short_of_space()) is not None:  # no next file on a full disk
+                    self._halt(why)
         except OSError as exc:
             self._lost(exc, also=1)
 
@@ -397,6 +593,9 @@ class Recorder:
                 time.sleep(0.002)
                 continue
             self._bytes_out += nbytes
+            if self.stopped is not None:  # queued before recording stopped: counted, not written
+                self._dropped_halted += 1
+                continue
             self._write(item)
             if self._unflushed and time.monotonic() - self._flushed_at >= self.flush_s:
                 self._flush_safely()
@@ -426,6 +625,19 @@ class Recorder:
     def files(self) -> list[Path]:
         return [p for p in self._files if p.exists()]
 
+    def stats(self) -> RecorderStats:
+        """The counts ``/metrics`` shows (read at scrape time; nothing on the request path)."""
+        return RecorderStats(
+            records=self.records,
+            written=self.messages,
+            dropped=self.dropped,
+            write_failed=self.write_failed,
+            recording=self.recording,
+            queued=len(self._q),
+            files_deleted=self.deleted,
+            free_bytes=self.free_mb() * _MB if self.free_mb() >= 0 else -1.0,
+        )
+
     def summary(self) -> dict[str, Any]:
         return {
             "dir": str(self.dir),
@@ -434,6 +646,7 @@ class Recorder:
             "messages": self.messages,
             "dropped": self.dropped,
             "write_failed": self.write_failed,
+            "stopped": self.stopped,
             "deleted_files": self.deleted,
             "bytes": sum(p.stat().st_size for p in self.files),
         }
