@@ -12,13 +12,16 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import hashlib
+import importlib.metadata
 import logging
 import time
+from collections.abc import Awaitable
 from pathlib import Path
 from typing import Any
 
 from csp_core.bundle import BundleError
-from csp_core.cli import CliError
+from csp_core.cli import CliError, UsageError
 from csp_server.config import ServerConfig, is_loopback
 from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError
@@ -26,6 +29,8 @@ from csp_server.fdlimit import connection_cap, install_log_limits, raise_nofile
 from csp_server.grpc_transport import GrpcTransport
 from csp_server.http_transport import HttpLimits, HttpTransport, create_app
 from csp_server.metrics import Metrics
+from csp_server.metrics_listener import MetricsListener
+from csp_server.openpi_aliases import load_aliases
 from csp_server.openpi_transport import OpenpiTransport
 from csp_server.service import PolicyService
 from csp_server.zenoh_transport import ZenohTransport
@@ -73,6 +78,7 @@ class ServerApp:
         self.http: HttpTransport | None = None
         self.openpi: OpenpiTransport | None = None
         self.zenoh: ZenohTransport | None = None
+        self.metrics_listener: MetricsListener | None = None
         self.endpoints: dict[str, Any] = {}
         self.started_at = 0.0
         self._stopping = False
@@ -122,12 +128,50 @@ class ServerApp:
         tcp = sum(self.cfg.transports.enabled(n) for n in ("grpc", "http", "openpi"))
         return connection_cap(raise_nofile(), max(1, tcp))
 
+    def set_build_info(self) -> None:
+        """``csp_build_info``: the bundle (directory name and a hash of its manifest), the model
+        and package versions and the providers that loaded (known once the model is loaded)."""
+        bundle = Path(self.cfg.bundle)
+        try:
+            digest = hashlib.sha256((bundle / "manifest.json").read_bytes()).hexdigest()[:16]
+        except OSError:
+            digest = "unknown"
+        try:
+            version = importlib.metadata.version("causal-spectral-policy")
+        except importlib.metadata.PackageNotFoundError:
+            version = "unknown"
+        self.metrics.set_build(
+            bundle=bundle.name,
+            bundle_hash=digest,
+            model_version=self.engine.manifest.model_version,
+            version=version,
+            providers=",".join(self.engine.providers),
+            engine="local" if not self.cfg.gateway else "triton",
+        )
+
+    async def _listen(self, flag: str, address: str, start: Awaitable[int]) -> int:
+        """``start()`` (a transport binding its address); a busy or unusable address is an
+        error naming the flag and the address, not a bare ``address already in use``."""
+        try:
+            return await start
+        except OSError as exc:
+            why = exc.strerror or str(exc)
+        except RuntimeError as exc:  # grpc: "Failed to bind to address ..."
+            if "bind" not in str(exc).lower():
+                raise
+            why = "address already in use or not available"
+        raise CliError(
+            f"{flag} {address}: cannot listen ({why}); another server may be using it:"
+            f" pass another {flag} HOST:PORT, or {flag} off"
+        )
+
     async def start(self) -> dict[str, Any]:
         cfg, t = self.cfg, self.cfg.transports
         self.started_at = time.monotonic()
         install_log_limits()
         cap = self.connection_cap()
         lim = cfg.limits
+        aliases = self._openpi_aliases()
         await self.engine.start()
         try:
             if t.enabled("http"):
@@ -136,7 +180,14 @@ class ServerApp:
                 app = create_app(self.service, self.is_ready, self._info)
                 http_limits = HttpLimits(cap, lim.idle_timeout_s, lim.header_timeout_s)
                 self.http = HttpTransport(app, host, port, http_limits)
-                self.endpoints["http"] = f"http://{host}:{await self.http.start()}"
+                self.endpoints["http"] = (
+                    f"http://{host}:{await self._listen('--http', t.http, self.http.start())}"
+                )
+            if t.enabled("metrics"):
+                host, port = t.address("metrics")
+                self.metrics_listener = MetricsListener(self.metrics.render, host, port)
+                bound = await self._listen("--metrics", t.metrics, self.metrics_listener.start())
+                self.endpoints["metrics"] = f"http://{host}:{bound}/metrics"
             if t.enabled("grpc"):
                 host, _ = t.address("grpc")
                 self._warn_exposed("gRPC", host)
@@ -150,19 +201,28 @@ class ServerApp:
                     handshake_timeout_ms=int(lim.header_timeout_s * 1000),
                 )
                 self.grpc = GrpcTransport(self.service, t.grpc, opts)
-                port = await self.grpc.start()
+                port = await self._listen("--grpc", t.grpc, self.grpc.start())
                 self.endpoints["grpc"] = f"grpc://{host}:{port}"
                 self.endpoints["grpc_security"] = opts.security
             await self.engine.load_async()
+            self.set_build_info()
             if t.enabled("openpi"):
                 host, port = t.address("openpi")
                 self._warn_exposed("openpi WebSocket", host)
-                self.openpi = OpenpiTransport(self.service, host, port, cfg.limits.max_message_bytes)
-                self.endpoints["openpi"] = f"ws://{host}:{await self.openpi.start()}"
+                self.openpi = OpenpiTransport(self.service, host, port, cfg.limits.max_message_bytes, aliases)
+                self.endpoints["openpi"] = (
+                    f"ws://{host}:{await self._listen('--openpi', t.openpi, self.openpi.start())}"
+                )
             if t.enabled("zenoh"):
                 z = dataclasses.replace(cfg.zenoh, window=cfg.limits.stream_window)
                 self.zenoh = ZenohTransport(self.service, z)
-                await self.zenoh.start()
+                try:
+                    await self.zenoh.start()
+                except Exception as exc:  # zenoh.ZError: a busy listen endpoint, a bad config
+                    where = " ".join(f"--zenoh-listen {e}" for e in z.listen) or "(Zenoh)"
+                    if z.config_file:
+                        where = f"--zenoh-config {z.config_file}"
+                    raise CliError(f"{where}: cannot start Zenoh ({exc})") from None
                 self.endpoints["zenoh"] = {
                     "listen": z.listen,
                     "connect": z.connect,
@@ -183,10 +243,20 @@ class ServerApp:
             raise CliError(f"cannot start: {exc}") from None
         return self.endpoints
 
+    def _openpi_aliases(self) -> dict[str, str]:
+        path = self.cfg.transports.openpi_aliases
+        if not path or not self.cfg.transports.enabled("openpi"):
+            return {}
+        keys = [f.key for f in self.engine.runtime.fields]
+        try:
+            return load_aliases(path, keys)
+        except UsageError as exc:
+            raise CliError(str(exc)) from None
+
     def startup_line(self) -> str:
         m, e = self.engine.manifest, self.engine.config
         parts = []
-        for name in ("grpc", "http", "openpi"):
+        for name in ("grpc", "http", "openpi", "metrics"):
             if name in self.endpoints:
                 extra = f" ({self.endpoints['grpc_security']})" if name == "grpc" else ""
                 parts.append(f"{name} {self.endpoints[name]}{extra}")
@@ -234,6 +304,8 @@ class ServerApp:
         if self.http is not None:
             with contextlib.suppress(Exception):
                 await self.http.stop()
+        if self.metrics_listener is not None:
+            await self.metrics_listener.stop()
 
     def summary(self) -> dict[str, Any]:
         served: dict[str, float] = {}

@@ -255,7 +255,9 @@ class PolicyEngine:
         for _ in range(max(1, self.config.warmup_iters)):
             for b in sizes:
                 for coarse, fused in paths:
-                    self._compute_arrays(self.runtime.example_feeds(b), coarse=coarse, fused=fused)
+                    self._compute_arrays(
+                        self.runtime.example_feeds(b), coarse=coarse, fused=fused, observe=False
+                    )
 
     # -- running ------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -368,19 +370,23 @@ class PolicyEngine:
         fused: bool,
         on_coarse: Callable[[np.ndarray, np.ndarray, float], None] | None = None,
         still_wanted: Callable[[], bool] | None = None,
+        observe: bool = True,
     ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, float] | None:
-        """Run the graphs on batched feeds -> (actions, coeff_low, coeff_high, infer_ms)."""
+        """Run the graphs on batched feeds -> (actions, coeff_low, coeff_high, infer_ms);
+        timed into ``csp_inference_seconds`` unless ``observe`` is False (warm-up)."""
         rt = self.runtime
         if fused and not coarse:
             t0 = time.perf_counter()
             out = rt.run_fused(feeds)
             dt = time.perf_counter() - t0
-            self.metrics.inference.labels("fused").observe(dt)
+            if observe:
+                self.metrics.inference.labels("fused").observe(dt)
             return out.actions, out.coeff_low, out.coeff_high, dt * 1000.0
         t0 = time.perf_counter()
         coeff_low, gripper = rt.run_low(feeds)
         t1 = time.perf_counter()
-        self.metrics.inference.labels("low").observe(t1 - t0)
+        if observe:
+            self.metrics.inference.labels("low").observe(t1 - t0)
         if on_coarse is not None:
             on_coarse(rt.decode(coeff_low, None, gripper), coeff_low, (t1 - t0) * 1000.0)
         if still_wanted is not None and not still_wanted():
@@ -388,7 +394,8 @@ class PolicyEngine:
         t2 = time.perf_counter()
         coeff_high = rt.run_high(feeds, coeff_low)
         t3 = time.perf_counter()
-        self.metrics.inference.labels("high").observe(t3 - t2)
+        if observe:
+            self.metrics.inference.labels("high").observe(t3 - t2)
         actions = rt.decode(coeff_low, coeff_high, gripper)
         return actions, coeff_low, coeff_high, ((t1 - t0) + (t3 - t2)) * 1000.0
 
@@ -398,6 +405,8 @@ class PolicyEngine:
         t_start = time.perf_counter()
         n = len(batch)
         self.metrics.batch_size.observe(n)
+        for r in batch:
+            self.metrics.queue_time.observe(t_start - r.arrival)
         feeds = self.runtime.stack([r.obs for r in batch], [r.lang for r in batch])
         want_coarse = self.has_stages and any(r.coarse is not None for r in batch)
         use_fused = self.runtime.has_fused

@@ -7,6 +7,10 @@ from the server is an error; openpi's own server then closes the connection, we 
 (docs/interfaces.md §5: errors never kill the connection's server). The API key arrives at connect in
 ``Authorization: Api-Key <token>``.
 
+Clients that name observations their own way (openpi's LIBERO and DROID examples:
+``observation/image``, ``observation/state``, ...) are served through the declared table of
+``--openpi-aliases`` (:mod:`csp_server.openpi_aliases`); the first frame lists it.
+
 The msgpack-numpy decoding here is strict: only bool/int/uint/float dtypes, shape and byte
 count checked before any array is built. Object and void dtypes would let a peer make numpy
 interpret raw bytes as pointers, so they are refused; nothing is ever unpickled.
@@ -20,6 +24,7 @@ import itertools
 import logging
 import math
 import time
+from collections.abc import Mapping
 from http import HTTPStatus
 from typing import Any
 
@@ -30,6 +35,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from csp_server.errors import ServeError
+from csp_server.openpi_aliases import apply_aliases
 from csp_server.service import PolicyService
 
 __all__ = ["OpenpiTransport", "pack", "unpack"]
@@ -102,11 +108,20 @@ def unpack(data: bytes) -> Any:
 
 
 class OpenpiTransport:
-    def __init__(self, service: PolicyService, host: str, port: int, max_frame_bytes: int = 32 << 20) -> None:
+    def __init__(
+        self,
+        service: PolicyService,
+        host: str,
+        port: int,
+        max_frame_bytes: int = 32 << 20,
+        aliases: Mapping[str, str] | None = None,
+    ) -> None:
         self.service = service
         self.host = host
         self.port = port
         self.max_frame_bytes = max_frame_bytes
+        # client key -> bundle key (--openpi-aliases; checked by csp_server.openpi_aliases)
+        self.aliases = dict(aliases or {})
         self._server: Server | None = None
         self._ids = itertools.count(1)
         self._inflight = 0
@@ -124,6 +139,7 @@ class OpenpiTransport:
             "control_hz": s["control_hz"],
             "observation_keys": [f["key"] for f in s["observation"]],
             "prompt_required": len(s["instructions"]) != 1,
+            "observation_aliases": dict(self.aliases),
             "spec": s,
         }
 
@@ -171,6 +187,7 @@ class OpenpiTransport:
             obs = unpack(frame)
             if not isinstance(obs, dict):
                 raise ServeError("INVALID_ARGUMENT", "the request must be a dict of observations", "frame")
+            obs = apply_aliases(obs, self.aliases)
             prompt = obs.pop("prompt", "")
             if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU":
                 prompt = str(prompt.item())
