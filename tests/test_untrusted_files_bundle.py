@@ -289,3 +289,22 @@ def test_graph_shape_ranks_and_observation_dims_are_compared():
     check_graph_shapes(m, "low", {"coeff_low": ["B", 4, 6], "gripper": ["B", 16, 1]})
     with pytest.raises(BundleError, match=r"lang as \['B', 8\]"):
         check_graph_shapes(m, "high", {"lang": ["B", 8]})
+
+
+def test_the_runtime_refuses_a_manifest_whose_sizes_its_graphs_do_not_fix(tmp_path):
+    """The check is wired into the local backend: a manifest that claims 5 numbers for an
+    observation the graphs take as 3 is refused when the graphs are opened, naming the graph,
+    instead of failing (or silently padding) at the first request."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from support.bundles import build_bundle
+
+    from csp_core.runtime import BundleRuntime
+
+    b = tmp_path / "b"
+    build_bundle(b)
+    BundleRuntime(b).open()  # the genuine bundle loads
+    raw = json.loads((b / "manifest.json").read_text())
+    raw["observation"]["shapes"]["robot0_eef_pos"] = [5]
+    (b / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match=r"graph '(low|high|fused)' declares obs.robot0_eef_pos as \['B', 3\]"):
+        BundleRuntime(b).open()

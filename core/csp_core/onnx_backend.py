@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from csp_core.bundle import Manifest
+from csp_core.bundle import Manifest, check_graph_shapes
 from csp_core.onnx_sessions import open_session
 
 __all__ = ["OnnxRuntimeBackend", "resolve_providers"]
@@ -86,6 +86,11 @@ class OnnxRuntimeBackend:
             role: ([i.name for i in s.get_inputs()], [o.name for o in s.get_outputs()])
             for role, s in self._sessions.items()
         }
+        # A manifest that claims other sizes than its graphs fix (an action_dim of 1024 for a
+        # graph that returns 7) is refused here, at load, not at the first decode.
+        for role, sess in self._sessions.items():
+            declared = {a.name: a.shape for a in (*sess.get_inputs(), *sess.get_outputs())}
+            check_graph_shapes(manifest, role, declared, where=str(root))
 
     def roles(self) -> Collection[str]:
         return self._sessions.keys()
