@@ -306,5 +306,6 @@ def test_the_runtime_refuses_a_manifest_whose_sizes_its_graphs_do_not_fix(tmp_pa
     raw = json.loads((b / "manifest.json").read_text())
     raw["observation"]["shapes"]["robot0_eef_pos"] = [5]
     (b / "manifest.json").write_text(json.dumps(raw))
-    with pytest.raises(BundleError, match=r"graph '(low|high|fused)' declares obs.robot0_eef_pos as \['B', 3\]"):
+    lied = r"graph '(low|high|fused)' declares obs.robot0_eef_pos as \['B', 3\]"
+    with pytest.raises(BundleError, match=lied):
         BundleRuntime(b).open()
