@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parse_int_list, parser, run
 from csp_core.dataset import DatasetError
@@ -93,9 +95,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _handler(args: argparse.Namespace) -> int:
+def _check_paths(args: argparse.Namespace) -> None:
+    """Every path the run needs, checked before torch loads (seconds of imports): a typo is
+    an answer in well under a second. Each dataset is a file or a LeRobot directory."""
+    for d in args.dataset:
+        p = Path(d)
+        if not p.exists():
+            raise CliError(f"--dataset {p}: no such file or directory")
+        if p.is_dir() and not (p / "meta" / "info.json").is_file():
+            raise CliError(f"--dataset {p}: a directory without meta/info.json (not a LeRobot dataset)")
+    if args.config not in PRESETS and not Path(args.config).is_file():
+        raise CliError(f"--config {args.config}: no such config file (presets: {', '.join(PRESETS)})")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a directory")
+    if args.resume and not (out / "checkpoint.json").is_file():
+        raise CliError(f"--resume: {out} holds no checkpoint (checkpoint.json) to continue")
+
+
+def _resume_command(argv: Sequence[str]) -> str:
+    words = list(argv)
+    return shlex.join(["csp-train", *words, *([] if "--resume" in words else ["--resume"])])
+
+
+def _handler(args: argparse.Namespace, argv: Sequence[str] = ()) -> int:
+    _check_paths(args)
     from csp_training.checkpoint import CheckpointError
-    from csp_training.trainer import TrainError, TrainRequest, train
+    from csp_training.trainer import TrainError, TrainInterrupted, TrainRequest, train
 
     try:
         split: str | int = int(args.split)
@@ -151,6 +177,20 @@ def _handler(args: argparse.Namespace) -> int:
         res = train(req)
     except (TrainError, DatasetError, CheckpointError, ConfigError) as exc:
         raise CliError(str(exc)) from None
+    except TrainInterrupted as stop:
+        if int(os.environ.get("RANK", "0")) != 0:
+            return 130
+        if stop.step is None:
+            print(f"interrupted ({stop.signal_name}) before the first step: nothing saved", file=sys.stderr)
+        else:
+            print(
+                f"interrupted ({stop.signal_name}): checkpoint at step {stop.step} saved in {stop.out};"
+                f" resume with: {_resume_command(argv)}",
+                file=sys.stderr,
+            )
+        summary = {"interrupted": True, "signal": stop.signal_name, "step": stop.step}
+        emit({**summary, "checkpoint": str(stop.out)}, args.json)
+        return 130
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     summary = res.to_json()
@@ -163,7 +203,8 @@ def _handler(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run(_handler, build_parser().parse_args(argv))
+    words = list(sys.argv[1:] if argv is None else argv)
+    return run(lambda args: _handler(args, words), build_parser().parse_args(words))
 
 
 if __name__ == "__main__":

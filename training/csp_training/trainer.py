@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 
 from csp_core.dataset import DatasetError
+from csp_core.interrupts import StopSignals
 from csp_core.split_selection import episode_chunks, mean_power_spectrum, parse_rule, select_split
 from csp_training.checkpoint import (
     CheckpointError,
@@ -49,14 +50,35 @@ from csp_training.methods import get_method
 from csp_training.model import cosine_lr
 from csp_training.normalization import Normalization, compute_normalization
 from csp_training.policy import Policy, PolicyMeta
+from csp_training.run_lock import RunLock, RunLockedError
 
 LOG_FILE = "train_log.jsonl"
 
-__all__ = ["LOG_FILE", "TrainError", "TrainRequest", "TrainResult", "evaluate_loss", "prepare", "train"]
+__all__ = [
+    "LOG_FILE",
+    "TrainError",
+    "TrainInterrupted",
+    "TrainRequest",
+    "TrainResult",
+    "evaluate_loss",
+    "prepare",
+    "train",
+]
 
 
 class TrainError(RuntimeError):
     """A training run cannot start or continue (bad data, bad resume, bad config)."""
+
+
+class TrainInterrupted(Exception):
+    """SIGINT / SIGTERM stopped the run between two steps; ``step`` is what the checkpoint
+    in ``out`` holds (None: stopped before the first step, nothing saved)."""
+
+    def __init__(self, signal_name: str, step: int | None, out: Path) -> None:
+        super().__init__(f"{signal_name} at step {step}")
+        self.signal_name = signal_name
+        self.step = step
+        self.out = out
 
 
 @dataclass
@@ -330,6 +352,33 @@ def _open_run(req: TrainRequest, out: Path) -> Any:
     return ck
 
 
+def _truncate_log(path: Path, step: int) -> None:
+    """Drop the log's records past ``step`` (written after the checkpoint a resume starts
+    from), so the resumed run's records follow on without repeating a step."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            rec_step = int(json.loads(line)["step"])
+        except (ValueError, KeyError, TypeError):
+            continue  # a torn last line of a killed run
+        if rec_step <= step:
+            keep.append(line)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(f"{line}\n" for line in keep))
+    os.replace(tmp, path)
+
+
+def _any_rank(flag: bool, world: int, device: torch.device) -> bool:
+    """Whether any rank was asked to stop (each rank gets its own signal, at its own step)."""
+    if world == 1:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return bool(t.item() > 0)
+
+
 def _run_config(req: TrainRequest, ck: Any) -> TrainConfig:
     if ck is None:
         return load_config(req.config, {"steps": req.steps, **req.overrides})
@@ -435,7 +484,26 @@ class _BatchFeed:
 
 
 def train(req: TrainRequest) -> TrainResult:
-    """Run (or resume) one training run; rank 0 writes the checkpoint and the JSONL log."""
+    """Run (or resume) one training run; rank 0 holds ``out``'s lock (:mod:`.run_lock`) and
+    writes the checkpoint and the JSONL log.
+
+    SIGINT / SIGTERM stop the run at the next step boundary with a checkpoint of the last
+    finished step, then raise :class:`TrainInterrupted`.
+    """
+    notice = "stopping after the current step with a checkpoint (again to quit at once, saving nothing)"
+    if int(os.environ.get("RANK", "0")) != 0:
+        with StopSignals() as stop:
+            return _train(req, stop)
+    try:
+        # the signals are caught from the start: one during data loading stops the run
+        # cleanly before its first step instead of surfacing as an error of whatever it hit
+        with RunLock(req.out), StopSignals(notice) as stop:
+            return _train(req, stop)
+    except RunLockedError as exc:
+        raise TrainError(str(exc)) from None
+
+
+def _train(req: TrainRequest, stop: StopSignals) -> TrainResult:
     t_start = time.perf_counter()
     device = _device(req.device)
     rank, world = _dist_setup(device)
@@ -479,6 +547,7 @@ def train(req: TrainRequest) -> TrainResult:
     is_main = rank == 0
     if is_main:
         out.mkdir(parents=True, exist_ok=True)
+        _truncate_log(out / LOG_FILE, start)
     log = open(out / LOG_FILE, "a") if is_main else None  # noqa: SIM115 - closed in finally
     info = _run_info(req, prep, world)
 
@@ -505,46 +574,72 @@ def train(req: TrainRequest) -> TrainResult:
     bar = progress(
         range(start, end), total=end - start, desc=f"train {req.method}", enable=is_main and req.show_progress
     )
+    last = start  # the last finished step: what an interrupt's checkpoint holds
+    interrupted = False
     try:
-        for step in bar:
-            t0 = time.perf_counter()
-            state, images, lang_id, tgt = feed(step)
-            wait_seconds += time.perf_counter() - t0
-            lr = cosine_lr(step, cfg.lr, cfg.warmup_steps, cfg.steps)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            out_d = runner(state, images, lang_id)
-            loss, parts = policy.loss(out_d, tgt)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
-            opt.step()
-            value = float(loss.detach())
-            if not np.isfinite(value):
-                raise TrainError(f"loss became {value} at step {step} (lower the learning rate?)")
-            train_seconds += time.perf_counter() - t0
-            samples += int(lang_id.shape[0]) * world
-            window = ([*window, value])[-cfg.log_every :]
-            done = step + 1
-            if done % cfg.log_every == 0 or done == end:
-                mean = _mean_across(float(np.mean(window)), world, device)
-                rec = {"step": done, "loss": mean, **{f"loss_{k}": float(v) for k, v in parts.items()}}
-                rec.update(
-                    lr=lr,
-                    samples_per_s=samples / max(train_seconds, 1e-9),
-                    data_wait_share=wait_seconds / max(train_seconds, 1e-9),
+        try:
+            for step in bar:
+                if _any_rank(stop.requested is not None, world, device):
+                    interrupted = True
+                    break
+                t0 = time.perf_counter()
+                state, images, lang_id, tgt = feed(step)
+                wait_seconds += time.perf_counter() - t0
+                lr = cosine_lr(step, cfg.lr, cfg.warmup_steps, cfg.steps)
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                out_d = runner(state, images, lang_id)
+                loss, parts = policy.loss(out_d, tgt)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+                opt.step()
+                value = float(loss.detach())
+                if not np.isfinite(value):
+                    raise TrainError(f"loss became {value} at step {step} (lower the learning rate?)")
+                train_seconds += time.perf_counter() - t0
+                samples += int(lang_id.shape[0]) * world
+                window = ([*window, value])[-cfg.log_every :]
+                done = step + 1
+                if done % cfg.log_every == 0 or done == end:
+                    mean = _mean_across(float(np.mean(window)), world, device)
+                    rec = {
+                        "step": done,
+                        "loss": mean,
+                        **{f"loss_{k}": float(v) for k, v in parts.items()},
+                    }
+                    rec.update(
+                        lr=lr,
+                        samples_per_s=samples / max(train_seconds, 1e-9),
+                        data_wait_share=wait_seconds / max(train_seconds, 1e-9),
+                    )
+                    write(rec)
+                    if hasattr(bar, "set_postfix"):
+                        bar.set_postfix(loss=f"{mean:.4f}")
+                if is_main and (done % cfg.val_every == 0 or done == end):
+                    v = evaluate_loss(policy, val_t, len(prep.val))
+                    if v is not None:
+                        val_loss = v["loss"]
+                        write({"step": done, **{f"val_{k}": x for k, x in v.items()}})
+                if done % cfg.checkpoint_every == 0 and done != end:
+                    checkpoint(done, {"final_loss": float(np.mean(window)), "val_loss": val_loss})
+                last = done
+        except Exception:
+            if stop.requested is None:
+                raise
+            # a Ctrl-C to the process group also ends the loader workers: the batch that
+            # failed is the signal's doing, and the last finished step is still good
+            interrupted = True
+        if interrupted:
+            if last > start:
+                checkpoint(
+                    last, {"final_loss": float(np.mean(window)), "val_loss": val_loss, "interrupted": True}
                 )
-                write(rec)
-                if hasattr(bar, "set_postfix"):
-                    bar.set_postfix(loss=f"{mean:.4f}")
-            if is_main and (done % cfg.val_every == 0 or done == end):
-                v = evaluate_loss(policy, val_t, len(prep.val))
-                if v is not None:
-                    val_loss = v["loss"]
-                    write({"step": done, **{f"val_{k}": x for k, x in v.items()}})
-            if done % cfg.checkpoint_every == 0 and done != end:
-                checkpoint(done, {"final_loss": float(np.mean(window)), "val_loss": val_loss})
+            if world > 1:
+                dist.barrier()
+            saved = last if last > start or ck is not None else None
+            raise TrainInterrupted(stop.requested or "a signal on another rank", saved, out)
         final = _mean_across(float(np.mean(window)) if window else float("nan"), world, device)
         rate = samples / max(train_seconds, 1e-9)
         wait_share = wait_seconds / max(train_seconds, 1e-9)
