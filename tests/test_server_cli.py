@@ -166,3 +166,37 @@ def test_new_calls_are_refused_while_shutting_down(bundle):
         await ch.close()
 
     asyncio.run(main())
+
+
+def test_default_ports_do_not_collide_with_csp_triton_serve():
+    from csp_server.triton.cli import build_parser as triton_parser
+
+    serve = triton_parser().parse_args(["serve", "--repo", "r"])
+    d = ServerConfig().transports
+    ours = {parse_hostport(a)[1] for a in (d.grpc, d.http, d.openpi)}
+    assert parse_hostport(serve.grpc)[1] not in ours
+
+
+def test_a_record_folder_short_of_space_refuses_to_start(bundle, tmp_path):
+    r = cli("--bundle", str(bundle), "--grpc", "127.0.0.1:0", "--http", "off", "--openpi", "off",
+            "--no-zenoh", "--record", str(tmp_path), "--record-min-free-mb", "1e12")  # fmt: skip
+    assert r.returncode == 1
+    (line,) = [x for x in r.stderr.splitlines() if x.startswith("error:")]
+    assert (
+        f"--record {tmp_path}: cannot start recording: " in line and "less than --record-min-free-mb" in line
+    )
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_busy_port_names_the_flag_and_the_address(bundle):
+    import socket
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = cli("--bundle", str(bundle), "--grpc", f"127.0.0.1:{port}", "--http", "off", "--openpi", "off",
+                "--no-zenoh", "--warmup-iters", "1")  # fmt: skip
+    assert r.returncode == 1
+    (line,) = [x for x in r.stderr.splitlines() if x.startswith("error:")]
+    assert line.startswith(f"error: --grpc 127.0.0.1:{port}: cannot listen (")

@@ -22,6 +22,9 @@
   within ``handshake_timeout_ms``, and one with no call open for ``idle_timeout_ms`` gets a
   GOAWAY (a client reconnects on its next call). Without them idle token-less sockets were
   held for good: 500 of 500 after 45 s.
+* server reflection (``grpc.reflection.v1alpha``), so ``grpcurl list`` / ``describe`` work
+  without the ``.proto``; like Health it needs no token (it describes the public csp.v1
+  schema, nothing of the bundle).
 * errors echo at most 200 characters of what the client sent (a refused 1 MiB
   ``session_id`` is not sent back whole).
 """
@@ -220,6 +223,21 @@ class _Servicer:
             self.service.engine.sessions.forget(default_session)
 
 
+def _enable_reflection(server: grpc.aio.Server) -> bool:
+    """gRPC server reflection (``grpcurl``, Postman, Evans list and call the services without
+    the ``.proto``). It describes the csp.v1 schema, which is public, and nothing of the
+    bundle (``GetSpec`` stays behind the token). grpcio-reflection is in the ``server``
+    extra; an install without it serves everything else and says so once."""
+    try:
+        from grpc_reflection.v1alpha import reflection
+    except ImportError:
+        log.warning("gRPC reflection off: grpcio-reflection is not installed (pip install grpcio-reflection)")
+        return False
+    names = (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
+    reflection.enable_server_reflection(names, server)
+    return True
+
+
 def _read(path: str | None) -> bytes | None:
     return Path(path).read_bytes() if path else None
 
@@ -233,6 +251,7 @@ class GrpcTransport:
         self.options = options or GrpcOptions()
         self.port: int | None = None
         self.health = health.aio.HealthServicer()
+        self.reflection = False  # True once the reflection service is registered (start)
         self._server: grpc.aio.Server | None = None
 
     def channel_options(self) -> list[tuple[str, Any]]:
@@ -260,6 +279,7 @@ class GrpcTransport:
         server = grpc.aio.server(options=self.channel_options())
         server.add_generic_rpc_handlers((_Servicer(self.service, self.options.stream_window).handler(),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
+        self.reflection = _enable_reflection(server)
         o = self.options
         if o.tls_cert:
             if not o.tls_key:

@@ -29,6 +29,11 @@ from csp_core.cli import CliError, UsageError
 __all__ = ["build_parser", "main"]
 
 
+#: ``csp-triton serve``'s gRPC default: 8001 (Triton's own) is csp-server's default --openpi,
+#: so a gateway and its Triton on one host collided with both left at their defaults.
+SERVE_GRPC_DEFAULT = "127.0.0.1:8101"
+
+
 def _gpus(text: str | None) -> list[int] | None:
     if text is None or text.strip().lower() == "auto":
         return None
@@ -223,7 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     cli.add_common_flags(v)
     v.add_argument("--repo", required=True, metavar="REPO")
     v.add_argument(
-        "--grpc", default="127.0.0.1:8001", metavar="HOST:PORT", help="gRPC address (default 127.0.0.1:8001)"
+        "--grpc",
+        default=SERVE_GRPC_DEFAULT,
+        metavar="HOST:PORT",
+        help=f"gRPC address (default {SERVE_GRPC_DEFAULT}: not Triton's usual 8001, which is"
+        " csp-server's default --openpi; a gateway on the same host then reaches it as"
+        f" --engine triton://{SERVE_GRPC_DEFAULT})",
     )
     v.add_argument("--http", metavar="HOST:PORT", help="HTTP address (default off)")
     v.add_argument("--metrics", metavar="HOST:PORT", help="Prometheus metrics address (default off)")
