@@ -68,6 +68,7 @@ class EvalResult:
     video: str | None = None
     instruction: str | None = None  # the spelling sent to the policy (None: its only one)
     per_episode: list[EpisodeResult] = field(default_factory=list)
+    rerun: dict[str, Any] | None = None  # where --rerun went (and why, if not where asked)
 
     def to_json(self) -> dict[str, Any]:
         d = dict(self.__dict__)
@@ -237,7 +238,14 @@ def evaluate(
     frames: list[np.ndarray] = []
     from csp_core.formats.rerun_log import open_rerun
 
-    rr = open_rerun(rerun, action_names=m.extra.get("action_names") or None)
+    # a viewer that is not there falls back to csp-eval-<task>.rrd: the evaluation is the
+    # point of the run, the picture of it is optional
+    rr = open_rerun(
+        rerun,
+        app_id="csp-eval",
+        recording_name=f"csp-eval-{task}",
+        action_names=m.extra.get("action_names") or None,
+    )
     ticks = 0
     try:
         for i in range(episodes):
@@ -286,4 +294,5 @@ def evaluate(
         video=video_path,
         instruction=instruction,
         per_episode=results,
+        rerun=rr.summary() if rr is not None else None,
     )

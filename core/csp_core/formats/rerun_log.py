@@ -8,6 +8,14 @@
   for the viewer's default gRPC proxy path);
 * empty / ``spawn``: start a local viewer and stream to it.
 
+**An optional sink never fails the run.** With a ``fallback`` file (what :class:`RerunLog`
+and :func:`open_rerun` always give), an address whose TCP port does not answer within
+:data:`PROBE_TIMEOUT_S` (rerun-sdk's own ``connect_grpc`` would only fail, asynchronously,
+seconds later at flush) and a spawn on a machine with no display (or one that fails) write the
+``.rrd`` file instead, with one ``warning:`` line naming it. A viewer that goes away later
+makes flush/close fail inside rerun-sdk (``RuntimeError``): that is one warning too, never an
+exception for the caller.
+
 **The control loop never waits on logging.** Each call only appends a tuple to a bounded
 deque (no array copy beyond what the caller hands over, no encoding, no I/O); a daemon
 thread turns them into Rerun archetypes (JPEG-compressing camera frames) and sends them. If
@@ -32,14 +40,34 @@ Entities and timelines (``tick``: control tick; ``time``: seconds since the firs
 from __future__ import annotations
 
 import collections
+import os
+import re
+import socket
+import sys
 import threading
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 
-__all__ = ["RerunLog", "connect", "open_rerun"]
+__all__ = [
+    "PROBE_TIMEOUT_S",
+    "RerunLog",
+    "RerunTarget",
+    "connect",
+    "fallback_name",
+    "has_display",
+    "open_rerun",
+    "resolve_target",
+]
+
+#: How long an address may take to accept a TCP connection before the ``.rrd`` fallback.
+PROBE_TIMEOUT_S = 0.5
+#: The viewer's default gRPC port (``rerun`` listens on it; ``HOST`` alone means this port).
+DEFAULT_VIEWER_PORT = 9876
 
 
 def _dims(names: Sequence[str] | None, n: int) -> list[str]:
@@ -48,21 +76,114 @@ def _dims(names: Sequence[str] | None, n: int) -> list[str]:
     return [f"a{i}" for i in range(n)]
 
 
-def connect(target: str | None, *, app_id: str = "csp", recording_name: str | None = None) -> Any:
-    """A ``rerun.RecordingStream`` sending to ``target`` (``FILE.rrd``, an address, or spawn)."""
+def has_display() -> bool:
+    """Whether a spawned viewer has somewhere to open its window."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) or sys.platform == "darwin"
+
+
+def _url(target: str) -> str:
+    return target if "://" in target else f"rerun+http://{target}/proxy"
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    parts = urlsplit(url.removeprefix("rerun+"))
+    default = 443 if parts.scheme == "https" else DEFAULT_VIEWER_PORT
+    try:
+        port = parts.port or default
+    except ValueError:  # "host:notaport"
+        port = default
+    return parts.hostname or "127.0.0.1", port
+
+
+def _reachable(url: str, timeout: float) -> str | None:
+    """None when ``url``'s host accepts a TCP connection within ``timeout``, else why not."""
+    host, port = _host_port(url)
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return None
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        return f"{host}:{port} {reason.lower()} within {timeout:g} s"
+
+
+def fallback_name(name: str) -> str:
+    """``<name>.rrd`` in the working directory, ``name`` reduced to a safe file name."""
+    stem = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("._") or "csp"
+    return f"{stem}.rrd"
+
+
+@dataclass(frozen=True)
+class RerunTarget:
+    """Where a recording really goes: ``kind`` ``file`` / ``viewer`` / ``spawn``; ``note``
+    says why it is not what was asked for (None when it is)."""
+
+    requested: str
+    target: str
+    kind: str
+    note: str | None = None
+
+
+def resolve_target(
+    target: str | None, *, fallback: str | None = None, probe_timeout: float = PROBE_TIMEOUT_S
+) -> RerunTarget:
+    """What ``--rerun target`` will do here, before anything is sent (see the module doc)."""
+    t = (target or "").strip()
+    if t.endswith(".rrd"):
+        return RerunTarget(t, t, "file")
+    if t in ("", "spawn"):
+        if fallback is not None and not has_display():
+            return RerunTarget(t, fallback, "file", "no display to open a viewer on (DISPLAY is not set)")
+        return RerunTarget(t, t, "spawn")
+    url = _url(t)
+    if fallback is not None:
+        why = _reachable(url, probe_timeout)
+        if why is not None:
+            return RerunTarget(t, fallback, "file", f"no Rerun viewer at {url} ({why})")
+    return RerunTarget(t, url, "viewer")
+
+
+def _warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr, flush=True)
+
+
+def connect(
+    target: str | None,
+    *,
+    app_id: str = "csp",
+    recording_name: str | None = None,
+    fallback: str | None = None,
+) -> Any:
+    """A ``rerun.RecordingStream`` sending to ``target`` (``FILE.rrd``, an address, or spawn).
+
+    With ``fallback`` (a ``.rrd`` path) an unreachable viewer or a failed spawn writes that
+    file instead, with one warning; without, they fail as rerun-sdk fails.
+    """
+    return _connect(resolve_target(target, fallback=fallback), app_id, recording_name, fallback)[0]
+
+
+def _connect(
+    where: RerunTarget, app_id: str, recording_name: str | None, fallback: str | None
+) -> tuple[Any, RerunTarget]:
     import rerun as rr
 
     rec = rr.RecordingStream(app_id)
     if recording_name:
         rec.send_recording_name(recording_name)
-    t = (target or "").strip()
-    if t.endswith(".rrd"):
-        rec.save(t)
-    elif t in ("", "spawn"):
-        rec.spawn()
-    else:
-        rec.connect_grpc(t if "://" in t else f"rerun+http://{t}/proxy")
-    return rec
+    if where.kind == "spawn":
+        try:
+            rec.spawn()
+        except Exception as exc:  # no viewer binary, nowhere to show it: not the run's problem
+            if fallback is None:
+                raise
+            where = RerunTarget(where.requested, fallback, "file", f"the viewer did not start ({exc})")
+    if where.note is not None:
+        _warn(f"--rerun {where.requested or '(spawn)'}: {where.note}; writing {where.target} instead"
+              f" (open it with: rerun {where.target})")  # fmt: skip
+    if where.kind == "file":
+        rec.save(where.target)
+    elif where.kind == "viewer":
+        rec.connect_grpc(where.target)
+    return rec, where
 
 
 class RerunLog:
@@ -72,6 +193,8 @@ class RerunLog:
         target: ``FILE.rrd``, an address, or ``""``/``"spawn"`` (see the module doc).
         app_id: Rerun application id (the viewer groups recordings by it).
         action_names: names of the action dimensions (entity names under ``action/``).
+        fallback: the ``.rrd`` written when the viewer is unreachable or cannot be spawned
+            (default ``<recording_name or app_id>.rrd`` in the working directory).
         queue_size: items that may wait for the logging thread before new ones are dropped.
         jpeg_quality: camera frames are sent JPEG-compressed at this quality (None: raw).
     """
@@ -83,14 +206,19 @@ class RerunLog:
         app_id: str = "csp",
         recording_name: str | None = None,
         action_names: Sequence[str] | None = None,
+        fallback: str | None = None,
         queue_size: int = 4096,
         jpeg_quality: int | None = 85,
     ) -> None:
         import rerun as rr
 
         self._rr = rr
-        self.target = target or ""
-        self.rec = connect(self.target, app_id=app_id, recording_name=recording_name)
+        fallback = fallback or fallback_name(recording_name or app_id)
+        self.rec, self.where = _connect(
+            resolve_target(target, fallback=fallback), app_id, recording_name, fallback
+        )
+        self.target = self.where.target
+        self.error: str | None = None
         self.action_names = list(action_names) if action_names is not None else None
         self.jpeg_quality = jpeg_quality
         self.queue_size = int(queue_size)
@@ -245,22 +373,39 @@ class RerunLog:
             except Exception:  # one malformed item must not stop the logging
                 self.dropped += 1
 
+    def _sink_failed(self, exc: Exception) -> None:
+        """A viewer that went away: one warning, then the recording is simply incomplete."""
+        if self.error is None:
+            self.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            _warn(f"--rerun {self.target}: {self.error}; the recording there is incomplete")
+
     def flush(self, timeout: float = 10.0) -> None:
         """Wait until what was queued so far has been handed to Rerun (not for the loop)."""
         end = time.monotonic() + timeout
         while (self._q or not self._idle.is_set()) and time.monotonic() < end:
             time.sleep(0.005)
-        self.rec.flush()
+        try:
+            self.rec.flush(timeout_sec=max(0.1, end - time.monotonic()))
+        except RuntimeError as exc:  # rerun-sdk: "Flush timed out - not all log messages were sent"
+            self._sink_failed(exc)
 
     def close(self, timeout: float = 10.0) -> None:
         """Log what is queued, then finish the recording (an ``.rrd`` is complete after this)."""
         self._stop.set()
         self._thread.join(timeout)
-        self.rec.flush()
-        self.rec.disconnect()
+        try:
+            self.rec.flush(timeout_sec=timeout)
+            self.rec.disconnect()
+        except RuntimeError as exc:
+            self._sink_failed(exc)
 
     def summary(self) -> dict[str, Any]:
-        return {"target": self.target, "logged": self.logged, "dropped": self.dropped}
+        out = {"target": self.target, "logged": self.logged, "dropped": self.dropped}
+        if self.where.note is not None:
+            out.update(requested=self.where.requested, fallback=self.where.note)
+        if self.error is not None:
+            out["error"] = self.error
+        return out
 
     def __enter__(self) -> RerunLog:
         return self
