@@ -30,6 +30,7 @@ import logging
 import os
 import sys
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -317,8 +318,13 @@ def export_bundle(
     opset: int = DEFAULT_OPSET,
     int8: bool = False,
     free_text: str = "auto",
+    stage: Callable[[str], None] | None = None,
 ) -> ExportResult:
     """Write the bundle for ``checkpoint`` to ``out`` and check it against torch.
+
+    ``stage`` is called with a short description as each stage starts (load, each graph's
+    trace and export, the text encoder, quantize, write, verify): an export takes tens of
+    seconds, and ``csp-export`` shows where it is.
 
     ``free_text``: ``auto`` ships the sentence encoder when the checkpoint used MiniLM and
     the ``lang`` extra is installed, ``on`` requires it (an error otherwise), ``off`` never
@@ -326,6 +332,8 @@ def export_bundle(
     """
     if free_text not in FREE_TEXT_CHOICES:
         raise ValueError(f"free_text must be one of {FREE_TEXT_CHOICES}, got {free_text!r}")
+    say = stage if stage is not None else (lambda _text: None)
+    say(f"load the checkpoint {checkpoint}")
     policy, ck = load_policy(checkpoint)
     policy.eval()
     ship_encoder = free_text != "off" and policy.meta.lang_encoder == MINILM
@@ -350,12 +358,14 @@ def export_bundle(
     if policy.spec.stage_graphs:
         graphs.update(low="low.onnx", high="high.onnx")
     for role, name in graphs.items():
+        say(f"trace and export the {role} graph -> {name}")
         _export_graph(policy, role, root / name, opset)
     np.save(root / LANGUAGE_FILE, policy.language_table(), allow_pickle=False)
     text = None
     if ship_encoder:
         from csp_training.text_export import TextExportError, export_minilm
 
+        say("export the sentence encoder (MiniLM)")
         try:
             text = export_minilm(root, policy.meta.instructions, policy.language_table(), opset=opset)
         except TextExportError as exc:
@@ -363,6 +373,7 @@ def export_bundle(
     digest = hashlib.sha256(b"".join(v.cpu().numpy().tobytes() for v in policy.state_dict().values()))
     int8_info = None
     if int8:
+        say("quantize the fused graph to int8 -> policy.int8.onnx")
         _quantize(root / graphs["fused"], root / "policy.int8.onnx")
     manifest = _manifest(policy, ck, dict(graphs), digest.hexdigest()[:10], opset)
     if int8:
@@ -370,7 +381,9 @@ def export_bundle(
     if text is not None:
         manifest.language.update(text.manifest_fields())
         manifest.extra["exporter"]["text_encoder"] = text.exporter
+    say("write manifest.json")
     write_manifest(root, manifest)
+    say("verify: ONNX against torch (parity)")
     errs = parity(policy, root)
     worst = max(errs.values())
     if not worst <= PARITY_TOL:
@@ -378,6 +391,7 @@ def export_bundle(
             f"{root}: ONNX parity check failed, max abs action error {worst:.3g} > {PARITY_TOL:g} ({errs})"
         )
     if int8:
+        say("verify: int8 against fp32")
         q = BundleRuntime(root, graph="fused_int8")
         f = BundleRuntime(root, graph="fused")
         rng = np.random.default_rng(2)

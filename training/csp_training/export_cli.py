@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, run
 
@@ -26,23 +28,57 @@ def build_parser() -> argparse.ArgumentParser:
         help="ship the sentence encoder so the bundle embeds unseen instructions (auto: when the"
         " checkpoint used MiniLM and the 'lang' extra is installed; on: require it; off: never)",
     )
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     add_common_flags(p)
     return p
 
 
+def _check_paths(args: argparse.Namespace) -> None:
+    """The checkpoint and the bundle folder, checked before torch loads (seconds of imports)."""
+    ck = Path(args.checkpoint)
+    if not ck.exists():
+        raise CliError(f"--checkpoint {ck}: no such file or directory")
+    if ck.is_dir() and not (ck / "checkpoint.json").is_file():
+        raise CliError(f"--checkpoint {ck}: no checkpoint.json in this directory (a csp-train --out?)")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a directory")
+
+
+class _Stages:
+    """One stderr line per export stage, with the seconds since the start."""
+
+    def __init__(self, enable: bool) -> None:
+        self.enable = enable
+        self.t0 = time.perf_counter()
+
+    def __call__(self, text: str) -> None:
+        if self.enable:
+            print(f"csp-export [{time.perf_counter() - self.t0:6.1f} s] {text}", file=sys.stderr, flush=True)
+
+
 def _handler(args: argparse.Namespace) -> int:
+    if not 17 <= args.opset <= 23:
+        raise UsageError(f"--opset must be between 17 and 23, got {args.opset}")
+    _check_paths(args)
+    stages = _Stages(not args.quiet)
+    stages("import torch and onnx")
     from csp_core.bundle import BundleError
     from csp_training.checkpoint import CheckpointError
     from csp_training.export import ExportError, export_bundle
 
-    if not 17 <= args.opset <= 23:
-        raise UsageError(f"--opset must be between 17 and 23, got {args.opset}")
     try:
         res = export_bundle(
-            args.checkpoint, args.out, opset=args.opset, int8=args.int8, free_text=args.free_text
+            args.checkpoint,
+            args.out,
+            opset=args.opset,
+            int8=args.int8,
+            free_text=args.free_text,
+            stage=stages,
         )
     except (CheckpointError, ExportError, BundleError) as exc:
         raise CliError(str(exc)) from None
+    stages("done")
     human = f"bundle {res.bundle}: {', '.join(res.files)} (parity max abs err {res.parity_max_abs_err:.2e})"
     emit(res.to_json(), args.json, human)
     return 0
