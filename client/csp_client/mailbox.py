@@ -12,7 +12,10 @@ What the mailbox tracks, and nothing else does:
 * the slot: the latest observation not yet sent. A newer one replaces it (a stale
   observation is worth nothing), counted in ``stats.replaced_unsent``;
 * the pending requests: request id -> :class:`Ticket` (its tick and send time), the only
-  record of when a request was sent; each reply is stamped with its ticket and arrival time;
+  record of when a request was sent; each reply is stamped with its ticket and arrival time.
+  A request unanswered for ``pending_s`` is forgotten (``stats.expired``): on a lossy link
+  lost requests would otherwise pile up until the ``MAX_PENDING`` bound, which then forgets
+  the oldest (``stats.evicted``), so the newest requests are always the ones answerable;
 * the link's state: up or down, with disconnect / reconnect counts. While the link is down
   nothing is sent; an observation that waited through the outage and is older than
   ``stale_s`` when the link comes back is dropped rather than sent late.
@@ -31,6 +34,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import logging
+import math
 import secrets
 import threading
 import time
@@ -63,7 +67,9 @@ class MailboxStats:
     disconnects: int = 0
     reconnects: int = 0
     unverified: int = 0  # replies a link refused: they failed authentication
-    unmatched: int = 0  # chunks for no pending request (never asked, or already answered)
+    unmatched: int = 0  # chunks for no pending request (never asked, answered, or forgotten)
+    expired: int = 0  # pending requests forgotten unanswered after pending_s
+    evicted: int = 0  # pending requests forgotten (the oldest) at MAX_PENDING
 
 
 class Mailbox:
@@ -72,14 +78,20 @@ class Mailbox:
     Args:
         link: the link (possibly wrapped by decorators), not yet opened.
         stale_s: at a reconnect, an unsent observation older than this is dropped.
+        pending_s: a request unanswered for this long is forgotten; a chunk for it arriving
+            later is refused like any unmatched one (a chunk that late is worth nothing:
+            the loop has long given it up, see ``ChunkScheduler.retry_after``).
     """
 
-    #: Tickets remembered for replies; older ones are forgotten (their replies get no latency).
+    #: At most this many requests are pending, whatever their age; the oldest is forgotten.
     MAX_PENDING = 256
 
-    def __init__(self, link: Link, *, stale_s: float = 0.5) -> None:
+    def __init__(self, link: Link, *, stale_s: float = 0.5, pending_s: float = 10.0) -> None:
+        if not (pending_s > 0 and math.isfinite(pending_s)):
+            raise ValueError(f"pending_s must be a positive number of seconds, got {pending_s}")
         self.link = link
         self.stale_s = float(stale_s)
+        self.pending_s = float(pending_s)
         self.spec: PolicySpec | None = None
         self.stats = MailboxStats()
         self._cv = threading.Condition()  # guards everything below
@@ -122,8 +134,7 @@ class Mailbox:
             self._slot = Request(ticket, obs, instruction, coarse_first, images)
             self.stats.requests += 1
             self._pending[ticket.request_id] = ticket
-            while len(self._pending) > self.MAX_PENDING:
-                self._pending.popitem(last=False)
+            self._forget_old(ticket.sent_at)
             self._cv.notify()
         return ticket
 
@@ -155,6 +166,21 @@ class Mailbox:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _forget_old(self, now: float) -> None:
+        """Forget pending requests older than ``pending_s``, then the oldest past
+        ``MAX_PENDING`` (under ``_cv``). The dict is in request order, which is ticket time
+        order, so only its head is ever looked at: O(1) per forgotten request."""
+        pending = self._pending
+        while pending:
+            rid, ticket = next(iter(pending.items()))
+            if now - ticket.sent_at <= self.pending_s:
+                break
+            del pending[rid]
+            self.stats.expired += 1
+        while len(pending) > self.MAX_PENDING:
+            pending.popitem(last=False)
+            self.stats.evicted += 1
+
     # --------------------------------------------------- LinkEvents (link threads)
     def deliver(self, reply: Reply) -> None:
         """Stamp a reply with its arrival time and its request's ticket, then queue it.
@@ -164,6 +190,7 @@ class Mailbox:
         """
         now = time.monotonic()
         with self._cv:
+            self._forget_old(now)
             rid = reply.request_id
             ticket = self._pending.get(rid)
             if isinstance(reply, Chunk):
