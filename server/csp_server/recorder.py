@@ -15,6 +15,13 @@ topic                schema                   one message per
 ``/csp/action``      ``csp.v1.ActionChunk``   chunk sent back (COARSE and FINAL), with
                                               timings and the computing model's version
 ``/csp/error``       ``csp.v1.Error``         observation refused or failed
+``/csp/camera/<key>`` ``foxglove.CompressedImage`` camera frame of a spec image key (JPEG/PNG
+                     (``foxglove.RawImage``)  as sent; RAW and openpi arrays as RawImage);
+                                              taken out of its ``/csp/observation`` record
+                                              (kept once), put back by ``csp-data replay``
+``/csp/plot/observation`` JSON (jsonschema)   the observation's state as float arrays
+``/csp/plot/action`` JSON (jsonschema)        the chunk: ``first_action``, ``steps[].action``,
+                                              timings (Foxglove's Plot panel reads these)
 ===================  =======================  ============================================
 
 An observation and its replies share the MCAP ``sequence`` number, which is how replay pairs
@@ -31,7 +38,17 @@ are dropped and counted (``dropped`` in :meth:`Recorder.summary`), never waited 
 refused observation over 1 MiB is recorded as its error only (a flood of large refused
 messages kept them all in memory). **Bounded disk**: a file is closed at ``max_file_mb``
 and the next one started (``csp-<start>-<n>.mcap``); the oldest ``csp-*.mcap`` files in the
-folder, earlier servers' included, are deleted while the total passes ``max_total_mb``.
+folder, earlier servers' included, are deleted while the total passes ``max_total_mb``; with
+``max_file_s`` a file is also closed after that many seconds.
+
+**A full disk never takes the server down**: the recorder refuses to start (a
+:class:`RecorderError`, which ``csp-server`` turns into one ``error:`` line before any port is
+bound) when the folder is not writable or has less than ``min_free_mb`` free; while running,
+free space under the margin (checked at each flush) finishes the file and stops recording,
+and a write that fails with ``ENOSPC``/``EDQUOT`` stops it too (no file after file on a full
+disk). Either way one ERROR line says why, ``stopped`` in the summary and
+``csp_recorder_recording 0`` show it, records offered afterwards count as ``dropped``, and
+the server goes on serving.
 
 **Every record is accounted for**: ``records`` offered = ``messages`` written +
 ``dropped`` + ``write_failed``. The file on disk is readable while the server runs and after it
