@@ -69,7 +69,7 @@ def test_csp_train_refuses_a_wrong_path_before_torch(small, tmp_path, extra, tex
     ("argv", "text"),
     [
         (["--checkpoint", "/nonexistent/ck"], "--checkpoint /nonexistent/ck: no such file or directory"),
-        (["--checkpoint", "{dir}"], "no checkpoint.json in this directory"),
+        (["--checkpoint", "{dir}"], "no checkpoint.json (not a csp-train checkpoint)"),
         (["--checkpoint", "{ck}", "--out", "{data}"], "exists and is not a directory"),
     ],
     ids=["missing", "not-a-checkpoint", "out-is-a-file"],
@@ -86,7 +86,8 @@ def test_csp_export_refuses_a_wrong_path_before_torch(small, tmp_path, argv, tex
 def test_csp_export_shows_each_stage_in_order(small, tmp_path, capsys):
     from csp_training.export_cli import main
 
-    assert main(["--checkpoint", small["ck"], "--out", str(tmp_path / "b"), "--int8", "--json"]) == 0
+    argv = ["--checkpoint", small["ck"], "--out", str(tmp_path / "b"), "--int8", "--json", "--progress"]
+    assert main(argv) == 0
     out, err = capsys.readouterr()
     lines = [ln for ln in err.splitlines() if ln.startswith("csp-export [")]
     stages = [ln.split("] ", 1)[1] for ln in lines]
@@ -95,5 +96,5 @@ def test_csp_export_shows_each_stage_in_order(small, tmp_path, capsys):
     found = [next(i for i, s in enumerate(stages) if w in s) for w in wanted]
     assert found == sorted(found), stages
     assert json.loads(out.strip().splitlines()[-1])["bundle"] == str(tmp_path / "b")
-    assert main(["--checkpoint", small["ck"], "--out", str(tmp_path / "q"), "--quiet"]) == 0
+    assert main(["--checkpoint", small["ck"], "--out", str(tmp_path / "q")]) == 0  # not a terminal
     assert "csp-export [" not in capsys.readouterr().err

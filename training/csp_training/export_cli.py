@@ -28,7 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="ship the sentence encoder so the bundle embeds unseen instructions (auto: when the"
         " checkpoint used MiniLM and the 'lang' extra is installed; on: require it; off: never)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    shown = p.add_mutually_exclusive_group()
+    shown.add_argument(
+        "--progress",
+        action="store_true",
+        help="one stderr line per stage even when stderr is not a terminal (default: on a terminal)",
+    )
+    shown.add_argument("--quiet", action="store_true", help="no stage lines")
     add_common_flags(p)
     return p
 
@@ -37,9 +43,9 @@ def _check_paths(args: argparse.Namespace) -> None:
     """The checkpoint and the bundle folder, checked before torch loads (seconds of imports)."""
     ck = Path(args.checkpoint)
     if not ck.exists():
-        raise CliError(f"--checkpoint {ck}: no such file or directory")
+        raise CliError(f"--checkpoint {ck}: no such file or directory (not a csp-train checkpoint)")
     if ck.is_dir() and not (ck / "checkpoint.json").is_file():
-        raise CliError(f"--checkpoint {ck}: no checkpoint.json in this directory (a csp-train --out?)")
+        raise CliError(f"--checkpoint {ck}: no checkpoint.json (not a csp-train checkpoint)")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: exists and is not a directory")
@@ -61,7 +67,8 @@ def _handler(args: argparse.Namespace) -> int:
     if not 17 <= args.opset <= 23:
         raise UsageError(f"--opset must be between 17 and 23, got {args.opset}")
     _check_paths(args)
-    stages = _Stages(not args.quiet)
+    # on a terminal by default; a log or a pipe keeps the one-line error contract unless asked
+    stages = _Stages(args.progress or (not args.quiet and sys.stderr.isatty()))
     stages("import torch and onnx")
     from csp_core.bundle import BundleError
     from csp_training.checkpoint import CheckpointError
