@@ -112,5 +112,5 @@ docker-up:
 docker-down:
 	docker compose --profile '*' down
 
-docker-test: $(STAMP)
+docker-test: | $(STAMP)
 	$(PY) tools/docker_test.py $(DOCKER_TEST_ARGS)
