@@ -11,6 +11,7 @@ import contextlib
 import json
 import threading
 import time
+import types
 
 import numpy as np
 import pytest
@@ -278,3 +279,49 @@ def test_zenoh_mutual_tls_and_access_control_from_config_files(bundle, tmp_path,
         # no client certificate: no TLS session at all
         assert main([*base, "--zenoh-config", str(d / "nocert.json5"), "--session-id", "robot"]) == 1
         assert "cannot open a session" in capsys.readouterr().err
+
+
+class _Payload:
+    def __init__(self, data):
+        self.data = data
+
+    def to_bytes(self):
+        return self.data
+
+
+class _Answer:
+    """zenoh.Reply as the link's get() callback receives it: ``ok`` a sample or ``err`` an error
+    (reply_err carries a payload and no attachment, so it cannot carry the server's tag)."""
+
+    def __init__(self, ok=None, err=None):
+        self.ok, self.err = ok, err
+
+
+def test_query_mode_an_untagged_error_from_a_rogue_cancels_no_genuine_request():
+    """Issue 24: a rogue answering a get with reply_err (which has no tag) must not complete the
+    request: the genuine chunk that follows still reaches the loop; a forged chunk never does."""
+    link = ZenohLink("tcp/127.0.0.1:1", robot_id=ROBOT, token=TOKEN, mode="query")
+    mb = Mailbox(link)
+    link._events = mb
+    ticket = mb.request({}, 0)
+    counter, rid = 7, ticket.request_id
+    err = pb.Error(code="INTERNAL", message="rogue", request_id=rid)
+    rogue_err = types.SimpleNamespace(payload=_Payload(err.SerializeToString()))
+    link._on_reply(counter, rid, _Answer(err=rogue_err))
+    forged = pb.ActionChunk(request_id=rid, stage=pb.FINAL, model_version="forged")
+    to_tensor(np.ones((16, 7), np.float32), forged.actions)
+    data = forged.SerializeToString()
+    rogue_keys = robot_keys(root_key("not-the-token"), ROBOT)
+    for att in (None, _Payload(sign_reply(rogue_keys, link.keys.infer, counter, data))):
+        sample = types.SimpleNamespace(payload=_Payload(data), attachment=att)
+        link._on_reply(counter, rid, _Answer(ok=sample))
+    good = pb.ActionChunk(request_id=rid, stage=pb.FINAL, model_version="genuine")
+    to_tensor(np.zeros((16, 7), np.float32), good.actions)
+    data = good.SerializeToString()
+    att = _Payload(sign_reply(robot_keys(root_key(TOKEN), ROBOT), link.keys.infer, counter, data))
+    link._on_reply(counter, rid, _Answer(ok=types.SimpleNamespace(payload=_Payload(data), attachment=att)))
+    got = []
+    while (r := mb.poll()) is not None:
+        got.append(r)
+    assert [getattr(r, "model_version", r.__class__.__name__) for r in got] == ["ReplyError", "genuine"]
+    assert not got[0].trusted and mb.stats.unverified == 2 and mb.stats.unmatched == 0
