@@ -726,3 +726,56 @@ def test_k8s_network_policies_let_only_the_gateway_reach_triton():
             for d in docs
             if d["kind"] == "Deployment"
         )
+
+
+# -- make docker-test's own pieces (tools/docker_test.py), without an engine ----------------------
+def docker_test():
+    if "docker_test" not in sys.modules:  # dataclasses look their module up in sys.modules
+        spec = importlib.util.spec_from_file_location("docker_test", ROOT / "tools" / "docker_test.py")
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules["docker_test"] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules["docker_test"]
+
+
+def test_docker_test_reads_dockers_nanosecond_timestamps():
+    dt = docker_test()
+    assert dt.docker_time("2026-12-23T21:05:01.123456789Z") == pytest.approx(1798059901.123456, abs=1e-6)
+    assert dt.docker_time("2026-12-23T21:05:01Z") == 1798059901.0
+    assert dt.docker_time("2026-12-23T21:05:01.5Z") - dt.docker_time(
+        "2026-12-23T21:05:00.75Z"
+    ) == pytest.approx(0.75)
+
+
+def test_docker_test_prints_one_line_per_check_and_a_closing_count(capsys):
+    dt = docker_test()
+    res = dt.Results()
+    with res.check("passes") as note:
+        note["detail"] = "fine"
+    with res.check("fails"):
+        raise dt.CheckFailed("exited 1:\nthe reason")
+    with res.check("crashes"):
+        raise KeyError("Health")
+    with res.check("skips"):
+        raise dt.Skip("no GPU here")
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in out if not line.startswith(" ")] == ["PASS", "FAIL", "FAIL", "SKIP"]
+    assert "the reason" in "\n".join(out) and "KeyError" in "\n".join(out) and "no GPU here" in out[-1]
+    # the plain closing line CI reads: 'N passed, N failed, N skipped'
+    assert res.summary() == "1 passed, 2 failed, 1 skipped"
+
+
+def test_docker_test_gives_pip_the_hosts_ca_bundle(tmp_path, monkeypatch):
+    dt = docker_test()
+    pem = tmp_path / "ca.pem"
+    pem.write_text("-----BEGIN CERTIFICATE-----\n")
+    for var in ("PIP_CERT", "SSL_CERT_FILE", "REQUESTS_CA_BUNDLE"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("SSL_CERT_FILE", str(pem))
+    assert dt.ca_bundle() == str(pem)
+    monkeypatch.setenv("PIP_CERT", str(tmp_path / "missing.pem"))  # a variable naming no file is passed over
+    assert dt.ca_bundle() == str(pem)
+    stack = dt.Stack(tmp_path, tag="t1")
+    assert stack.env["CSP_PIP_CA"] == str(pem) and stack.env["COMPOSE_PROJECT_NAME"] == "csp-dockertest"
+    ports = [int(stack.env[f"CSP_{k}_PORT"]) for k in ("GRPC", "HTTP", "OPENPI", "ZENOH", "ROUTER")]
+    assert len(set(ports)) == 5 and 50051 not in ports  # never a developer's own stack's ports

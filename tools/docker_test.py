@@ -328,6 +328,18 @@ def mock_episode(stack: Stack, network: str, server: str) -> str:
     )
 
 
+def project_name_check(res: Results, stack: Stack) -> None:
+    """From the repository root, without COMPOSE_PROJECT_NAME, the project is `csp`."""
+    with res.check("compose: the project is csp from the repository root") as note:
+        env = {k: v for k, v in stack.env.items() if k != "COMPOSE_PROJECT_NAME"}
+        name = json.loads(sh("docker", "compose", "config", "--format", "json", env=env, cwd=ROOT).stdout)[
+            "name"
+        ]
+        if name != "csp":
+            raise CheckFailed(f"project {name!r}")
+        note["detail"] = name
+
+
 def server_checks(res: Results, stack: Stack, bundle: Path) -> None:
     env = {"CSP_BUNDLE_DIR": str(bundle)}
     http = f"http://127.0.0.1:{stack.ports['HTTP']}"
@@ -601,6 +613,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-triton", action="store_true", help="skip the gateway-against-Triton check")
     p.add_argument("--keep", action="store_true", help="keep the built images (containers are removed)")
     p.add_argument("--remove-base", action="store_true", help="also remove a base image this run built")
+    p.add_argument(
+        "--bundle",
+        type=Path,
+        help="serve this bundle (e.g. demo_out/bundle, for a trained policy in the sim episode) instead of"
+        " the small synthetic one",
+    )
     args = p.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     res = Results()
@@ -622,7 +640,13 @@ def main(argv: list[str] | None = None) -> int:
         ensure_router_image(res, stack)
         if build_images(res, stack, gpu=not args.no_gpu_image):
             bundle = work / "bundle"
-            write_bundle(bundle)
+            if args.bundle:
+                shutil.copytree(args.bundle, bundle)
+                for f in [bundle, *bundle.rglob("*")]:  # the containers' user (10001) reads it
+                    f.chmod(0o755 if f.is_dir() else 0o644)
+            else:
+                write_bundle(bundle)
+            project_name_check(res, stack)
             server_checks(res, stack, bundle)
             bundle_refusals(res, stack, work)
             sim_checks(res, stack, bundle, work)
