@@ -215,3 +215,47 @@ def test_sessions_validate_before_they_store_and_stay_bounded(bundle):
     for i in range(999):
         sessions.touch(f"new-{i}", m.instructions[0], 0)
     assert sessions.get("robot-9000") is not None and sessions.get("robot-9001") is None
+
+
+def test_one_non_finite_element_refuses_that_request_only(bundle):
+    """Issue 24: a guard that looks at one element (the first, or one axis) passes a chunk with
+    a single NaN or inf at its far end; and a batch's other requests must still be served."""
+    m = read_manifest(bundle)
+    rng = np.random.default_rng(5)
+    table = np.load(bundle / "language.npy")
+    observations = [observation(rng, m) for _ in range(6)]
+
+    async def body(eng):
+        original = eng.runtime.run_fused
+        poison = [np.nan]
+
+        def poisoned(feeds, role="fused"):
+            out = original(feeds, role)
+            out.actions[0, -1, -1] = poison[0]  # the batch's first request, its last element
+            return out
+
+        eng.runtime.run_fused = poisoned
+        alone = []
+        for value in (np.nan, np.inf, -np.inf):  # one request per batch: each one refused
+            poison[0] = value
+            with pytest.raises(ServeError, match="not finite") as info:
+                await eng.infer(InferRequest(observations[0], table[0]))
+            alone.append(info.value.code)
+        for i in range(6):  # six sessions active: the batcher waits for company
+            eng.sessions.touch(f"s{i}", m.instructions[0], 0)
+        poison[0] = np.nan
+        together = await asyncio.gather(
+            *(eng.infer(InferRequest(o, table[0])) for o in observations), return_exceptions=True
+        )
+        return alone, together, eng.metrics.render().decode()
+
+    alone, together, metrics = run_engine(bundle, body, max_batch=8, max_wait_ms=50)
+    assert alone == ["OUT_OF_RANGE"] * 3
+    refused = [r for r in together if isinstance(r, ServeError)]
+    served = [r for r in together if not isinstance(r, BaseException)]
+    assert len(refused) + len(served) == 6 and all(r.code == "OUT_OF_RANGE" for r in refused)
+    assert served and min(r.batch_size for r in served) > 1  # each batch's healthy requests answered
+    # one refusal per batch: a batch of b requests serves b - 1 of them
+    assert len(refused) >= round(sum(1 / (r.batch_size - 1) for r in served))
+    assert all(np.isfinite(r.actions).all() for r in served)
+    assert f"csp_nonfinite_chunks_total {3.0 + len(refused)}" in metrics
