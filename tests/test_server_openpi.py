@@ -123,3 +123,26 @@ def test_api_key_is_checked_at_connect(bundle, tmp_path):
         policy = websocket_client_policy.WebsocketClientPolicy(host, int(port), api_key="k3y")
         assert policy.infer(request(bundle))["actions"].shape == (16, 7)
         policy._ws.close()
+
+
+def test_a_chunk_with_one_non_finite_action_is_an_error_frame_never_actions(server, bundle):
+    """openpi clients execute whatever ``actions`` they get, with no check of their own (issue
+    24): a chunk with a single NaN must reach them as an error frame, and the next one served."""
+    engine = server.app.engine
+    original = engine.runtime.run_fused
+
+    def poisoned(feeds, role="fused"):
+        out = original(feeds, role)
+        out.actions[:, -1, -1] = np.nan  # one element per request: the last action's last dim
+        return out
+
+    host, port = server.endpoints["openpi"].removeprefix("ws://").rsplit(":", 1)
+    policy = websocket_client_policy.WebsocketClientPolicy(host, int(port))
+    engine.runtime.run_fused = poisoned
+    try:
+        with pytest.raises(RuntimeError, match=r"error: OUT_OF_RANGE: actions: .*not finite"):
+            policy.infer(request(bundle))
+    finally:
+        engine.runtime.run_fused = original
+    assert np.isfinite(policy.infer(request(bundle))["actions"]).all()
+    policy._ws.close()
