@@ -263,11 +263,12 @@ def _tiny_graph(path: Path, a: int) -> None:
 
 @pytest.mark.parametrize(("graph_a", "ok"), [(7, True), (9, False), (5, False)])
 def test_graph_shapes_declared_by_onnxruntime_must_match_the_manifest(tmp_path, graph_a, ok):
-    ort = pytest.importorskip("onnxruntime")
+    from csp_core.onnx_sessions import open_session
+
     _tiny_graph(tmp_path / "policy.onnx", graph_a)
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    sess = ort.InferenceSession(str(tmp_path / "policy.onnx"), opts, providers=["CPUExecutionProvider"])
+    # the project's one way to open a session: a raw InferenceSession with its own threads
+    # fails once another test has made the process-wide pool
+    sess = open_session(tmp_path / "policy.onnx", providers=["CPUExecutionProvider"], intra_op_threads=1)
     declared = {a.name: a.shape for a in (*sess.get_inputs(), *sess.get_outputs())}
     assert declared["actions"][1:] == [16, graph_a]  # onnxruntime's view of the graph
     if ok:
