@@ -14,6 +14,12 @@ Figures (JSON on stdout):
   (20 kN/m; a 10 N reflex threshold on both fakes, the backend's own setting where it has
   one) for 8 s on an exact clock: reflexes, the time from the first reflex to the last
   movement of the hand, and the motions sent after the first reflex (goal 0);
+* ``wall_default``: the same push at the backends' default thresholds (30 N, 20 Nm; the
+  client's contact guard at its defaults where the code has one): panda_py's lag clamp bounds
+  its push to ~12 N, so without the guard no reflex ever comes and the arm presses the wall
+  for all 8 s. Reflexes, the client's faults (reflex or guard) and the tick of the first,
+  seconds pressing the wall (contact force above 1 N), the largest force, motions sent after
+  the client's fault (goal 0);
 * ``homing``: Ctrl-C one second into a ~0.8 rad homing: how long until the arm stands
   (and the ``reset`` returns); before the change the homing could not be stopped;
 * ``loop``: loop period p50/p99 (ms) at 20 Hz, 200 ticks, two file cameras (``--frame``,
@@ -66,18 +72,20 @@ def _accepted(cls: Any, kw: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in kw.items() if k in params}
 
 
-def backend(kind: str, clock: Any, **fake_kw: Any) -> Any:
-    """The backend on the fakes (collision thresholds of 10 N where the backend sets them)."""
+def backend(kind: str, clock: Any, force: float | None = 10.0, **fake_kw: Any) -> Any:
+    """The backend on the fakes (collision thresholds of ``force`` N where the backend sets them;
+    None: the backend's defaults)."""
     try:
         from csp_client.robots.panda.common import CollisionThresholds
 
-        extra: dict[str, Any] = {"collision": CollisionThresholds(force=10.0)}
+        extra: dict[str, Any] = {} if force is None else {"collision": CollisionThresholds(force=force)}
     except ImportError:
         extra = {}
     if kind == "franky":
         parts = franky_parts(clock, time_scale=0.0, read_s=0.0, **fake_kw)
         return FrankyBackend("10.0.0.2", **_accepted(FrankyBackend, {**parts, **extra}))
-    parts = panda_py_parts(clock, time_scale=0.0, read_s=0.0, leftover_force=10.0, **fake_kw)
+    leftover = 10.0 if force is not None else 30.0
+    parts = panda_py_parts(clock, time_scale=0.0, read_s=0.0, leftover_force=leftover, **fake_kw)
     return PandaPyBackend("10.0.0.2", **_accepted(PandaPyBackend, {**parts, **extra}))
 
 
@@ -141,6 +149,39 @@ def wall(kind: str, seconds: float = 8.0) -> dict[str, Any]:
             else round(max(0.0, last_move - first_reflex), 3)
         ),
         "motions_after_first_reflex": None if first_reflex is None else _motions(kind, fake) - sent_at_fault,
+    }
+    robot.close()
+    return out
+
+
+def wall_default(kind: str, seconds: float = 8.0) -> dict[str, Any]:
+    """The wall at the default thresholds: does anything stop a slow push (see the module doc)?"""
+    clk = ManualClock()
+    x0 = 0.45 if kind == "franky" else float(FakePanda("h", clock=ManualClock()).pos[0])
+    be = backend(kind, clk, force=None, wall_x=x0 + 0.01)
+    fake = _arm(kind, be)
+    robot = PandaRobot(be, HZ, max_stop_distance=None)
+    robot.reset(0)
+    t0 = clk.now()
+    faults: list[str] = []
+    first_tick = sent_at_fault = None
+    for tick in range(round(seconds * HZ)):
+        try:
+            robot.apply(PUSH)
+        except Exception as exc:
+            faults.append(str(exc))
+            if first_tick is None:
+                first_tick, sent_at_fault = tick, _motions(kind, fake)
+        clk.advance(DT)
+    pressing = sum(1 for t, x in fake.trace if t > t0 and fake.contact.stiffness * (x - x0 - 0.01) > 1.0)
+    out = {
+        "reflexes": sum(1 for e in fake.log if e[1] == "reflex"),
+        "client_fault": None if not faults else faults[0][:120],
+        "guard_faults": int(any("client_contact_guard" in f for f in faults)),
+        "first_fault_tick": first_tick,
+        "pressing_wall_s": round(pressing * 0.001, 3),  # the fakes step 1 ms
+        "max_contact_force_n": round(fake.contact.max_force, 1),
+        "motions_after_fault": None if first_tick is None else _motions(kind, fake) - sent_at_fault,
     }
     robot.close()
     return out
@@ -244,6 +285,7 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     figures: dict[str, Any] = {"csp_client": str(Path(csp_client.__file__).resolve().parents[1])}
     figures["wall"] = {k: wall(k) for k in ("franky", "panda_py")}
+    figures["wall_default"] = {k: wall_default(k) for k in ("franky", "panda_py")}
     figures["homing"] = {k: homing(k) for k in ("franky", "panda_py")}
     if not args.skip_loop:
         if not can_be_realtime():

@@ -151,12 +151,30 @@ def restore_policy() -> Any:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
-class _Contact:
-    """A wall at ``x = wall_x`` (None: no wall): the force the hand pushes it with."""
+class FakeRobotState:
+    """What the backends read of libfranka's ``RobotState`` (neither library lets Python build one):
+    ``O_F_ext_hat_K``, read-only, the estimated external wrench in the base frame, positive
+    for the force the robot applies to the world (libfranka's docstring). franky returns it
+    as a (6,) ndarray, panda-py's ``libfranka.RobotState`` as a list of 6 floats."""
 
-    def __init__(self, wall_x: float | None, stiffness: float) -> None:
+    def __init__(self, wrench: Any) -> None:
+        self._wrench = wrench
+
+    @property
+    def O_F_ext_hat_K(self) -> Any:
+        return self._wrench
+
+
+class _Contact:
+    """A wall at ``x = wall_x`` (None: no wall): the force the hand pushes it with.
+
+    ``bias`` (3,) N is added to what the arm's estimate reads, as an unmodelled payload does
+    (a held 1 kg object reads about +9.8 N along z: the hand holds it up)."""
+
+    def __init__(self, wall_x: float | None, stiffness: float, bias: Any = (0.0, 0.0, 0.0)) -> None:
         self.wall_x = wall_x
         self.stiffness = stiffness
+        self.bias = np.asarray(bias, dtype=np.float64).reshape(3)
         self.max_force = 0.0
 
     def force(self, x: float) -> float:
@@ -165,6 +183,14 @@ class _Contact:
         f = self.stiffness * (x - self.wall_x)
         self.max_force = max(self.max_force, f)
         return f
+
+    def wrench(self, x: float) -> np.ndarray:
+        """libfranka's ``O_F_ext_hat_K`` at hand position ``x``: the wall's push back, felt as the
+        hand's push on it (+x), plus the bias; no moments."""
+        out = np.zeros(6)
+        out[0] = self.force(x)
+        out[:3] += self.bias
+        return out
 
 
 _LIBC = ctypes.PyDLL(None)  # a PyDLL call keeps the GIL, like a binding without a call guard
@@ -259,17 +285,24 @@ class FakeFrankyRobot:
         joint_speed: float = 2.0,
         wall_x: float | None = None,
         wall_stiffness: float = 20000.0,
+        hold_stiffness: float = 12000.0,
+        force_bias: Any = (0.0, 0.0, 0.0),
         realtime: bool = False,
     ) -> None:
         self.fci_hostname = fci_hostname
+        #: N/m: how stiffly libfranka's own controller holds the hand on the commanded pose
+        #: (its default joint impedance, ~3000 Nm/rad, seen ~0.5 m out): a wall holds the
+        #: measured hand back between the two springs while the commanded pose runs on.
+        self.hold_stiffness = hold_stiffness
         self.realtime_thread = become_realtime() if realtime else None
-        self.contact = _Contact(wall_x, wall_stiffness)
+        self.contact = _Contact(wall_x, wall_stiffness, force_bias)
         self.force_threshold = 30.0  # franky's Robot(default_force_threshold=30)
         self.torque_threshold = 20.0
         self.user_stopped = False
         self.clock = clock or RealClock()
         self._start = np.asarray(start, dtype=np.float64)
         self.pos = self._start.copy()
+        self.cmd = self.pos.copy()  # the commanded position the motion generator integrates
         self.quat = np.array([1.0, 0.0, 0.0, 0.0])  # x y z w: the hand pointing down
         self.q = np.asarray(q0, dtype=np.float64).copy()
         self.vel = np.zeros(6)
@@ -320,6 +353,12 @@ class FakeFrankyRobot:
     def current_joint_state(self) -> Any:
         self._advance()
         return franky.JointState(self.q.copy())
+
+    @property
+    def state(self) -> FakeRobotState:
+        """``Robot.state``: the external force as an ndarray (6,), as franky returns it."""
+        self._advance()
+        return FakeRobotState(self.contact.wrench(float(self.pos[0])))
 
     # ---------------------------------------------------------------- simulation
     def _plan(self, motion: Any, kind: str) -> _Run:
@@ -402,6 +441,7 @@ class FakeFrankyRobot:
                 self.q = target.copy()
                 self.qd[:] = 0.0
                 self.pos, self.quat = self._start.copy(), np.array([1.0, 0.0, 0.0, 0.0])
+                self.cmd = self.pos.copy()
                 self._run = None
             else:
                 s = (t1 - run.t_wp) / max(1e-9, run.t_end - run.t_wp)
@@ -411,7 +451,12 @@ class FakeFrankyRobot:
             return
         wp = run.waypoints[run.idx]
         self.vel += np.clip(wp.target - self.vel, -run.accel * h, run.accel * h)
-        self.pos += self.vel[:3] * h
+        self.cmd += self.vel[:3] * h
+        self.pos = self.cmd.copy()
+        wall = self.contact.wall_x
+        if wall is not None and self.cmd[0] > wall:  # measured between the controller and the wall
+            k_h, k_w = self.hold_stiffness, self.contact.stiffness
+            self.pos[0] = (k_h * self.cmd[0] + k_w * wall) / (k_h + k_w)
         self.quat = quat_mul(quat_exp(self.vel[3:] * h), self.quat)
         self.quat /= np.linalg.norm(self.quat)
         if self.contact.force(float(self.pos[0])) > self.force_threshold:
@@ -468,6 +513,7 @@ class FakeFrankyRobot:
                     'libfranka: Move command rejected: command not possible in the current mode ("Reflex")!'
                 )
             else:
+                self.cmd = self.pos.copy()  # a new motion starts from where the hand is
                 self._run = self._plan(motion, kind)
         if not asynchronous:
             self.join_motion()
@@ -763,6 +809,7 @@ class FakePanda:
         wall_x: float | None = None,
         wall_stiffness: float = 20000.0,
         leftover_force: float = 100.0,
+        force_bias: Any = (0.0, 0.0, 0.0),
         realtime: bool = False,
     ) -> None:
         self.hostname = hostname
@@ -772,7 +819,7 @@ class FakePanda:
         self.omega = omega
         self.joint_omega = joint_omega
         self.joint_speed = joint_speed
-        self.contact = _Contact(wall_x, wall_stiffness)
+        self.contact = _Contact(wall_x, wall_stiffness, force_bias)
         self.force_threshold = leftover_force  # panda-py sets none: what the last program left
         self.user_stopped = False
         self._q = np.asarray(q0, dtype=np.float64).copy()
@@ -915,6 +962,12 @@ class FakePanda:
     def get_position(self) -> np.ndarray:
         self._advance()
         return self.pos.copy()
+
+    def get_state(self) -> FakeRobotState:
+        """``Panda.get_state()``: the external force as a list of 6 floats, as panda-py's
+        ``libfranka.RobotState`` returns it."""
+        self._advance()
+        return FakeRobotState([float(v) for v in self.contact.wrench(float(self.pos[0]))])
 
     def get_orientation(self, scalar_first: bool = False) -> np.ndarray:
         self._advance()
@@ -1066,6 +1119,7 @@ def _positional(fn: Callable[..., Any]) -> list[str]:
                 "raise_error",
                 "get_position",
                 "get_orientation",
+                "get_state",
                 "move_to_joint_position",
                 "is_moving",
                 "get_robot",
@@ -1100,7 +1154,11 @@ def test_fakes_take_the_real_signatures(real, fake, methods):
 
 def test_fake_properties_match_the_real_ones():
     for real, fake, props in (
-        (franky.Robot, FakeFrankyRobot, ["current_cartesian_state", "current_joint_state", "has_errors"]),
+        (
+            franky.Robot,
+            FakeFrankyRobot,
+            ["current_cartesian_state", "current_joint_state", "has_errors", "state"],
+        ),
         (franky.Gripper, FakeFrankyGripper, ["width", "is_grasped", "max_width"]),
         (panda_py.Panda, FakePanda, ["q"]),
     ):
@@ -1277,3 +1335,28 @@ def test_panda_fake_wall_reflexes_at_the_threshold_it_was_given_and_user_stop_en
         p.recover()
     p.release_user_stop()
     p.recover()
+
+
+def test_the_fakes_report_the_external_force_as_the_libraries_do():
+    """``O_F_ext_hat_K`` is a read-only property of both libraries' ``RobotState`` (franky: an
+    ndarray, panda-py: a list of 6 floats); pushing the wall along +x reads positive x (libfranka:
+    the force the robot applies to the world)."""
+    lf_state = panda_py.libfranka.RobotState
+    for cls, kind in ((franky.RobotState, "NDArray"), (lf_state, "list[float]")):
+        prop = cls.O_F_ext_hat_K
+        assert isinstance(prop, property) and prop.fset is None and kind in prop.fget.__doc__
+    assert isinstance(franky.Robot.state, property) and isinstance(FakeFrankyRobot.state, property)
+    assert isinstance(FakeRobotState.O_F_ext_hat_K, property) and FakeRobotState.O_F_ext_hat_K.fset is None
+    clk = ManualClock()
+    r = FakeFrankyRobot("h", clock=clk, wall_x=0.451)
+    r.move(
+        franky.CartesianVelocityMotion(franky.Twist([0.05, 0, 0], [0, 0, 0]), franky.Duration(150)),
+        asynchronous=True,
+    )
+    clk.advance(0.1)
+    w = r.state.O_F_ext_hat_K
+    assert isinstance(w, np.ndarray) and w.shape == (6,) and w[0] > 1.0 and np.all(w[1:] == 0)
+    assert float(r.current_cartesian_state.pose.end_effector_pose.translation[0]) < float(r.cmd[0])
+    p = FakePanda("h", clock=clk, force_bias=(0.0, 0.0, 9.8))
+    w = p.get_state().O_F_ext_hat_K
+    assert isinstance(w, list) and len(w) == 6 and w[2] == pytest.approx(9.8)

@@ -331,6 +331,30 @@ class ClientOptions:
         help="panda_py: run without a real-time kernel (a loud warning) instead of refusing",
         group="panda (real Franka)",
     )
+    contact_guard_lag: float = option(
+        0.01,
+        above=0,
+        metavar="M",
+        help="the client's contact guard: a hand this far behind its target while it does not move"
+        " toward it counts as held back (below the 2 cm lead the target keeps)",
+        group="panda (real Franka)",
+    )
+    contact_guard_force: float = option(
+        10.0,
+        above=0,
+        metavar="N",
+        help="the contact guard: so does a measured external force this large along the commanded"
+        " direction (libfranka's O_F_ext_hat_K) while the hand does not move",
+        group="panda (real Franka)",
+    )
+    contact_guard_ticks: int = option(
+        5,
+        minimum=0,
+        metavar="N",
+        help="the contact guard: this many held-back ticks in a row end the run with a contact fault,"
+        " as a reflex does (panda_py pushes with at most ~12 N, below --collision-force); 0: off",
+        group="panda (real Franka)",
+    )
     #: Emulated model time of the in-process ``fake://`` policy (tests, benchmarks).
     fake_compute_s: float = 0.0
 

@@ -137,6 +137,7 @@ def build_robot(
     if opts.robot == "panda":
         from .robots.panda import PandaRobot, make_backend
         from .robots.panda.common import CollisionThresholds
+        from .robots.panda.contact_guard import ContactGuardConfig
 
         backend = make_backend(
             opts.panda_backend,
@@ -154,6 +155,11 @@ def build_robot(
                 instruction=opts.instruction,
                 max_stop_distance=opts.max_stop_distance,
                 stop=stop,
+                contact_guard=ContactGuardConfig(
+                    lag_m=opts.contact_guard_lag,
+                    force_n=opts.contact_guard_force,
+                    ticks=opts.contact_guard_ticks,
+                ),
             )
         except BaseException:
             backend.close()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -97,6 +97,9 @@ class PandaState:
     quat: np.ndarray  # (4,) x y z w
     q: np.ndarray  # (7,) rad
     gripper_width: float  # m; nan before the first gripper reading
+    #: (3,) N: libfranka's ``O_F_ext_hat_K[:3]``, the force the hand applies to the world (base
+    #: frame; franky's ``Robot.state``, panda-py's ``Panda.get_state()``); NaN when unknown.
+    ext_force: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 @dataclass(frozen=True)
@@ -157,6 +160,9 @@ class PandaBackend(Protocol):
     name: str
     max_width: float
     joint_limits: JointLimits
+    #: m/s^2: how fast a commanded linear velocity is reached (the dynamics factor times the
+    #: arm's limit), for the client's contact guard.
+    lin_accel: float
 
     def read(self) -> PandaState: ...
 

@@ -48,6 +48,7 @@ class FakePandaBackend:
         self.calls: list[tuple[str, tuple]] = []
         self.max_width = MAX_WIDTH
         self.dynamics_factor = float(dynamics_factor)
+        self.lin_accel = self.dynamics_factor * FRANKY_LIMITS.lin_accel
         self.pos = np.asarray(start, dtype=np.float64).copy()
         self.quat = np.array([1.0, 0.0, 0.0, 0.0])  # x y z w: pointing down
         self.q = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])

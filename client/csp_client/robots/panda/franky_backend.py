@@ -129,6 +129,7 @@ class FrankyBackend:
         self.robot.relative_dynamics_factor = self.dynamics_factor
         self.robot.set_collision_behavior(self.collision.torques(), self.collision.forces())
         self.limits = _limits(self.robot)
+        self.lin_accel = self.dynamics_factor * self.limits.lin_accel
         #: Control signal type of the last motion sent ("velocity", "joint"), for the join rule.
         self._motion_type: str | None = None
         self.recover()
@@ -208,6 +209,7 @@ class FrankyBackend:
             quat=np.asarray(pose.quaternion, dtype=np.float64).reshape(4),  # Eigen order: x y z w
             q=np.asarray(self.robot.current_joint_state.position, dtype=np.float64).reshape(7),
             gripper_width=self._grip.status().width,
+            ext_force=np.asarray(self.robot.state.O_F_ext_hat_K, dtype=np.float64).reshape(6)[:3],
         )
 
     def stopping_distance(self, speed: float, period_s: float, hold_s: float) -> float:

@@ -156,6 +156,7 @@ class PandaPyBackend:
         self.max_lag_rad = float(max_lag_rad)
         self.smoothing_s = smoothing_s
         self.limits = limits
+        self.lin_accel = self.dynamics_factor * self.limits.lin_accel
         self.max_width = MAX_WIDTH
         self.joint_limits = PANDA_LIMITS
         self.collision = collision or CollisionThresholds()
@@ -311,6 +312,7 @@ class PandaPyBackend:
             quat=_as(self.panda.get_orientation(), 4),  # x y z w (panda-py's default order)
             q=_as(self.panda.q, 7),
             gripper_width=self._grip.status().width,
+            ext_force=_as(self.panda.get_state().O_F_ext_hat_K, 6)[:3],
         )
 
     def stopping_distance(self, speed: float, period_s: float, hold_s: float) -> float:

@@ -15,6 +15,12 @@ are recovered automatically, at most ``max_recoveries`` within ``recovery_window
 let a reflex every 100 ms be recovered forever); the tick that recovers reports
 ``StepResult.recovered`` so the loop drops its plan and waits for a fresh chunk.
 
+The client's own contact check (:mod:`.contact_guard`, ``--contact-guard-*``): each tick,
+before the new motion, the hand's measured position and external force are read; a hand held
+back while it is told to move, ``ticks`` ticks in a row, is the same sticky ``contact`` fault
+as a reflex (reason ``client_contact_guard``). It covers what the reflex cannot: panda_py's
+lag clamp bounds its push to ~12 N, below the default 30 N threshold.
+
 Homing (``--home``): the pose is checked (7 finite values inside the arm's joint limits,
 :func:`.joints.check_home`) when the robot is built; each reset lets the last motion end,
 refuses to start over a sticky fault, recovers, then homes with a motion that polls the
@@ -42,8 +48,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from ..base import Robot, RobotFault, StepResult
-from .arm_errors import ArmFault, classify
+from .arm_errors import ArmFault, ArmFaultKind, classify
 from .common import DEFAULT_WORKSPACE, CollisionThresholds, PandaBackend, gripper_width, max_speed_within
+from .contact_guard import ContactGuard, ContactGuardConfig
 from .joints import check_home
 
 __all__ = ["PandaRobot", "make_backend"]
@@ -99,6 +106,9 @@ class PandaRobot(Robot):
         instruction: the task instruction, when the caller knows it.
         stop: the run's stop event (Ctrl-C); homing polls it.
         clock: monotonic seconds, for the recovery window.
+        contact_guard: the client's own contact check (:mod:`.contact_guard`; its defaults
+            when None): a hand held back while told to move is a ``contact`` fault, as a
+            reflex is, also where the arm pushes too softly to reflex (panda_py).
     """
 
     name = "panda"
@@ -120,6 +130,7 @@ class PandaRobot(Robot):
         instruction: str | None = None,
         stop: threading.Event | None = None,
         clock: Callable[[], float] = time.monotonic,
+        contact_guard: ContactGuardConfig | None = None,
     ) -> None:
         if motion_ticks < 2:
             raise ValueError("motion_ticks must be >= 2")
@@ -148,6 +159,7 @@ class PandaRobot(Robot):
         self._failed_grasps_seen = 0
         self._recovered_at: collections.deque[float] = collections.deque()
         self._fault: RobotFault | None = None
+        self.guard = ContactGuard(contact_guard or ContactGuardConfig(), self.dt, backend.lin_accel)
         #: Every error the arm reported, read (the sticky one last), for the run's summary.
         self.errors: list[ArmFault] = []
         self.recoveries = 0
@@ -194,6 +206,7 @@ class PandaRobot(Robot):
             ) from exc
         log.warning("%s: %s; recovering (the plan is dropped)", self.backend.name, err.describe())
         self.backend.recover()  # the next tick's motion restarts from rest
+        self.guard.reset()
         window.append(now)
         self.recoveries += 1
         return True
@@ -214,6 +227,7 @@ class PandaRobot(Robot):
                 self._on_error(exc, "homing")
             if not reached:
                 log.warning("%s: homing stopped (stop requested); the arm stands there", self.backend.name)
+        self.guard.reset()
         self.t = 0
         return self.observe()
 
@@ -256,11 +270,23 @@ class PandaRobot(Robot):
     def apply(self, action: np.ndarray) -> StepResult:
         if self._fault is not None:
             raise self._fault  # no motion while a fault stands
+        s = self.backend.read()
+        contact = self.guard.check(s.pos, s.ext_force)
+        if contact is not None:  # held back: the same sticky fault as a reflex, before any motion
+            self.errors.append(
+                ArmFault(ArmFaultKind.CONTACT, ("client_contact_guard",), contact, "ContactGuard")
+            )
+            raise self._sticky(ArmFaultKind.CONTACT.value, f"motion: contact: {contact}")
+        twist = self._twist(action)
         recovered = False
         try:
-            self.backend.send_twist(self._twist(action), self.dt, self.motion_s)
+            self.backend.send_twist(twist, self.dt, self.motion_s)
         except Exception as exc:
             recovered = self._on_error(exc, "motion")
+        if recovered:
+            self.guard.reset()
+        else:
+            self.guard.commanded(s.pos, twist[:3])
         info = {"grasp_failed": True} if self._gripper(float(action[6])) else {}
         self.t += 1
         return StepResult(done=self.t >= self.max_steps, info=info, recovered=recovered)
