@@ -5,6 +5,7 @@ The unit tests use in-process links; the live ones two real servers on loopback 
 Zenoh), the first stopped mid-episode.
 """
 
+import dataclasses
 import json
 import threading
 import time
@@ -13,10 +14,10 @@ import numpy as np
 import pytest
 
 from csp_client.failover import FailoverLink
-from csp_client.link import LinkError
+from csp_client.link import LinkError, policy_shape_change, same_policy_shape
 from csp_client.loop import ControlLoop, LoopConfig
 from csp_client.mailbox import Mailbox
-from csp_client.messages import Chunk
+from csp_client.messages import Chunk, ObservationField
 from csp_client.policies import GoalPolicy, fake_spec
 from csp_client.robots.mock import MockRobot
 from csp_client.subscribers import OnTick, Subscriber
@@ -90,6 +91,118 @@ def test_open_skips_dead_servers_and_servers_of_another_policy_shape():
         inner.kill()
     with pytest.raises(LinkError, match="no server answered"):
         everyone_down.open(Mailbox(everyone_down), 0.3)
+
+
+def _fields(spec, **change):
+    """The spec's observation fields with one replaced: ``key=(new key, shape, dtype)``."""
+    out = []
+    for f in spec.observation:
+        key, shape, dtype = change.get(f.key, (f.key, f.shape, f.dtype))
+        out.append(ObservationField(key, shape, dtype))
+    return tuple(out)
+
+
+BASE = fake_spec(16, HZ)
+WITH_CAMERA = dataclasses.replace(
+    BASE, observation=(*BASE.observation, ObservationField("cam", (8, 8, 3), "uint8"))
+)
+SHAPE_CHANGES = {  # what changes -> (the new spec, how policy_shape_change names it)
+    "control rate": (dataclasses.replace(BASE, control_hz=HZ / 2), "control_hz 50.0 -> 25.0"),
+    "chunk length": (dataclasses.replace(BASE, chunk=8, split=4), "chunk 16 -> 8"),
+    "action size": (dataclasses.replace(BASE, action_dim=8), "action_dim 7 -> 8"),
+    "action names": (
+        dataclasses.replace(BASE, action_names=("vx", "vy", "vz", "wx", "wy", "wz", "grip")),
+        "action_names () -> ('vx'",
+    ),
+    "gripper dims": (dataclasses.replace(BASE, gripper_dims=()), "gripper_dims (6,) -> ()"),
+    "observation key": (
+        dataclasses.replace(BASE, observation=_fields(BASE, object=("goal", (3,), "float32"))),
+        "observation [",
+    ),
+    "observation shape": (
+        dataclasses.replace(BASE, observation=_fields(BASE, object=("object", (4,), "float32"))),
+        "observation [",
+    ),
+    "observation order": (dataclasses.replace(BASE, observation=BASE.observation[::-1]), "observation ["),
+    "observation added": (WITH_CAMERA, "observation ["),
+    "image size": (
+        dataclasses.replace(WITH_CAMERA, observation=_fields(WITH_CAMERA, cam=("cam", (16, 8, 3), "uint8"))),
+        "observation [",
+    ),
+}
+
+
+@pytest.mark.parametrize("what", SHAPE_CHANGES)
+def test_every_part_of_the_policy_shape_is_compared(what):
+    """Issue 24: only the chunk length was ever changed in a test; a rate, layout or observation
+    that differs would have let another server take the episode over."""
+    other, named = SHAPE_CHANGES[what]
+    first = WITH_CAMERA if what == "image size" else BASE
+    assert not same_policy_shape(first, other) and not same_policy_shape(other, first)
+    assert policy_shape_change(first, other).startswith(named)
+
+
+def test_what_is_not_the_policy_shape_may_differ():
+    new = dataclasses.replace(BASE, model_version="v2", instructions=("pick",), max_batch=4, method="other")
+    assert same_policy_shape(BASE, new) and policy_shape_change(BASE, new) == ""
+
+
+@pytest.mark.parametrize("what", ["control rate", "action names", "observation shape"])
+def test_failover_skips_a_server_of_another_rate_layout_or_observation(what):
+    a, other = _inproc("a"), _inproc("other", SHAPE_CHANGES[what][0])
+    link = FailoverLink([a, other], open_timeout_s=0.2, names=["a", "other"])
+    with Mailbox(link) as mb:
+        mb.connect(2.0)
+        a.kill()  # "other" is tried, refused for its shape, and a again, until it is back
+        deadline = time.monotonic() + 3.0
+        while link.failovers == 0 and time.monotonic() < deadline:
+            if time.monotonic() > deadline - 2.7:
+                a.revive()
+            time.sleep(0.01)
+        assert link.failovers == 1 and link.active == "a" and link.switches[0].to_name == "a"
+
+
+def test_a_resumed_grpc_stream_refuses_a_server_of_another_shape():
+    """GrpcLink re-reads the spec when its stream comes back: a changed rate is a LinkError."""
+    pytest.importorskip("grpc")
+    from csp_client.transports.grpc_link import GrpcLink
+
+    link = GrpcLink("127.0.0.1:1")
+    link.spec = BASE
+    started = []
+    link._start_stream = lambda: started.append(True)
+    link._get_spec = lambda timeout_s: BASE
+    link._resume()
+    assert started == [True]
+    link._get_spec = lambda timeout_s: SHAPE_CHANGES["observation shape"][0]
+    with pytest.raises(LinkError, match="now serves"):
+        link._resume()
+    assert started == [True] and link.spec == BASE
+
+
+def test_a_replaced_link_that_reports_late_is_not_heard():
+    """A link's own threads may report after the failover replaced it (a chunk in flight, its
+    down and up): none of it reaches the mailbox, which hears only the link in use."""
+    a, b = _inproc("a"), _inproc("b")
+    link = FailoverLink([a, b], open_timeout_s=0.5)
+    with Mailbox(link) as mb:
+        mb.connect(2.0)
+        late = a._events  # what a's threads report to
+        a.kill()
+        deadline = time.monotonic() + 3.0
+        while not (link.failovers == 1 and mb.connected) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert link.failovers == 1 and mb.connected
+        ticket = mb.request({}, 0)
+        before = dataclasses.replace(mb.stats)
+        late.deliver(Chunk(start_tick=0, actions=np.zeros((16, 7)), request_id=ticket.request_id))
+        late.link_down()
+        late.link_up()
+        assert mb.connected and mb.stats.disconnects == before.disconnects == 1
+        assert mb.stats.reconnects == before.reconnects and mb.stats.chunks == before.chunks
+        assert link.active == "InProcessLink" and link.links[link._active] is b and link.failovers == 1
+        while (r := mb.poll()) is not None:
+            assert not (isinstance(r, Chunk) and r.model_version == "a"), r
 
 
 # ---------------------------------------------------------------------- live servers

@@ -12,7 +12,8 @@ loop above it do not know there is more than one server:
   link down upward, then opens the next link in the list (wrapping around, so the failed
   server is tried again last), each attempt bounded by ``open_timeout_s``, until one is up;
   the old one is closed once the new one is in use. A server whose policy shape (chunk
-  length, action layout, control rate) differs from the first one's is skipped;
+  length, control rate, action layout, observation fields:
+  :func:`~csp_client.link.policy_shape_change`) differs from the first one's is skipped;
 * every link carries the same session id, so the next server takes the session over: the
   mailbox sends the current observation as soon as the link is up and the episode goes on
   (the loop had already dropped its plan and decelerated when the link went down).
@@ -32,7 +33,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from .link import Link, LinkError, LinkEvents, same_policy_shape
+from .link import Link, LinkError, LinkEvents, policy_shape_change
 from .messages import PolicySpec, Reply, Request
 from .threads import start_thread
 
@@ -181,11 +182,11 @@ class FailoverLink:
             self._active = None
             errors.append(f"{self.names[i]}: {exc}")
             return None
-        if self.spec is not None and not same_policy_shape(self.spec, spec):
+        change = "" if self.spec is None else policy_shape_change(self.spec, spec)
+        if change:
             self._active = None
-            errors.append(f"{self.names[i]}: serves a different policy shape")
-            log.warning("failover: %s serves chunk %d / %d-D at %g Hz, not the run's; skipped",
-                        self.names[i], spec.chunk, spec.action_dim, spec.control_hz)  # fmt: skip
+            errors.append(f"{self.names[i]}: serves a different policy shape ({change})")
+            log.warning("failover: %s serves another policy shape (%s); skipped", self.names[i], change)
             with contextlib.suppress(Exception):
                 link.close()
             return None

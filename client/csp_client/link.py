@@ -29,7 +29,16 @@ from typing import Protocol, runtime_checkable
 
 from .messages import PolicySpec, Reply, Request
 
-__all__ = ["Backoff", "Link", "LinkError", "LinkEvents", "Liveness", "chain", "same_policy_shape"]
+__all__ = [
+    "Backoff",
+    "Link",
+    "LinkError",
+    "LinkEvents",
+    "Liveness",
+    "chain",
+    "policy_shape_change",
+    "same_policy_shape",
+]
 
 
 class LinkError(RuntimeError):
@@ -83,10 +92,26 @@ def chain(link: Link) -> Iterator[Link]:
         seen = getattr(seen, "inner", None)
 
 
+def policy_shape_change(a: PolicySpec, b: PolicySpec) -> str:
+    """What differs between a run's spec ``a`` and a server's new spec ``b`` that stops ``b``
+    taking the episode over ("" when nothing does): the chunk length and control rate (the
+    plan and the loop's clock), the action layout (its size, names and gripper dims: what each
+    number the robot is sent means) and the observation fields (keys, shapes and dtypes, in
+    order: every observation the robot builds)."""
+    for name in ("chunk", "control_hz", "action_dim", "action_names", "gripper_dims"):
+        old, new = getattr(a, name), getattr(b, name)
+        if old != new:
+            return f"{name} {old} -> {new}"
+    if a.observation != b.observation:
+        fields = [(f.key, f.shape, f.dtype) for f in b.observation]
+        return f"observation {[(f.key, f.shape, f.dtype) for f in a.observation]} -> {fields}"
+    return ""
+
+
 def same_policy_shape(a: PolicySpec, b: PolicySpec) -> bool:
-    """Whether a server's new spec can take over an episode run on ``a``: the same chunk
-    length, action layout and control rate (the plan and the loop's clock depend on them)."""
-    return (a.chunk, a.action_dim, a.control_hz) == (b.chunk, b.action_dim, b.control_hz)
+    """Whether a server's new spec can take over an episode run on ``a``
+    (see :func:`policy_shape_change`)."""
+    return not policy_shape_change(a, b)
 
 
 class Liveness:
