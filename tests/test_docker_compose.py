@@ -779,3 +779,45 @@ def test_docker_test_gives_pip_the_hosts_ca_bundle(tmp_path, monkeypatch):
     assert stack.env["CSP_PIP_CA"] == str(pem) and stack.env["COMPOSE_PROJECT_NAME"] == "csp-dockertest"
     ports = [int(stack.env[f"CSP_{k}_PORT"]) for k in ("GRPC", "HTTP", "OPENPI", "ZENOH", "ROUTER")]
     assert len(set(ports)) == 5 and 50051 not in ports  # never a developer's own stack's ports
+
+
+def deps_module():
+    spec = importlib.util.spec_from_file_location("docker_deps", DOCKER / "deps.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("name", ["Dockerfile", "Dockerfile.gpu", "Dockerfile.client"])
+def test_the_dependency_layer_installs_what_the_package_install_needs(name):
+    """The cached layer's requirements are the extras the image installs, self-references
+    followed: nothing left for the package step to fetch, nothing of the package itself."""
+    text = (DOCKER / name).read_text()
+    layer = re.search(r"python /tmp/deps.py pyproject.toml (\S+)", text).group(1)
+    package = re.search(r'pip install (?:--no-deps )?-c constraints/dev.txt (?:"\.\[([^\]]+)\]"|\.)', text)
+    assert package, name
+    if package.group(1):
+        assert layer.split(",") == package.group(1).split(","), name
+    # the dependency layer comes before any source is copied
+    assert (
+        text.index("/tmp/deps.py pyproject.toml")
+        < text.index("COPY setup.py")
+        < text.index("COPY core/ core/")
+    )
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    reqs = deps_module().requirements(str(ROOT / "pyproject.toml"), layer.split(","))
+    assert not [r for r in reqs if r.startswith(project["name"])]
+    for extra in layer.split(","):
+        for r in project["optional-dependencies"][extra]:
+            assert r in reqs or r.startswith(project["name"]), (extra, r)
+
+
+def test_deps_follows_self_references_and_refuses_an_unknown_extra(tmp_path):
+    (tmp_path / "pyproject.toml").write_text(
+        '[project]\nname = "p"\ndependencies = ["numpy"]\n[project.optional-dependencies]\n'
+        'a = ["x>=1", "p[b,c]"]\nb = ["y", "p [c]"]\nc = ["z", "x>=1", "p[a]"]\n'  # a cycle ends
+    )
+    deps = deps_module()
+    assert deps.requirements(str(tmp_path / "pyproject.toml"), ["a"]) == ["numpy", "x>=1", "y", "z"]
+    with pytest.raises(SystemExit, match="no extra 'd'"):
+        deps.requirements(str(tmp_path / "pyproject.toml"), ["d"])
