@@ -226,5 +226,4 @@ def test_a_resume_after_kill_9_drops_the_log_past_its_checkpoint(dataset, tmp_pa
         )
         == 0
     )
-    steps = _loss_steps(out)
-    assert steps == sorted(set(steps)) and steps[-1] == total, steps
+    assert total % 5 == 0 and _loss_steps(out) == list(range(5, total + 1, 5))  # each once, none lost
