@@ -326,3 +326,22 @@ def test_replay_and_view_read_a_killed_servers_file(tmp_path, capsys):
     assert out["recovered_messages"] >= 12 * 2
     entities = {str(c.entity_path) for c in rr_chunk.RrdReader(str(tmp_path / "k.rrd")).stream().to_chunks()}
     assert {"/csp/observation", "/csp/action", CAMERA_TOPIC + "cam"} <= entities
+
+
+def test_the_foxglove_types_have_the_published_field_numbers():
+    """github.com/foxglove/schemas schemas/proto/foxglove/{CompressedImage,RawImage}.proto:
+    tools with the published classes (foxglove-schemas-protobuf) read our frames."""
+    from csp_server.foxglove import CompressedImage, RawImage
+
+    def numbers(cls):
+        return {f.name: f.number for f in cls.DESCRIPTOR.fields}
+
+    assert CompressedImage.DESCRIPTOR.full_name == "foxglove.CompressedImage"
+    assert numbers(CompressedImage) == {"timestamp": 1, "frame_id": 4, "data": 2, "format": 3}
+    assert numbers(RawImage) == {
+        "timestamp": 1, "frame_id": 7, "width": 2, "height": 3, "encoding": 4, "step": 5, "data": 6,
+    }  # fmt: skip
+    assert (
+        RawImage.DESCRIPTOR.fields_by_name["width"].type
+        == RawImage.DESCRIPTOR.fields_by_name["width"].TYPE_FIXED32
+    )

@@ -205,7 +205,9 @@ def test_a_full_disk_stops_recording_and_the_rest_is_counted_not_written(tmp_pat
         while rec.recording and time.monotonic() < deadline:
             time.sleep(0.01)
         assert not rec.recording
-        rec.observed(_Req(), obs(999), "grpc")  # after the stop: counted as dropped at once
+        before = rec.dropped
+        rec.observed(_Req(), obs(999), "grpc")  # after the stop: counted as dropped at once, not queued
+        assert rec.dropped == before + 1 and rec.stats().queued == 0
         rec.close()
     s = rec.summary()
     assert s["stopped"] and "No space left on device" in s["stopped"]
