@@ -34,8 +34,8 @@ What the arm meets (issue 22), the same on both fakes:
   (which is why the client must not resume by itself);
 * **real-time priority**: with ``realtime=True`` the constructor puts the creating thread on
   ``SCHED_FIFO`` as libfranka does (the policy is real, so threads started from it inherit
-  it; it needs CAP_SYS_NICE, and tests skip without it). :func:`restore_policy` puts the
-  thread back;
+  it); without CAP_SYS_NICE on ``SCHED_BATCH`` instead (:func:`marker_policy`), which is
+  inherited the same way. :func:`restore_policy` puts the thread back;
 * franky 2.0.0's Cartesian limits (13 m/s^2, 6500 m/s^3, 25 rad/s^2, 12500 rad/s^3).
 
 Time comes from a clock object: :class:`ManualClock` for exact unit tests, the monotonic
@@ -135,10 +135,23 @@ def can_be_realtime() -> bool:
     return True
 
 
+def marker_policy() -> int:
+    """The policy the fakes put the robot's creating thread on: ``SCHED_FIFO`` as libfranka does
+    where this process may (CAP_SYS_NICE), else ``SCHED_BATCH``: any process may set it, threads
+    inherit it the same way, and a thread may leave it without privilege, so the tests that
+    every client thread ends on ``SCHED_OTHER`` run without privilege too (CI as non-root).
+    ``CSP_FAKE_RT_POLICY=batch`` forces the stand-in where FIFO would be allowed."""
+    if os.environ.get("CSP_FAKE_RT_POLICY") == "batch" or not can_be_realtime():
+        return os.SCHED_BATCH
+    return os.SCHED_FIFO
+
+
 def become_realtime() -> int:
-    """What libfranka does to the thread that creates the robot: ``SCHED_FIFO`` (priority 1 here,
-    the maximum in libfranka; the policy is what the tests check). Returns the thread's id."""
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    """What libfranka does to the thread that creates the robot: :func:`marker_policy` (FIFO at
+    priority 1 here, the maximum in libfranka; the policy is what the tests check). Returns the
+    thread's id."""
+    policy = marker_policy()
+    os.sched_setscheduler(0, policy, os.sched_param(1 if policy == os.SCHED_FIFO else 0))
     return threading.get_native_id()
 
 

@@ -4,9 +4,11 @@ libfranka puts the thread that creates the robot on ``SCHED_FIFO`` and Linux thr
 their creator's policy, so every thread the client started afterwards (cameras, the
 gripper worker, encoders) ran at the control thread's priority. The fakes here do what
 libfranka does, for real (``realtime=True``: ``sched_setscheduler`` on the creating
-thread), so these tests need CAP_SYS_NICE and skip without it; the policy of every task of
-the process (``/proc/self/task``, C threads included) and of the gripper process is read
-with ``os.sched_getscheduler``.
+thread): ``SCHED_FIFO`` with CAP_SYS_NICE, else ``SCHED_BATCH``, an inherited policy any
+process may set (``marker_policy``), so the same tests run without privilege: every thread
+the client starts must end on ``SCHED_OTHER`` either way. The policy of every task of the
+process (``/proc/self/task``, C threads included) and of the gripper process is read with
+``os.sched_getscheduler``.
 """
 
 from __future__ import annotations
@@ -18,17 +20,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_client_panda_fakes import can_be_realtime, restore_policy
+from test_client_panda_fakes import can_be_realtime, marker_policy, restore_policy
 from test_client_panda_loop import _served, arm_spec, fake_backend_factory, patched
 
 from csp_client.loop import LoopConfig
 from csp_client.messages import ObservationField
 from csp_client.runner import ClientOptions, run_client
-from csp_client.threads import REALTIME_POLICIES, demote_current_thread, start_thread
+from csp_client.threads import CLIENT_POLICY, demote_current_thread, start_thread
 
-pytestmark = pytest.mark.skipif(
-    not can_be_realtime(), reason="needs CAP_SYS_NICE to put a thread on SCHED_FIFO, as libfranka does"
-)
+MARKERS = [
+    pytest.param(
+        os.SCHED_FIFO, id="fifo", marks=pytest.mark.skipif(not can_be_realtime(), reason="needs CAP_SYS_NICE")
+    ),
+    pytest.param(os.SCHED_BATCH, id="batch"),
+]
 
 CAMERAS = {"agentview_image": (32, 32, 3), "robot0_eye_in_hand_image": (24, 24, 3)}
 
@@ -48,15 +53,17 @@ def _tasks(pid: int | str = "self") -> dict[int, str]:
     return out
 
 
-def test_a_thread_started_from_a_realtime_thread_inherits_it_unless_it_leaves():
-    """The emulation is real (a plain thread inherits FIFO), and start_thread leaves it."""
+@pytest.mark.parametrize("marker", MARKERS)
+def test_a_thread_started_from_a_realtime_thread_inherits_it_unless_it_leaves(marker):
+    """The emulation is real (a plain thread inherits the policy), and start_thread leaves it."""
     seen: dict[str, int] = {}
 
     def record(name: str) -> None:
         seen[name] = _policy_of(threading.get_native_id())
 
     def control() -> None:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))  # what libfranka does
+        prio = 1 if marker == os.SCHED_FIFO else 0
+        os.sched_setscheduler(0, marker, os.sched_param(prio))  # what libfranka does (FIFO)
         plain = threading.Thread(target=record, args=("plain",))
         plain.start()
         plain.join()
@@ -66,8 +73,16 @@ def test_a_thread_started_from_a_realtime_thread_inherits_it_unless_it_leaves():
     t = threading.Thread(target=control)
     t.start()
     t.join()
-    assert seen == {"plain": os.SCHED_FIFO, "mine": os.SCHED_OTHER, "control": os.SCHED_FIFO}
-    assert demote_current_thread() is False  # this thread is not real-time: nothing to do
+    assert seen == {"plain": marker, "mine": os.SCHED_OTHER, "control": marker}
+    assert demote_current_thread() is False  # this thread is on SCHED_OTHER: nothing to do
+
+
+def test_the_marker_is_fifo_where_allowed_and_batch_otherwise(monkeypatch):
+    """The fakes' stand-in: without privilege (or forced) SCHED_BATCH, so no test skips."""
+    monkeypatch.delenv("CSP_FAKE_RT_POLICY", raising=False)
+    assert marker_policy() == (os.SCHED_FIFO if can_be_realtime() else os.SCHED_BATCH)
+    monkeypatch.setenv("CSP_FAKE_RT_POLICY", "batch")
+    assert marker_policy() == os.SCHED_BATCH
 
 
 def camera_spec():
@@ -93,8 +108,11 @@ def still_policy(obs, tick, instruction=""):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("marker", MARKERS)
 @pytest.mark.parametrize("kind", ["franky", "panda_py"])
-def test_in_a_run_only_the_thread_that_created_the_robot_is_realtime(kind, tmp_path):
+def test_in_a_run_only_the_thread_that_created_the_robot_is_realtime(kind, marker, tmp_path, monkeypatch):
+    if marker == os.SCHED_BATCH:
+        monkeypatch.setenv("CSP_FAKE_RT_POLICY", "batch")
     video = _video(tmp_path / "cam.avi")
     cams = [f"{k}=file:{video}" for k in CAMERAS]
     opts = ClientOptions(robot="panda", server="fake://", panda_backend=kind, panda_host="10.0.0.2",
@@ -120,11 +138,11 @@ def test_in_a_run_only_the_thread_that_created_the_robot_is_realtime(kind, tmp_p
     ):
         out = run_client(opts, on_episode=on_episode, **_served(still_policy, camera_spec()))
     assert out.results[0].steps == 30 and out.results[0].error is None
-    assert seen["main"] == os.SCHED_FIFO  # the fake did what libfranka does
+    assert seen["main"] == marker  # the fake did what libfranka does (or its stand-in)
     names = seen["python names"]
     assert any(n.startswith("camera-") for n in names) and "franka-gripper" in " ".join(names)
-    realtime = {k: v for k, v in seen["threads"].items() if v in REALTIME_POLICIES}
-    assert realtime == {}, realtime
+    marked = {k: v for k, v in seen["threads"].items() if v != CLIENT_POLICY}
+    assert marked == {}, marked
     if kind == "panda_py":
         child = seen["gripper process"]
-        assert child and all(v not in REALTIME_POLICIES for v in child.values()), child
+        assert child and all(v == CLIENT_POLICY for v in child.values()), child
