@@ -644,6 +644,7 @@ class Recorder:
 
     def stats(self) -> RecorderStats:
         """The counts ``/metrics`` shows (read at scrape time; nothing on the request path)."""
+        free = self.free_mb()
         return RecorderStats(
             records=self.records,
             written=self.messages,
@@ -652,7 +653,7 @@ class Recorder:
             recording=self.recording,
             queued=len(self._q),
             files_deleted=self.deleted,
-            free_bytes=self.free_mb() * _MB if self.free_mb() >= 0 else -1.0,
+            free_bytes=free * _MB if free >= 0 else -1.0,
         )
 
     def summary(self) -> dict[str, Any]:
