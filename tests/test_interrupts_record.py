@@ -223,3 +223,21 @@ def test_a_full_disk_is_one_error_line_naming_the_file_and_free_space(tiny_tmpfs
     assert not out.exists() and _no_temp_files(tiny_tmpfs) == []
     kept = EpisodeJournal(out).indices()
     assert kept and f"the {len(kept)} finished episode(s) are kept" in last
+
+
+def test_a_lerobot_recording_is_kept_on_ctrl_c_and_replaced_whole_on_resume(tmp_path):
+    from csp_core.formats.convert import open_dataset
+
+    out = tmp_path / "lr"
+    rc, s, err, _ = _interrupt_after(out, 2, signal.SIGINT, "--format", "lerobot")
+    assert rc == 130, err
+    kept = s["episodes_kept"]
+    with open_dataset(out) as f:
+        assert len(f) == kept
+    p = subprocess.run(
+        _record_cmd(out, kept + 1, "--format", "lerobot", "--resume"), capture_output=True, text=True, env=ENV
+    )
+    assert p.returncode == 0, p.stderr
+    with open_dataset(out) as f:
+        assert len(f) == kept + 1
+    assert not journal_path(out).exists() and _no_temp_files(tmp_path) == []
