@@ -4,25 +4,26 @@ Foxglove and Rerun open the files as they are (protobuf schemas embedded, zstd c
 ``csp-data replay`` re-sends the observations to a server and compares its actions with the
 recorded ones.
 
-Channels (protobuf, schema names as in ``protos/csp/v1/policy.proto``):
+Channels (csp.v1 schemas as in ``protos/csp/v1/policy.proto``):
 
-===================  =======================  ============================================
-topic                schema                   one message per
-===================  =======================  ============================================
-``/csp/spec``        ``csp.v1.PolicySpec``    file (its first message)
-``/csp/observation`` ``csp.v1.Observation``   observation that reached the model or was
-                                              refused
-``/csp/action``      ``csp.v1.ActionChunk``   chunk sent back (COARSE and FINAL), with
-                                              timings and the computing model's version
-``/csp/error``       ``csp.v1.Error``         observation refused or failed
-``/csp/camera/<key>`` ``foxglove.CompressedImage`` camera frame of a spec image key (JPEG/PNG
-                     (``foxglove.RawImage``)  as sent; RAW and openpi arrays as RawImage);
-                                              taken out of its ``/csp/observation`` record
-                                              (kept once), put back by ``csp-data replay``
-``/csp/plot/observation`` JSON (jsonschema)   the observation's state as float arrays
-``/csp/plot/action`` JSON (jsonschema)        the chunk: ``first_action``, ``steps[].action``,
-                                              timings (Foxglove's Plot panel reads these)
-===================  =======================  ============================================
+=========================  ============================  ======================================
+topic                      schema                        one message per
+=========================  ============================  ======================================
+``/csp/spec``              ``csp.v1.PolicySpec``         file (its first message)
+``/csp/observation``       ``csp.v1.Observation``        observation that reached the model or
+                                                         was refused (without the frames below)
+``/csp/action``            ``csp.v1.ActionChunk``        chunk sent back (COARSE and FINAL), with
+                                                         timings and the model's version
+``/csp/error``             ``csp.v1.Error``              observation refused or failed
+``/csp/camera/<key>``      ``foxglove.CompressedImage``  frame of a spec image key (JPEG/PNG as
+                           or ``foxglove.RawImage``      sent; RAW and openpi arrays as RawImage)
+``/csp/plot/observation``  JSON (``csp.plot.*``)         observation: its state as float arrays
+``/csp/plot/action``       JSON (``csp.plot.*``)         chunk: ``first_action``, ``steps``, timings
+=========================  ============================  ======================================
+
+Each camera frame is kept once, on its camera topic (``csp-data replay`` puts it back into
+its observation by the sequence number); the JSON channels are what Foxglove's Plot panel
+reads by path (``/csp/plot/action.first_action[0]``).
 
 An observation and its replies share the MCAP ``sequence`` number, which is how replay pairs
 them. ``log_time`` is when the server received the observation / produced the reply (Unix
