@@ -39,6 +39,7 @@ from csp_protos.v1 import policy_pb2_grpc as pb_grpc
 
 from ..link import Backoff, LinkError, LinkEvents, Liveness, same_policy_shape
 from ..messages import PolicySpec, Request
+from ..threads import start_thread
 from .wire import encode_request, reply_from_stream
 
 __all__ = ["GrpcLink"]
@@ -126,12 +127,10 @@ class GrpcLink:
             raise
         self._start_stream()  # before returning, so the first send has a stream to go to
         self._up = True
-        self._threads = [
-            threading.Thread(target=self._recv_loop, name="GrpcLink-recv", daemon=True),
-            threading.Thread(target=self._watch_loop, name="GrpcLink-watch", daemon=True),
+        self._threads = [  # off real-time even when opened from the arm's control thread
+            start_thread(self._recv_loop, name="GrpcLink-recv"),
+            start_thread(self._watch_loop, name="GrpcLink-watch"),
         ]
-        for t in self._threads:
-            t.start()
         return self.spec
 
     def send(self, request: Request) -> None:

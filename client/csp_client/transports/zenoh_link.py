@@ -65,6 +65,7 @@ from csp_protos.zenoh_config import build_config
 
 from ..link import LinkError, LinkEvents, Liveness, same_policy_shape
 from ..messages import PolicySpec, ReplyError, Request
+from ..threads import start_thread
 from .wire import encode_request, reply_from_chunk, reply_from_error, reply_from_stream
 
 __all__ = ["ZenohLink", "session_config"]
@@ -163,8 +164,7 @@ class ZenohLink:
             self._sub = self._session.declare_subscriber(self._actions_key, self._on_sample)
         self.liveness.restart()
         self._up = True
-        self._watch = threading.Thread(target=self._watch_link, name="ZenohLink-watch", daemon=True)
-        self._watch.start()
+        self._watch = start_thread(self._watch_link, name="ZenohLink-watch")  # off real-time
         return self.spec
 
     def send(self, request: Request) -> None:
