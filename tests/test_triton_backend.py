@@ -305,6 +305,42 @@ def test_deadline_failures_open_the_breaker_after_the_threshold(fleet):
     assert host.state == OPEN and not rt.backend.healthy()
 
 
+def test_a_success_between_failures_resets_the_count_and_a_failed_trial_reopens_for_longer(fleet):
+    """Issue 24: the breaker test never put a success between failures. Failures must be
+    consecutive to open it; half-open lets one trial through at a time; a failed trial opens it
+    again for twice as long, a successful one closes it and resets that time."""
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001?breaker_failures=2&probe_interval_s=100&breaker_open_s=0.2")
+    feeds = feeds_of(rt)
+    host = rt.backend.hosts[0]
+    for _ in range(3):  # fail, succeed, fail, succeed...: never two failures in a row
+        hosts["a:8001"].fail = ["DEADLINE_EXCEEDED"]
+        with pytest.raises(ServeError):
+            rt.run_fused(feeds)
+        assert host.state == CLOSED and host.failures == 1
+        rt.run_fused(feeds)
+        assert host.failures == 0
+    hosts["a:8001"].fail = ["DEADLINE_EXCEEDED"] * 2
+    for _ in range(2):
+        with pytest.raises(ServeError):
+            rt.run_fused(feeds)
+    assert host.state == OPEN and host.open_s == 0.2 and not host.routable()
+    rt.backend._probe(host)  # what the health thread does once open_s has passed
+    assert host.state == HALF_OPEN and host.routable()
+    host.in_flight += 1  # a trial is in flight: nothing else goes to this host
+    assert not host.routable()
+    host.in_flight -= 1
+    hosts["a:8001"].fail = ["DEADLINE_EXCEEDED"]
+    with pytest.raises(ServeError):
+        rt.run_fused(feeds)
+    assert host.state == OPEN and host.open_s == 0.4  # the failed trial: open again, longer
+    rt.backend._probe(host)
+    calls = len(hosts["a:8001"].calls)
+    rt.run_fused(feeds)
+    assert len(hosts["a:8001"].calls) == calls + 1  # exactly one trial call, counted once
+    assert host.state == CLOSED and host.open_s == 0.2 and host.failures == 0
+
+
 def test_a_hung_host_costs_the_hedge_cap_not_the_deadline(fleet):
     hosts, runtime = fleet
     rt = runtime("triton://a:8001,triton://b:8001?probe_interval_s=10&attempt_floor_s=0.05")

@@ -213,6 +213,19 @@ def triton_successes(procs, model="csp_fused"):
     return total
 
 
+def test_nothing_writes_into_the_repository_triton_polls(fleet):
+    """The cause of this file's flake (issue 24): the python backend's stub wrote __pycache__/
+    into each version directory after Triton's first look at the repository, so its first poll
+    found every model modified and reloaded them all, resetting their statistics (the bad-input
+    test below read 0 successes where 11 were expected) and failing calls meanwhile (breakers
+    opened, half-open trials counted). write_repository now writes that bytecode itself: two
+    poll periods on, each model has been loaded once."""
+    time.sleep(2.5)  # the fleet polls every second
+    for p in fleet:
+        log = Path(p.log_path).read_text()
+        assert [log.count(f'"loading: {m}:1"') for m in MODELS] == [1] * len(MODELS), p.log_path
+
+
 def test_bad_input_is_refused_by_the_gateway_and_never_forwarded(bundle, fleet, robot_for):
     with ServerThread(gateway_config(bundle, fleet)) as server:
         robot = robot_for(server)

@@ -44,8 +44,10 @@ format, so they parse exactly as Triton parses them.
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
+import py_compile
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -325,6 +327,16 @@ def _copy_graph(bundle: Path, graph: str, dest: Path, as_name: str) -> None:
             shutil.copyfile(extra, dest / extra.name)  # e.g. low.onnx.data, referenced by name
 
 
+def _precompile(source: Path) -> None:
+    """Write ``model.py``'s bytecode now, in the version directory before it is renamed into
+    place. The python backend's stub (an embedded interpreter: PYTHONDONTWRITEBYTECODE does
+    not reach it) would otherwise write ``__pycache__/`` there when it loads the model, and a
+    Triton polling the repository then finds the version modified and reloads every model
+    once, shortly after start: statistics reset, calls failed meanwhile. A stub of another
+    Python version than this one still writes its own file (and Triton reloads once)."""
+    py_compile.compile(str(source), cfile=importlib.util.cache_from_source(str(source)), doraise=True)
+
+
 def write_repository(
     bundle_dir: str | os.PathLike[str], out: str | os.PathLike[str], opts: RepoOptions
 ) -> dict[str, Any]:
@@ -380,6 +392,7 @@ def write_repository(
             else:
                 _copy_graph(bundle, graph, vdir, Path(graph).name)
                 shutil.copyfile(_PYTHON_MODEL, vdir / "model.py")
+                _precompile(vdir / "model.py")
         os.replace(vdir, final)
     for r, cfg in configs.items():
         mdir = repo / names[r]
