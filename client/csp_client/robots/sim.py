@@ -4,9 +4,11 @@ One ``apply`` = one ``env.step`` (one control period of physics). Camera frames 
 the observation when the policy asks for them (the client reads them through
 :class:`~csp_client.cameras.SimCameraSource`, the sim's renderer behind the camera
 interface). An MP4 of each episode can be written from any camera with
-:class:`csp_core.formats.video.VideoWriter` (H.264, ``yuv420p``: plays in browsers; frames
+:class:`csp_core.formats.video.VideoWriter` (H.264, ``yuv420p``: plays in browsers). Frames
 are rendered on the control thread right after the step, because MuJoCo's data must not be
-read while it is being stepped: leave video off when measuring loop timing).
+read while it is being stepped, and encoded on the encoder thread of a
+:class:`~csp_client.video_sink.VideoSink` (a bounded queue that drops frames rather than
+ever making a tick wait; an encoder failure warns once and the run goes on).
 ``expose_state=True`` adds the full sim state as ``_sim_state`` to observations, which only
 the in-process oracle policy reads (it never goes on the wire).
 
@@ -16,12 +18,12 @@ Importing this module needs mujoco (the ``sim`` extra); nothing else in the clie
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from ..video_sink import DEFAULT_MAX_FRAMES, FrameWriter, VideoSink
 from .base import Robot, StepResult
 
 __all__ = ["SimRobot"]
@@ -42,6 +44,8 @@ class SimRobot(Robot):
         video: MP4 path pattern for episode videos (``{episode}`` is replaced), or None.
         video_camera: camera to film.
         video_size: side of the video frames in pixels.
+        video_queue: frames the video encoder may be behind before new frames are dropped.
+        video_writer: ``(path, fps) -> FrameWriter`` for the episode files (None: H.264).
         expose_state: add ``_sim_state`` to observations (in-process oracle only).
     """
 
@@ -58,6 +62,8 @@ class SimRobot(Robot):
         video: str | os.PathLike[str] | None = None,
         video_camera: str = "agentview",
         video_size: int = 256,
+        video_queue: int = DEFAULT_MAX_FRAMES,
+        video_writer: Callable[[Path, float], FrameWriter] | None = None,
         expose_state: bool = False,
         max_steps: int | None = None,
     ) -> None:
@@ -72,10 +78,13 @@ class SimRobot(Robot):
         self.video_pattern = None if video is None else str(video)
         self.video_camera = video_camera
         self.video_size = int(video_size)
+        self.video_queue = int(video_queue)
+        self._video_writer = video_writer
         self.expose_state = expose_state
         self.control_hz = float(control_hz)
         self._obs: dict[str, np.ndarray] = {}
-        self._video: Any = None  # csp_core.formats.video.VideoWriter while an episode is filmed
+        self._video: VideoSink | None = None  # started on the first filmed episode
+        self._filming = False  # an episode's file is open on the sink
         self._renderer = None
         self.episode = -1
         self.video_paths: list[Path] = []
@@ -89,8 +98,13 @@ class SimRobot(Robot):
         return self._renderer.render(self.env.data, self.video_camera)
 
     def _video_frame(self) -> None:
-        if self._video is not None:
-            self._video.add(self._frame())
+        if self._video is not None and self._filming:
+            self._video.put(self._frame())
+
+    @property
+    def video_stats(self) -> dict[str, object] | None:
+        """Frames encoded and dropped, files and failures of the episode videos (None: no video)."""
+        return None if self._video is None else self._video.stats.as_dict()
 
     # ------------------------------------------------------------- interface
     def reset(self, seed: int) -> dict[str, np.ndarray]:
@@ -98,9 +112,12 @@ class SimRobot(Robot):
         self._obs = self.env.reset(seed)
         if self.video_pattern is not None:
             path = self.video_pattern.replace("{episode}", str(self.episode))
-            from csp_core.formats.video import VideoWriter
-
-            self._video = VideoWriter(path, self.control_hz)
+            if self._video is None:
+                self._video = VideoSink(
+                    self.control_hz, max_frames=self.video_queue, writer_factory=self._video_writer
+                )
+            self._video.open(path)
+            self._filming = True
             self.video_paths.append(Path(path))
             self._video_frame()
         return self.observe()
@@ -131,12 +148,14 @@ class SimRobot(Robot):
         return self.env.get_state()
 
     def end_episode(self, result: StepResult | None) -> None:
-        if self._video is not None:
-            self._video.close()
-            self._video = None
+        if self._video is not None and self._filming:
+            self._video.end()
+            self._filming = False
 
     def close(self) -> None:
         self.end_episode(None)
+        if self._video is not None:
+            self._video.close()  # finishes the last file; logs drops and failures once
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
