@@ -77,7 +77,7 @@ def test_at_256_descriptors_300_idle_sockets_per_transport_leave_robots_served(b
     proc = subprocess.Popen(
         [sys.executable, "-m", "csp_server.cli", "--bundle", str(bundle), "--json", "--grpc", "127.0.0.1:0",
          "--http", "127.0.0.1:0", "--openpi", "off", "--no-zenoh", "--warmup-iters", "1",
-         "--header-timeout-s", "1", "--grace-s", "1"],
+         "--header-timeout-s", "1", "--grpc-handshake-timeout-s", "1", "--grace-s", "1"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_limit_fds,
     )  # fmt: skip
     held = []
@@ -91,7 +91,7 @@ def test_at_256_descriptors_300_idle_sockets_per_transport_leave_robots_served(b
         # a robot on HTTP is served at once: the cap evicts a connection that sent nothing
         with httpx.Client(base_url=ready["http"], timeout=5) as http:
             assert http.get("/livez").status_code == 200
-        # a robot on gRPC: the idle ones are closed after --header-timeout-s, then it connects
+        # a robot on gRPC: the idle ones are closed after --grpc-handshake-timeout-s, then it connects
         state, _ = sample_inputs(read_manifest(bundle))
         with grpc.insecure_channel(f"{grpc_addr[0]}:{grpc_addr[1]}") as ch:
             chunk = pb_grpc.PolicyServiceStub(ch).Infer(
@@ -113,13 +113,16 @@ def test_the_descriptor_share_leaves_room_for_the_rest():
 
 
 def test_the_timeouts_and_cap_reach_uvicorn_and_grpc_core(bundle):
-    cfg = config(bundle, max_connections=77, idle_timeout_s=3.5, header_timeout_s=1.5)
+    cfg = config(
+        bundle, max_connections=77, idle_timeout_s=3.5, header_timeout_s=1.5, grpc_handshake_timeout_s=2.5
+    )
     with ServerThread(cfg) as srv:
         app: ServerApp = srv.app
         opts = dict(app.grpc.channel_options())
         assert opts["grpc.max_allowed_incoming_connections"] == 77
         assert opts["grpc.max_connection_idle_ms"] == 3500
-        assert opts["grpc.server_handshake_timeout_ms"] == 1500
+        # its own, short timeout: a silent socket holds a gRPC slot 2.5 s, not the HTTP head's 1.5 s
+        assert opts["grpc.server_handshake_timeout_ms"] == 2500
         uv = app.http.config
         assert uv.timeout_keep_alive == 3.5 and uv.h11_max_incomplete_event_size == MAX_HEAD_BYTES
         assert uv.http_protocol_class.limits.max_connections + uv.backlog == 77

@@ -198,7 +198,7 @@ class ServerApp:
                     max_streams_per_connection=cfg.limits.grpc_max_streams,
                     max_connections=cap,
                     idle_timeout_ms=int(lim.idle_timeout_s * 1000),
-                    handshake_timeout_ms=int(lim.header_timeout_s * 1000),
+                    handshake_timeout_ms=int(lim.grpc_handshake_timeout_s * 1000),
                 )
                 self.grpc = GrpcTransport(self.service, t.grpc, opts)
                 port = await self._listen("--grpc", t.grpc, self.grpc.start())

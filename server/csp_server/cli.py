@@ -21,7 +21,7 @@ from csp_core import settings
 from csp_core.cli import CliError, add_common_flags, parser, run
 from csp_server.config import GROUPS, ServerConfig, load_config
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "main", "tune_memory"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +38,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def tune_memory(cfg: ServerConfig) -> None:
+    """Process-wide memory settings of the server process (csp_server.memory): freed message
+    buffers go back to the system, not to glibc's heap; large messages in flight are bounded
+    by ``--max-inflight-mb``; the trimmer thread runs."""
+    from csp_server.memory import MEMORY, tune_allocator
+
+    tune_allocator()
+    MEMORY.configure(int(cfg.limits.max_inflight_mb * (1 << 20)))
+    MEMORY.trimmer.start()
+
+
 async def _serve(cfg: ServerConfig, as_json: bool) -> int:
     from csp_server.app import ServerApp
 
@@ -46,10 +57,7 @@ async def _serve(cfg: ServerConfig, as_json: bool) -> int:
     # that much to every batch under load. Process-wide, so only the server process sets it.
     if cfg.gil_switch_ms > 0:
         sys.setswitchinterval(cfg.gil_switch_ms / 1000.0)
-    # freed message buffers go back to the system, not to glibc's heap (csp_server.memory)
-    from csp_server.memory import tune_allocator
-
-    tune_allocator()
+    tune_memory(cfg)
     app = ServerApp(cfg)
     recorder = None
     if cfg.record.directory:

@@ -143,8 +143,23 @@ class MessageLimits:
         10.0,
         above=0,
         metavar="S",
-        help="a connection must send a whole HTTP request head, or finish its gRPC (TLS, HTTP/2)"
-        " handshake, this soon after connecting; else it is closed",
+        help="a connection must send a whole HTTP request head this soon after connecting (or after"
+        " its previous response); else it is closed",
+    )
+    grpc_handshake_timeout_s: float = option(
+        3.0,
+        above=0,
+        metavar="S",
+        help="a gRPC connection must finish its handshake (TLS, the HTTP/2 preface) this soon after"
+        " connecting; else it is closed (short: a silent socket holds one of --max-connections)",
+    )
+    max_inflight_mb: float = option(
+        128.0,
+        above=0,
+        metavar="MB",
+        help="bytes of large (>= 1 MiB) messages the server handles at once, all transports together;"
+        " past it a large message is refused RESOURCE_EXHAUSTED before it is parsed (one is always"
+        " admitted)",
     )
 
     @property

@@ -107,6 +107,9 @@ class DecodePool:
             if job in r.queued:  # its caller has gone before a worker took it: never run it
                 r.queued.remove(job)
                 self._release(robot, r)
+            # an exception's traceback holds this frame: without this, frame -> job -> its future
+            # -> the exception -> frame was a cycle that kept a refused request's message alive
+            del job
 
     def _release(self, robot: str, r: _Robot) -> None:
         self._held -= 1

@@ -47,7 +47,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from csp_core.settings import option
 from csp_protos.codec import pb
 from csp_server.errors import ServeError
-from csp_server.memory import released_large
+from csp_server.memory import MEMORY, MessageMemory
 from csp_server.service import PolicyService
 
 __all__ = ["GrpcOptions", "GrpcTransport"]
@@ -78,10 +78,10 @@ class GrpcOptions:
     # 0.16 s with 100).
     max_streams_per_connection: int = 100
     # csp-server: from --max-connections (or the descriptor budget), --idle-timeout-s and
-    # --header-timeout-s; 0 max_connections: no cap
+    # --grpc-handshake-timeout-s; 0 max_connections: no cap
     max_connections: int = 0
     idle_timeout_ms: int = 10_000
-    handshake_timeout_ms: int = 10_000
+    handshake_timeout_ms: int = 3_000
 
     @property
     def security(self) -> str:
@@ -98,10 +98,13 @@ class _Servicer:
     the token be checked first and every bad message be answered as INVALID_ARGUMENT.
     """
 
-    def __init__(self, service: PolicyService, stream_window: int = 8) -> None:
+    def __init__(
+        self, service: PolicyService, stream_window: int = 8, memory: MessageMemory = MEMORY
+    ) -> None:
         if stream_window < 1:
             raise ValueError("stream_window must be >= 1")
         self.service = service
+        self.memory = memory
         self.stream_window = stream_window
         self._streams = itertools.count(1)
 
@@ -121,9 +124,9 @@ class _Servicer:
             },
         )
 
-    async def _check(self, context: grpc.aio.ServicerContext) -> None:
+    def _refusal(self, context: grpc.aio.ServicerContext) -> tuple[grpc.StatusCode, str] | None:
         """The token first (an outsider learns nothing, not even whether the model is loaded),
-        then readiness."""
+        then readiness: the status to abort with, counted, or None."""
         if self.service.auth_required:
             header = None
             for key, value in context.invocation_metadata() or ():
@@ -132,36 +135,60 @@ class _Servicer:
                     break
             if not self.service.authorized(header):
                 self.service.metrics.errors.labels("grpc", "UNAUTHENTICATED").inc()
-                await context.abort(
-                    grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (authorization: Bearer ...)"
-                )
+                return grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (authorization: Bearer ...)"
         if not self.service.engine.ready:
             self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
-            await context.abort(grpc.StatusCode.UNAVAILABLE, self.service.engine.not_ready_reason)
+            return grpc.StatusCode.UNAVAILABLE, self.service.engine.not_ready_reason
+        return None
 
-    async def _abort(self, context: grpc.aio.ServicerContext, exc: BaseException, transport: str) -> None:
-        err = self.service.failed(transport, exc)
-        await context.abort(grpc.StatusCode[err.code], str(err))
+    async def _check(self, context: grpc.aio.ServicerContext) -> None:
+        if (refusal := self._refusal(context)) is not None:
+            await context.abort(*refusal)
 
+    # Why the unary methods abort only with nothing of the request alive in their frame:
+    # ``context.abort`` keeps its exception on the call's state, and the exception's traceback
+    # holds the handler's frame, which holds ``context``: a reference cycle that only the
+    # garbage collector frees. Whatever the frame (or a ServeError's traceback) still held
+    # then stayed: 37 refused 24 MiB requests (888 MB) alive after the attack had stopped.
     async def GetSpec(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.PolicySpec:
-        await self._check(context)
-        return self.service.spec
+        size = len(request)
+        del request  # never read; see above
+        try:
+            await self._check(context)
+            return self.service.spec
+        finally:  # a large request's memory goes back, even an unauthenticated one's
+            self.memory.freed(size, "grpc")
 
     async def Infer(self, request: bytes, context: grpc.aio.ServicerContext) -> pb.ActionChunk:
         arrival = time.perf_counter()
-        await self._check(context)
-        self.service.received("grpc")
+        size = len(request)
         try:
-            msg = self.service.parse(request, "grpc")
-            req = await self.service.prepare_async(
-                msg, "grpc", context.peer(), self.service.deadline(context.time_remaining()), arrival
-            )
-            res = await self.service.final(req, "grpc")
-        except ServeError as exc:
-            released_large(len(request))  # a large refused message's memory goes back
-            await self._abort(context, exc, "grpc")
-            raise  # unreachable: abort raises
-        return self.service.chunk_message(res, msg)
+            refusal = self._refusal(context)
+            if refusal is None:
+                self.service.received("grpc")
+                try:
+                    with self.memory.held(size):  # token first, then the in-flight budget
+                        msg = self.service.parse(request, "grpc")
+                        req = await self.service.prepare_async(
+                            msg,
+                            "grpc",
+                            context.peer(),
+                            self.service.deadline(context.time_remaining()),
+                            arrival,
+                        )
+                        res = await self.service.final(req, "grpc")
+                    return self.service.chunk_message(res, msg)
+                except ServeError as exc:  # exc and its traceback go at the end of this block
+                    refusal = self._status(self.service.failed("grpc", exc))
+            request = msg = req = None  # type: ignore[assignment]  # see above
+            await context.abort(*refusal)
+            raise AssertionError("unreachable: abort raises")
+        finally:  # answered, refused or unauthenticated: a large request's memory goes back
+            self.memory.freed(size, "grpc")
+
+    @staticmethod
+    def _status(err: ServeError) -> tuple[grpc.StatusCode, str]:
+        return grpc.StatusCode[err.code], str(err)
 
     async def StreamInfer(
         self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
@@ -178,22 +205,25 @@ class _Servicer:
             msg: pb.Observation | None = None
             self.service.received("grpc_stream")
             try:
-                msg = self.service.parse(data, "grpc_stream")
-                req = await self.service.prepare_async(
-                    msg,
-                    "grpc_stream",
-                    default_session,
-                    self.service.deadline(context.time_remaining()),
-                    arrival,
+                with self.memory.held(len(data)):
+                    msg = self.service.parse(data, "grpc_stream")
+                    req = await self.service.prepare_async(
+                        msg,
+                        "grpc_stream",
+                        default_session,
+                        self.service.deadline(context.time_remaining()),
+                        arrival,
+                    )
+                    async for res in self.service.results(req, "grpc_stream"):
+                        out.put_nowait(pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
+            except ServeError as exc:  # not bound to a name: its traceback holds this frame
+                reply = self.service.error_message(
+                    self.service.failed("grpc_stream", exc), msg, default_session
                 )
-                async for res in self.service.results(req, "grpc_stream"):
-                    out.put_nowait(pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
-            except ServeError as exc:
-                released_large(len(data))
-                err = self.service.failed("grpc_stream", exc)
-                out.put_nowait(pb.StreamReply(error=self.service.error_message(err, msg, default_session)))
+                out.put_nowait(pb.StreamReply(error=reply))
             finally:
                 out.put_nowait(_ANSWERED)
+                self.memory.freed(len(data), "grpc_stream")
 
         async def reader() -> None:
             try:
@@ -202,6 +232,7 @@ class _Servicer:
                     t = asyncio.create_task(answer(data, time.perf_counter()))
                     pending.add(t)
                     t.add_done_callback(pending.discard)
+                    del data  # not held while the next one is awaited
                 if pending:
                     await asyncio.gather(*list(pending), return_exceptions=True)
             finally:
@@ -245,8 +276,15 @@ def _read(path: str | None) -> bytes | None:
 class GrpcTransport:
     """Owns the grpc.aio server; ``start`` binds, ``set_serving`` flips health, ``stop`` drains."""
 
-    def __init__(self, service: PolicyService, address: str, options: GrpcOptions | None = None) -> None:
+    def __init__(
+        self,
+        service: PolicyService,
+        address: str,
+        options: GrpcOptions | None = None,
+        memory: MessageMemory = MEMORY,
+    ) -> None:
         self.service = service
+        self.memory = memory
         self.address = address
         self.options = options or GrpcOptions()
         self.port: int | None = None
@@ -277,7 +315,9 @@ class GrpcTransport:
 
     async def start(self) -> int:
         server = grpc.aio.server(options=self.channel_options())
-        server.add_generic_rpc_handlers((_Servicer(self.service, self.options.stream_window).handler(),))
+        server.add_generic_rpc_handlers(
+            (_Servicer(self.service, self.options.stream_window, self.memory).handler(),)
+        )
         health_pb2_grpc.add_HealthServicer_to_server(self.health, server)
         self.reflection = _enable_reflection(server)
         o = self.options

@@ -35,6 +35,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from csp_server.errors import ServeError
+from csp_server.memory import MEMORY, MessageMemory
 from csp_server.openpi_aliases import apply_aliases
 from csp_server.service import PolicyService
 
@@ -107,6 +108,10 @@ def unpack(data: bytes) -> Any:
         ) from None
 
 
+def _error_text(err: ServeError) -> str:
+    return f"error: {err.code}: {err}"
+
+
 class OpenpiTransport:
     def __init__(
         self,
@@ -115,8 +120,10 @@ class OpenpiTransport:
         port: int,
         max_frame_bytes: int = 32 << 20,
         aliases: Mapping[str, str] | None = None,
+        memory: MessageMemory = MEMORY,
     ) -> None:
         self.service = service
+        self.memory = memory
         self.host = host
         self.port = port
         self.max_frame_bytes = max_frame_bytes
@@ -174,6 +181,8 @@ class OpenpiTransport:
                     return
                 finally:
                     self._inflight -= 1
+                    self.memory.freed(len(frame), "openpi")  # a large frame's memory goes back
+                    frame = b""  # not held while the connection waits for its next frame
                     if self._inflight == 0:
                         self._idle.set()
         finally:
@@ -184,23 +193,27 @@ class OpenpiTransport:
         try:
             if isinstance(frame, str):
                 raise ServeError("INVALID_ARGUMENT", "expected a binary msgpack frame, got text", "frame")
-            obs = unpack(frame)
-            if not isinstance(obs, dict):
-                raise ServeError("INVALID_ARGUMENT", "the request must be a dict of observations", "frame")
-            obs = apply_aliases(obs, self.aliases)
-            prompt = obs.pop("prompt", "")
-            if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU":
-                prompt = str(prompt.item())
-            if isinstance(prompt, bytes):
-                prompt = prompt.decode("utf-8", "replace")
-            if not isinstance(prompt, str):
-                raise ServeError("INVALID_ARGUMENT", "must be a string", "prompt")
-            req = await self.service.prepare_mapping_async(obs, "openpi", session, prompt, arrival)
-            res = await self.service.final(req, "openpi")
-            return pack(self.service.openpi_reply(res))
+            with self.memory.held(len(frame)):  # the in-flight budget of large messages
+                obs = unpack(frame)
+                if not isinstance(obs, dict):
+                    raise ServeError(
+                        "INVALID_ARGUMENT", "the request must be a dict of observations", "frame"
+                    )
+                obs = apply_aliases(obs, self.aliases)
+                prompt = obs.pop("prompt", "")
+                if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU":
+                    prompt = str(prompt.item())
+                if isinstance(prompt, bytes):
+                    prompt = prompt.decode("utf-8", "replace")
+                if not isinstance(prompt, str):
+                    raise ServeError("INVALID_ARGUMENT", "must be a string", "prompt")
+                req = await self.service.prepare_mapping_async(obs, "openpi", session, prompt, arrival)
+                res = await self.service.final(req, "openpi")
+                return pack(self.service.openpi_reply(res))
         except ServeError as exc:
-            err = self.service.failed("openpi", exc)
-            return f"error: {err.code}: {err}"
+            # not bound to a name: its traceback holds this frame, which holds the frame's bytes
+            # (a cycle that kept refused 24 MiB frames alive until the garbage collector ran)
+            return _error_text(self.service.failed("openpi", exc))
 
     async def start(self) -> int:
         self._server = await serve(

@@ -71,6 +71,7 @@ from csp_protos.reply_auth import (
 )
 from csp_protos.zenoh_config import build_config
 from csp_server.errors import ServeError, cap
+from csp_server.memory import MEMORY
 from csp_server.service import PolicyService
 
 __all__ = ["ZenohOptions", "ZenohTransport"]
@@ -231,6 +232,7 @@ class ZenohTransport:
         if self._loop is None:
             return
         payload = _bytes(query.payload) or b""
+        MEMORY.freed(len(payload), "zenoh")  # a large payload: trim once it is handled (memory.Trimmer)
         caller = self._query_caller(query, self.key_infer, payload)
         if caller is not None:
             self._loop.call_soon_threadsafe(self._admit_query, query, payload, caller, time.perf_counter())
@@ -250,6 +252,7 @@ class ZenohTransport:
         if robot is None:
             return  # "csp/*/obs" matches only such keys; nothing to answer otherwise
         payload = _bytes(sample.payload) or b""
+        MEMORY.freed(len(payload), "zenoh_pubsub")  # as in _on_query
         caller = self.authenticate(_bytes(sample.attachment), key_expr, payload, robot)
         if not isinstance(caller, Caller):
             self._refused("zenoh_pubsub", caller, robot)  # never answered: see the module doc
