@@ -18,9 +18,8 @@ TASKS = [t.name for t in list_tasks()]
 _REPO = Path(__file__).resolve().parents[1]
 _MENAGERIE_CANDIDATES = [
     *([Path(os.environ["MENAGERIE_ROOT"])] if os.environ.get("MENAGERIE_ROOT") else []),
-    _REPO / "shared" / "third_party" / "menagerie",
-    _REPO.parent / "shared" / "third_party" / "menagerie",
-    Path("/work/shared/third_party/menagerie"),
+    _REPO / "shared" / "third_party" / "menagerie",  # the checkout's shared/ ...
+    _REPO.parent / "shared" / "third_party" / "menagerie",  # ... or the one beside it; no absolute path
 ]
 MENAGERIE = next(
     (p for p in _MENAGERIE_CANDIDATES if (p / "franka_emika_panda" / "panda.xml").is_file()),
@@ -192,7 +191,8 @@ def test_own_model_kinematics_and_limits() -> None:
 
 
 @pytest.mark.skipif(
-    not (MENAGERIE / "franka_emika_panda" / "panda.xml").is_file(), reason="Menagerie checkout not available"
+    not (MENAGERIE / "franka_emika_panda" / "panda.xml").is_file(),
+    reason="no Menagerie: set MENAGERIE_ROOT",
 )
 def test_menagerie_model_loads_and_matches(monkeypatch: pytest.MonkeyPatch) -> None:
     import mujoco

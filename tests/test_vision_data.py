@@ -128,13 +128,16 @@ def test_writer_chunks_every_frame_with_the_chosen_filter(cams, tmp_path):
 
 def test_random_shift_keeps_size_and_content_moves_by_at_most_pad():
     rng = np.random.default_rng(0)
-    img = np.zeros((32, 16, 16, 3), np.uint8)
+    img = np.zeros((64, 16, 16, 3), np.uint8)
     img[:, 8, 8] = 255  # one bright pixel per image
     out = random_shift(img, 3, rng)
     assert out.shape == img.shape and out.dtype == np.uint8
-    ys, xs = np.nonzero(out[..., 0] == 255)[1:]
-    assert np.all(np.abs(ys - 8) <= 3) and np.all(np.abs(xs - 8) <= 3)
-    assert len({(y, x) for y, x in zip(ys, xs, strict=True)}) > 1  # offsets differ across samples
+    n, ys, xs = np.nonzero(out[..., 0] == 255)
+    assert n.tolist() == list(range(64))  # each image keeps its one pixel
+    dy, dx = ys - 8, xs - 8
+    assert set(dy.tolist()) == set(dx.tolist()) == set(range(-3, 4))  # each axis: all of [-pad, pad]
+    # the two axes drawn on their own (issue 24: shifts tied to a diagonal passed this test)
+    assert np.any(dy != dx) and np.any(dy != -dx) and len({(y, x) for y, x in zip(dy, dx, strict=True)}) > 20
     assert random_shift(img, 0, rng) is img
 
 
