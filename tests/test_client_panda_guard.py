@@ -48,12 +48,16 @@ def _robot(kind: str, clk: ManualClock, *, f: float = 0.1, collision=None, **fak
     return PandaRobot(be, HZ, workspace=None), fake
 
 
-def _push_until_fault(robot: PandaRobot, clk: ManualClock, ticks: int = 160) -> tuple[int, RobotFault]:
+def _push_until_fault(
+    robot: PandaRobot, clk: ManualClock, before_tick=lambda: None, ticks: int = 160
+) -> tuple[int, RobotFault]:
     for i in range(ticks):
+        before_tick()
         try:
             robot.apply(PUSH)
         except RobotFault as fault:
             return i, fault
+        assert robot.fault is None, "a tick that returned left a fault standing (it was not raised)"
         clk.advance(DT)
     raise AssertionError(f"no fault in {ticks} ticks of pushing the wall")
 
@@ -65,9 +69,12 @@ def test_at_the_default_thresholds_a_slow_push_into_a_wall_is_a_contact_fault_an
     try:
         assert fake.force_threshold == 30.0  # the default collision behaviour, set by the backend
         robot.reset(0)
-        tick, fault = _push_until_fault(robot, clk)
+        before: list[int] = []
+        tick, fault = _push_until_fault(robot, clk, lambda: before.append(_motions(kind, fake)))
         assert fault.kind == "contact" and tick <= BOUND_TICKS
         if kind == "panda_py":  # no reflex at ~12 N: the guard is what stopped it
+            assert _motions(kind, fake) == before[-1]  # before the tick's motion (franky's fake
+            # counts the move that rethrows its reflex)
             assert "client_contact_guard" in str(fault) and fake.contact.max_force < 13.0
             assert [e[1] for e in fake.log].count("reflex") == 0
             assert robot.errors[-1].reasons == ("client_contact_guard",)
