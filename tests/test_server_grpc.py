@@ -521,3 +521,33 @@ def test_grpc_max_streams_is_a_checked_setting(bundle):
     assert config(bundle, grpc_max_streams=16).limits.grpc_max_streams == 16
     with pytest.raises(UsageError, match=r"grpc.max.streams"):
         config(bundle, grpc_max_streams=0)
+
+
+def _server_settings(host, port):
+    """The HTTP/2 SETTINGS a server sends first, read from a raw loopback socket: {id: value}."""
+    import socket
+    import struct
+
+    with socket.create_connection((host, port), timeout=5) as s:
+        s.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")
+        buf = b""
+        for _ in range(16):  # frames until the server's first (non-ACK) SETTINGS
+            while len(buf) < 9:
+                buf += s.recv(4096) or b""
+            length, kind, flags = int.from_bytes(buf[:3], "big"), buf[3], buf[4]
+            while len(buf) < 9 + length:
+                buf += s.recv(4096)
+            payload, buf = buf[9 : 9 + length], buf[9 + length :]
+            if kind == 0x4 and not flags & 0x1:
+                return dict(struct.unpack(">HI", payload[i : i + 6]) for i in range(0, length, 6))
+    raise AssertionError("no SETTINGS frame from the server")
+
+
+@pytest.mark.parametrize("limit", [3, 57])
+def test_grpc_max_streams_reaches_the_wire_as_max_concurrent_streams(bundle, limit):
+    """Issue 24: the flood test above inferred --grpc-max-streams from a peak concurrency and
+    passed with the option unwired; this reads the value the server announces (HTTP/2 SETTINGS
+    id 3, MAX_CONCURRENT_STREAMS), so the configured value must reach gRPC itself."""
+    with ServerThread(config(bundle, grpc_max_streams=limit)) as srv:
+        host, port = srv.endpoints["grpc"].removeprefix("grpc://").rsplit(":", 1)
+        assert _server_settings(host, int(port)).get(0x3) == limit
