@@ -116,6 +116,11 @@ class ContactGuard:
         lag = float(np.dot(self._target - pos, u))
         push = float(np.dot(force[:3], u)) if np.all(np.isfinite(force[:3])) else math.nan
         held = progress < c.progress * speed and (lag >= c.lag_m or push >= c.force_n)
+        if not held:
+            # Each axis on its own too: pushed at an angle into a wall the hand slides along
+            # it, so along the command it still progresses and presses with only a share of
+            # its force, while on the wall's axis it is held back (issue 22, attacked).
+            held = self._held_on_an_axis(pos - prev, self._target - pos, force[:3])
         self.streak = self.streak + 1 if held else 0
         self.max_streak = max(self.max_streak, self.streak)
         if self.streak < c.ticks:
@@ -126,6 +131,21 @@ class ContactGuard:
             f"{1000 * lag:.1f} mm behind its target, {1000 * progress:.1f} of {1000 * speed:.1f} mm/s, "
             f"pushing {pushed})"
         )
+
+    def _held_on_an_axis(self, moved: np.ndarray, behind: np.ndarray, force: np.ndarray) -> bool:
+        c = self.config
+        finite = bool(np.all(np.isfinite(force)))
+        for i in range(3):
+            vi = float(self._v[i])
+            if abs(vi) < c.min_speed:
+                continue
+            sign = 1.0 if vi > 0 else -1.0
+            progress = sign * float(moved[i]) / self.dt
+            lag = sign * float(behind[i])
+            push = sign * float(force[i]) if finite else math.nan
+            if progress < c.progress * abs(vi) and (lag >= c.lag_m or push >= c.force_n):
+                return True
+        return False
 
     def commanded(self, pos: np.ndarray, v: np.ndarray) -> None:
         """The linear velocity sent for the next tick: the reference follows it within the
