@@ -6,6 +6,7 @@ new request at once and refuse every answer from then on. A fake clock (the modu
 ``time``) makes the ages exact; no test here sleeps.
 """
 
+import time
 import types
 
 import numpy as np
@@ -108,3 +109,30 @@ def test_an_untrusted_error_does_not_complete_its_request_but_a_trusted_one_does
 def test_pending_s_must_be_a_positive_finite_number(bad):
     with pytest.raises(ValueError, match=r"^pending_s must be a positive number of seconds"):
         Mailbox(SilentLink(), pending_s=bad)
+
+
+class RecordingLink(SilentLink):
+    def __init__(self):
+        self.sent = []
+
+    def send(self, request):
+        self.sent.append(request)
+
+
+def test_what_is_queued_is_what_the_link_is_given_and_a_newer_observation_replaces_it():
+    link = RecordingLink()
+    mb = Mailbox(link)
+    images = {"cam": object()}
+    first = mb.request(OBS, 3, instruction="a")  # not connected yet: waits in the slot
+    second = mb.request(OBS, 4, instruction="pick", coarse_first=True, images=images)
+    assert second.request_id == first.request_id + 1 and (first.tick, second.tick) == (3, 4)
+    assert mb.stats.requests == 2 and mb.stats.replaced_unsent == 1 and len(mb._pending) == 2
+    with mb:
+        mb.connect(1.0)
+        for _ in range(200):
+            if link.sent:
+                break
+            time.sleep(0.01)
+        (req,) = link.sent
+        assert req.ticket == second and req.obs is OBS and req.instruction == "pick"
+        assert req.coarse_first is True and req.images is images

@@ -147,6 +147,64 @@ TARGETS: dict[str, Target] = {
     "safety": Target(CLIENT, "csp_client/safety.py", ("tests/test_client_safety.py",)),
     "scheduler": Target(CLIENT, "csp_client/scheduler.py", ("tests/test_client_scheduler.py",)),
     "merges": Target(CLIENT, "csp_client/merges.py", ("tests/test_client_merges.py",)),
+    # issue 24: what a robot accepts from the network and from a new server, and what reaches it
+    "zenoh_link": Target(
+        CLIENT,
+        "csp_client/transports/zenoh_link.py",
+        (
+            "tests/test_zenoh_link_verify.py",
+            "tests/test_client_zenoh.py::test_query_mode_an_untagged_error_from_a_rogue_cancels_no_genuine_request",
+        ),
+        functions=(
+            ("ZenohLink._on_sample", None),
+            ("ZenohLink._on_reply", None),
+            ("ZenohLink._verified", None),
+        ),
+    ),
+    "mailbox": Target(
+        CLIENT,
+        "csp_client/mailbox.py",
+        ("tests/test_client_mailbox.py",),
+        functions=(("Mailbox.request", None), ("Mailbox._forget_old", None), ("Mailbox.deliver", None)),
+    ),
+    "link": Target(
+        CLIENT,
+        "csp_client/link.py",
+        ("tests/test_client_failover.py",),
+        functions=(("policy_shape_change", None), ("same_policy_shape", None)),
+        extra_args=("-m", "not slow"),
+    ),
+    "failover": Target(
+        CLIENT, "csp_client/failover.py", ("tests/test_client_failover.py",), extra_args=("-m", "not slow")
+    ),
+    "engine_guard": Target(
+        "server/csp_server",
+        "csp_server/engine.py",
+        ("tests/test_server_engine.py",),
+        functions=(("PolicyEngine._results", None),),
+    ),
+    "convert": Target(
+        CORE,
+        "csp_core/formats/convert.py",
+        ("tests/test_data_lerobot.py", "tests/test_untrusted_files_hdf5.py"),
+    ),
+    "triton_breaker": Target(
+        "server/csp_server",
+        "csp_server/triton/backend.py",
+        ("tests/test_triton_backend.py",),
+        functions=(
+            ("_Host.routable", None),
+            ("TritonBackend._succeeded", None),
+            ("TritonBackend._failed", None),
+            ("TritonBackend._open", None),
+        ),
+    ),
+    "augment": Target(
+        "training/csp_training",
+        "csp_training/data.py",
+        ("tests/test_vision_data.py",),
+        functions=(("random_shift", None),),
+    ),
 }
 
 SEP = "ǁ"  # mutmut's class separator in mangled names: xǁClassǁmethod
