@@ -148,7 +148,9 @@ def test_from_json_fills_defaults_and_keeps_image_fields():
         Manifest.from_json(d)
     d = manifest().to_json()
     d["chunk"] = "sixteen"
-    with pytest.raises(BundleError, match=r"^manifest: malformed field \(invalid literal"):
+    with pytest.raises(
+        BundleError, match=r"^manifest: malformed field \(chunk must be an integer, got 'sixt"
+    ):
         Manifest.from_json(d)
 
 

@@ -310,3 +310,21 @@ def test_the_runtime_refuses_a_manifest_whose_sizes_its_graphs_do_not_fix(tmp_pa
     lied = r"graph '(low|high|fused)' declares obs.robot0_eef_pos as \['B', 3\]"
     with pytest.raises(BundleError, match=lied):
         BundleRuntime(b).open()
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("action_dim", 7.5), ("action_dim", True), ("chunk", "16"), ("split", 4.0)]
+)
+def test_manifest_integers_must_be_integers_not_floats_bools_or_strings(bundle, field, value):
+    """``int()`` took 7.5 as 7: a manifest whose action_dim is 7.5 was loaded and served."""
+    raw = json.loads((bundle / "manifest.json").read_text())
+    raw[field] = value
+    (bundle / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(BundleError, match=rf"{field} must be an integer"):
+        read_manifest(bundle)
+
+
+def test_a_deeply_nested_manifest_is_refused_naming_the_file(bundle):
+    (bundle / "manifest.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(BundleError, match=r"manifest.json: nested too deeply"):
+        read_manifest(bundle)

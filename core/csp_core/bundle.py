@@ -112,6 +112,13 @@ def bundle_path(bundle_dir: str | os.PathLike[str], name: object, field_name: st
         raise BundleError(str(exc)) from None
 
 
+def _json_int(value: object, field_name: str) -> int:
+    """A manifest integer as written: ``int()`` would take 7.5 as 7 and ``true`` as 1."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ValueError(f"{field_name} must be an integer, got {value!r}"[:300])
+    return value
+
+
 def _bounded_int(value: object, lo: int, hi: int, where: str, field_name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
         raise BundleError(f"{where}: {field_name} must be an integer >= {lo} and <= {hi}, got {value!r}")
@@ -195,15 +202,19 @@ class Manifest:
                 )
             obs = d["observation"]
             specs = [
-                ObservationField(k, tuple(int(x) for x in obs["shapes"][k]), str(obs["dtypes"][k]))
+                ObservationField(
+                    k,
+                    tuple(_json_int(x, f"observation.shapes.{k}") for x in obs["shapes"][k]),
+                    str(obs["dtypes"][k]),
+                )
                 for k in obs["keys"]
             ]
             m = Manifest(
                 method=str(d["method"]),
-                chunk=int(d["chunk"]),
-                split=None if d.get("split") is None else int(d["split"]),
-                action_dim=int(d["action_dim"]),
-                spectral_dims=[int(x) for x in d["spectral_dims"]],
+                chunk=_json_int(d["chunk"], "chunk"),
+                split=None if d.get("split") is None else _json_int(d["split"], "split"),
+                action_dim=_json_int(d["action_dim"], "action_dim"),
+                spectral_dims=[_json_int(x, "spectral_dims") for x in d["spectral_dims"]],
                 control_hz=float(d["control_hz"]),
                 observation=specs,
                 normalization=dict(d["normalization"]),
@@ -307,6 +318,8 @@ def read_manifest(bundle_dir: str | os.PathLike[str]) -> Manifest:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise BundleError(f"{path}: invalid JSON ({exc})") from None
+    except RecursionError:
+        raise BundleError(f"{path}: nested too deeply to be a manifest") from None
     if not isinstance(data, dict):
         raise BundleError(f"{path}: must be a JSON object")
     m = Manifest.from_json(data, str(path))
