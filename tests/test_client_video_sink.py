@@ -66,11 +66,13 @@ def test_put_never_waits_for_a_blocked_encoder_and_drops_beyond_the_bound(tmp_pa
     f = Factory(lambda: GatedWriter(gate, entered))
     sink = VideoSink(20.0, max_frames=3, writer_factory=f)
     sink.open(tmp_path / "a.mp4")
-    assert sink.put(FRAME)
-    assert entered.wait(20)  # the encoder holds frame 0 and blocks in add
-    assert _put_off_thread(sink, 10) == 3  # exactly the configured bound is queued
-    assert sink.stats.dropped == 7
-    gate.set()
+    try:
+        assert sink.put(FRAME)
+        assert entered.wait(20)  # the encoder holds frame 0 and blocks in add
+        assert _put_off_thread(sink, 10) == 3  # exactly the configured bound is queued
+        assert sink.stats.dropped == 7
+    finally:
+        gate.set()
     stats = sink.close()
     w = f.writers[0]
     assert len(w.frames) == 4 and stats.encoded == 4 and w.closed == 1 and stats.files == 1
@@ -169,10 +171,12 @@ def test_sim_loop_keeps_ticking_while_the_encoder_is_blocked(tmp_path):
         video_size=16, video_queue=4, video_writer=f,
     )  # fmt: skip
     with robot, tr:
-        res = ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
-        assert res.steps == 20  # all ticks ran with the encoder stuck on the first frame
-        assert robot.video_stats["dropped"] >= 20 - 4
-        gate.set()
+        try:
+            res = ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
+            assert res.steps == 20  # all ticks ran with the encoder stuck on the first frame
+            assert robot.video_stats["dropped"] >= 20 - 4
+        finally:
+            gate.set()
     w = f.writers[0]
     assert w.closed == 1 and 1 <= len(w.frames) <= 5  # finished on close
     assert robot.video_stats["encoded"] + robot.video_stats["dropped"] == 21
