@@ -120,7 +120,7 @@ class ContactGuard:
             # Each axis on its own too: pushed at an angle into a wall the hand slides along
             # it, so along the command it still progresses and presses with only a share of
             # its force, while on the wall's axis it is held back (issue 22, attacked).
-            held = self._held_on_an_axis(pos - prev, self._target - pos, force[:3])
+            held = self._pressing_on_an_axis(pos - prev, force[:3])
         self.streak = self.streak + 1 if held else 0
         self.max_streak = max(self.max_streak, self.streak)
         if self.streak < c.ticks:
@@ -132,18 +132,20 @@ class ContactGuard:
             f"pushing {pushed})"
         )
 
-    def _held_on_an_axis(self, moved: np.ndarray, behind: np.ndarray, force: np.ndarray) -> bool:
+    def _pressing_on_an_axis(self, moved: np.ndarray, force: np.ndarray) -> bool:
+        """An axis the hand is told to move along, does not, and presses on with the force
+        threshold. The force only, not the lag: a hand stopped on one axis by a limit of its
+        own (a clamp, a fake's box) lags without pressing anything."""
         c = self.config
-        finite = bool(np.all(np.isfinite(force)))
+        if not np.all(np.isfinite(force)):
+            return False
         for i in range(3):
             vi = float(self._v[i])
             if abs(vi) < c.min_speed:
                 continue
             sign = 1.0 if vi > 0 else -1.0
             progress = sign * float(moved[i]) / self.dt
-            lag = sign * float(behind[i])
-            push = sign * float(force[i]) if finite else math.nan
-            if progress < c.progress * abs(vi) and (lag >= c.lag_m or push >= c.force_n):
+            if progress < c.progress * abs(vi) and sign * float(force[i]) >= c.force_n:
                 return True
         return False
 
