@@ -221,6 +221,18 @@ def test_a_run_at_the_default_thresholds_ends_with_the_guard_fault_everywhere(tm
         assert attrs["fault"] == "contact" and "client_contact_guard" in attrs["error"]
 
 
+def test_a_dry_run_on_the_fake_backend_moves_freely_and_never_faults():
+    """``--panda-backend fake`` (no library, no arm): its hand follows the commands, so a policy
+    that moves is not a hand held back (it once faulted after 9 ticks)."""
+    from csp_client.loop import LoopConfig
+    from csp_client.runner import ClientOptions
+
+    opts = ClientOptions(robot="panda", server="fake://", panda_backend="fake", episodes=1,
+                         loop=LoopConfig(max_steps=60))  # fmt: skip
+    res = run_client(opts, **_served(push_policy, arm_spec())).results[0]
+    assert res.fault is None and res.error is None and res.steps == 60
+
+
 # ------------------------------------------------------------------------------ the guard alone
 
 

@@ -31,7 +31,10 @@ class FakePandaBackend:
 
     ``fail_at`` lists call numbers of ``send_twist`` that raise ``RuntimeError(error)`` (to
     exercise faults and recovery); after one, every call raises until :meth:`recover`, as a
-    reflex does.
+    reflex does. ``follow``: each accepted twist moves the hand by one period at once, as a
+    free arm would (``--panda-backend fake`` dry runs; a hand that never moved would look
+    held back to the contact guard and end the run in a contact fault); otherwise the hand
+    moves only on :meth:`advance`.
     """
 
     name = "fake"
@@ -42,7 +45,9 @@ class FakePandaBackend:
         start: Sequence[float] = (0.45, 0.0, 0.3),
         dynamics_factor: float = 0.1,
         error: str = REFLEX,
+        follow: bool = False,
     ) -> None:
+        self.follow = follow
         self.joint_limits = COMMON_LIMITS
         self.error = error
         self.calls: list[tuple[str, tuple]] = []
@@ -73,6 +78,8 @@ class FakePandaBackend:
         if self.errored:
             raise RuntimeError(REJECTED)
         self.last_twist = twist
+        if self.follow:
+            self.pos += twist[:3] * float(period_s)
 
     def advance(self, dt: float) -> None:
         """Move by the last twist for ``dt`` seconds (tests drive the clock)."""

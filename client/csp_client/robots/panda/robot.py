@@ -81,7 +81,7 @@ def make_backend(
     if kind == "fake":
         from .fake import FakePandaBackend
 
-        return FakePandaBackend(dynamics_factor=dynamics_factor)
+        return FakePandaBackend(dynamics_factor=dynamics_factor, follow=True)
     raise ValueError(f"unknown panda backend {kind!r}; valid: franky, panda_py, fake")
 
 
