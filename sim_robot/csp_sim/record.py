@@ -20,6 +20,7 @@ a crash there must cost neither the journal nor leave a temporary file behind.
 from __future__ import annotations
 
 import errno
+import gc
 import json
 import multiprocessing as mp
 import os
@@ -308,6 +309,10 @@ def _write_dataset(
 
 
 def _child(conn: Any, log_fd: int, args: tuple[Any, ...]) -> None:
+    # A forked copy of a process that runs other threads (a server's, a link's, a test
+    # runner's) must not collect the garbage those threads left: a finalizer that joins a
+    # thread that does not exist here hung the child forever. It lives a few seconds.
+    gc.disable()
     os.dup2(log_fd, 2)  # HDF5's own complaints go to the parent's log, not the user's terminal
     try:
         conn.send(("ok", _write_dataset(*args)))
