@@ -240,3 +240,15 @@ def test_each_module_imports_first_without_a_cycle_or_a_franka_library(module):
         "assert not {'franky', 'panda_py'} & set(sys.modules), 'a Franka library was imported'"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_fake_backend_that_follows_moves_its_hand_by_each_twist_for_one_period():
+    """``--panda-backend fake`` dry runs: a hand that did not move would look held back to the
+    contact guard; one that moved by the raw twist (no period) would outrun every command."""
+    be = FakePandaBackend(follow=True)
+    start = be.pos.copy()
+    be.send_twist(np.array([0.05, -0.02, 0.01, 0.0, 0.0, 0.0]), 0.05, 0.1)
+    np.testing.assert_allclose(be.pos - start, [0.0025, -0.001, 0.0005])
+    still = FakePandaBackend()
+    still.send_twist(np.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), 0.05, 0.1)
+    np.testing.assert_array_equal(still.pos, start)
