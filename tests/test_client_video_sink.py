@@ -174,12 +174,89 @@ def test_sim_loop_keeps_ticking_while_the_encoder_is_blocked(tmp_path):
         try:
             res = ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
             assert res.steps == 20  # all ticks ran with the encoder stuck on the first frame
-            assert robot.video_stats["dropped"] >= 20 - 4
+            assert robot.videos().stats["dropped"] >= 20 - 4
         finally:
             gate.set()
     w = f.writers[0]
     assert w.closed == 1 and 1 <= len(w.frames) <= 5  # finished on close
-    assert robot.video_stats["encoded"] + robot.video_stats["dropped"] == 21
+    stats = robot.videos().stats
+    assert stats["encoded"] + stats["dropped"] == 21
+    assert w.frames[0].shape == (16, 16, 3)  # drawn from the state on the encoder thread
+
+
+def test_video_frames_are_drawn_on_the_encoder_thread_never_the_control_thread(tmp_path, monkeypatch):
+    """The control thread only copies the physics state; rendering (~17 ms at 256 px) is elsewhere."""
+    from csp_client.loop import ControlLoop, LoopConfig
+    from csp_client.robots.sim import SimRobot
+    from csp_sim import cameras
+    from tests.test_client_sim import _oracle
+
+    _gl_or_skip()
+    drawn_on: list[str] = []
+    real = cameras.CameraRenderer.render
+
+    def spy(self, data, camera):
+        drawn_on.append(threading.current_thread().name)
+        return real(self, data, camera)
+
+    monkeypatch.setattr(cameras.CameraRenderer, "render", spy)
+    tr, _ = _oracle("reach")
+    spec = tr.connect(5.0)
+    f = Factory(lambda: RecordingWriter())
+    robot = SimRobot(
+        "reach", control_hz=20.0, expose_state=True, video=tmp_path / "e_{episode}.mp4",
+        video_size=16, video_queue=100, video_writer=f,
+    )  # fmt: skip
+    with robot, tr:
+        ControlLoop(robot, tr, spec, LoopConfig(max_steps=10)).run_episode(0)
+    assert len(f.writers[0].frames) == 11  # the reset frame and one per tick, none dropped
+    assert drawn_on and set(drawn_on) == {"csp-video"}
+
+
+class RecordingWriter:
+    def __init__(self) -> None:
+        self.frames: list[np.ndarray] = []
+
+    def add(self, rgb):
+        self.frames.append(rgb)
+
+    def close(self):
+        pass
+
+    def abort(self):
+        pass
+
+
+def test_a_frame_drawn_from_a_state_copy_is_the_frame_of_the_live_data():
+    """What the encoder thread draws is what the sim shows at that tick (positions, gripper, objects)."""
+    import mujoco
+
+    from csp_sim.cameras import CameraRenderer, StateRenderer, render_state
+
+    _gl_or_skip()
+    env = sim_env.PandaEnv("reach", control_hz=20.0)
+    try:
+        env.reset(3)
+        for _ in range(5):
+            env.step(np.array([0.05, -0.03, 0.02, 0, 0, 0, 1.0]))
+        state = render_state(env.model, env.data)
+        live = mujoco.MjData(env.model)  # the same state, positions recomputed, as a reference
+        mujoco.mj_setState(env.model, live, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(env.model, live)
+        ref_cam, cam = CameraRenderer(env.model, 32), StateRenderer(env.model, 32, "agentview")
+        try:
+            want = ref_cam.render(live, "agentview")
+            got = cam.frame(state)
+            assert np.array_equal(got, want)
+            env.step(np.array([0.2, 0.0, 0.0, 0, 0, 0, -1.0]))  # the arm moved: another picture
+            assert not np.array_equal(cam.frame(render_state(env.model, env.data)), want)
+            with pytest.raises(ValueError, match="render state"):
+                cam.frame(state[:-1])
+        finally:
+            ref_cam.close()
+            cam.close()
+    finally:
+        env.close()
 
 
 def test_cli_json_summary_and_exit_code_survive_a_failing_encoder(tmp_path, monkeypatch, capsys, caplog):
@@ -199,4 +276,7 @@ def test_cli_json_summary_and_exit_code_survive_a_failing_encoder(tmp_path, monk
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["episodes"] == 2 and len(summary["per_episode"]) == 2
     assert summary["videos"] == []  # aborted files are not reported as written
+    video = summary["video"]  # what the encoder did, in the summary
+    assert video["failures"] == 2 and video["files"] == 0 and "No space left" in video["error"]
+    assert video["encoded"] == 2 * 2 and video["dropped"] == 0  # frames 1-2 of each episode
     assert sum("writing" in r.getMessage() for r in caplog.records) == 1

@@ -30,7 +30,7 @@ from .messages import PolicySpec
 from .options import ClientOptions, default_session_id
 from .recorder import EpisodeRecorder, RolloutWriter
 from .results import EpisodeResult, RunSummary, summarize
-from .robots.base import Robot
+from .robots.base import Robot, RobotVideos
 from .safety import SafetyConfig
 from .transports.factory import open_link
 from .transports.urls import parse_server_url
@@ -356,7 +356,7 @@ def _outcome(
     mailbox: Mailbox,
     results: list[EpisodeResult],
     record: Path | None,
-    videos: list[Path],
+    filmed: RobotVideos,
     rerun: Any = None,
     camera_stats: dict[str, Any] | None = None,
 ) -> RunOutcome:
@@ -368,6 +368,9 @@ def _outcome(
         cams["images"] = loop.encoder.summary() if loop.encoder is not None else None
     if rerun is not None:
         cams["rerun"] = rerun.log.summary()
+    if filmed.stats is not None:
+        cams["video"] = filmed.stats  # frames encoded and dropped, files, failures
+    videos = [v for v in filmed.paths if v.exists()]  # an aborted file is not reported
     summary = summarize(
         results,
         spec,
@@ -380,6 +383,8 @@ def _outcome(
         videos=[str(v) for v in videos],
         unverified_replies=stats.unverified,
         unmatched_replies=stats.unmatched,
+        expired_requests=stats.expired,
+        evicted_requests=stats.evicted,
         failovers=failovers(mailbox.link),
         **cams,
         per_episode=[r.as_dict() for r in results],
@@ -432,12 +437,10 @@ def run_client(
                 )
                 results, record = _run_episodes(opts, loop, _writer(opts, spec, loop), stop, on_episode)
                 cam_stats = None if rig is None else camera_summary(rig)  # as the run left them
-                videos = list(getattr(robot, "video_paths", []))
         finally:
             if rig is not None:
                 rig.close()
             if rerun is not None:
                 rerun.close()
-        # after the robot is closed: its videos are written then
-        videos = [v for v in videos if v.exists()]
-        return _outcome(opts, spec, loop, mailbox, results, record, videos, rerun, cam_stats)
+        # after the robot is closed: its videos are finished then
+        return _outcome(opts, spec, loop, mailbox, results, record, robot.videos(), rerun, cam_stats)

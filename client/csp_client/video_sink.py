@@ -1,11 +1,16 @@
 """Episode videos encoded on their own thread, so that filming never costs the control loop a tick.
 
 H.264 encoding of one 256 px frame takes tens of milliseconds on a shared core; done on the
-control thread it pushed loop work p99 from 12–18 ms to ~103 ms, past the 50 ms tick. The
-control thread only renders (MuJoCo's data must not be read while it is being stepped) and
-hands the frame to :meth:`VideoSink.put`, which never blocks: when the encoder is behind by
-``max_frames`` frames the new frame is dropped and counted. The encoder thread is started with
-:func:`csp_client.threads.start_thread` (off real-time priority, like every client thread).
+control thread it pushed loop work p99 from 12–18 ms to ~103 ms, past the 50 ms tick; and
+rendering the 256 px frame itself costs the sim ~17 ms. So the control thread hands
+:meth:`VideoSink.put` either a finished frame or, with a ``source_factory``, only what the
+frame is made from (the sim's physics state, a few hundred floats: MuJoCo's data must not be
+read while it is being stepped, so the state is copied, never the data shared); the encoder
+thread turns it into a frame with its own :class:`FrameSource` (its own MjData and GL
+context, made and used on that thread) and encodes it. ``put`` never blocks: when the encoder
+is behind by ``max_frames`` items the new one is dropped and counted. The encoder thread is
+started with :func:`csp_client.threads.start_thread` (off real-time priority, like every
+client thread).
 
 An optional sink never fails a run: an encoder error aborts that episode's file (no
 half-written video appears: :class:`csp_core.formats.video.VideoWriter` writes under a
@@ -29,7 +34,7 @@ import numpy as np
 
 from .threads import start_thread
 
-__all__ = ["DEFAULT_MAX_FRAMES", "FrameWriter", "VideoSink", "VideoStats"]
+__all__ = ["DEFAULT_MAX_FRAMES", "FrameSource", "FrameWriter", "VideoSink", "VideoStats"]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +50,14 @@ class FrameWriter(Protocol):
     def close(self) -> Path: ...
 
     def abort(self) -> None: ...
+
+
+class FrameSource(Protocol):
+    """Turns what :meth:`VideoSink.put` was given into an RGB frame, on the encoder thread."""
+
+    def frame(self, item: np.ndarray) -> np.ndarray: ...
+
+    def close(self) -> None: ...
 
 
 def _video_writer(path: Path, fps: float) -> FrameWriter:
@@ -84,6 +97,8 @@ class VideoSink:
         fps: frames per second of every file.
         max_frames: frames waiting for the encoder before new frames are dropped.
         writer_factory: ``(path, fps) -> FrameWriter`` (None: the H.264 ``VideoWriter``).
+        source_factory: ``() -> FrameSource``, called on the encoder thread before the first
+            item is turned into a frame (None: :meth:`put` is given finished frames).
         close_timeout_s: how long :meth:`close` waits for the encoder to finish the last file.
     """
 
@@ -93,6 +108,7 @@ class VideoSink:
         *,
         max_frames: int = DEFAULT_MAX_FRAMES,
         writer_factory: Callable[[Path, float], FrameWriter] | None = None,
+        source_factory: Callable[[], FrameSource] | None = None,
         close_timeout_s: float = 60.0,
     ) -> None:
         if max_frames < 1:
@@ -102,6 +118,8 @@ class VideoSink:
         self.close_timeout_s = float(close_timeout_s)
         self.stats = VideoStats()
         self._factory = writer_factory or _video_writer
+        self._source_factory = source_factory
+        self._source: FrameSource | None = None  # made on the encoder thread
         self._items: collections.deque[np.ndarray | _Open | None] = collections.deque()
         self._pending = 0  # frames in _items
         self._cond = threading.Condition()
@@ -115,7 +133,8 @@ class VideoSink:
         self._push(("open", Path(path)))
 
     def put(self, frame: np.ndarray) -> bool:
-        """Queue one RGB frame (copied); False when it was dropped because the encoder is behind."""
+        """Queue one RGB frame, or a frame source's input (copied); False when it was dropped
+        because the encoder is behind."""
         with self._cond:
             if self._closed or self._pending >= self.max_frames:
                 self.stats.dropped += 1
@@ -176,6 +195,21 @@ class VideoSink:
             self.stats.error = f"{path}: {exc}"
             log.warning("video: writing %s failed (%s); the run goes on without it", path, exc)
 
+    def _render(self, item: np.ndarray) -> np.ndarray:
+        if self._source_factory is None:
+            return item
+        if self._source is None:
+            self._source = self._source_factory()
+        return self._source.frame(item)
+
+    def _close_source(self) -> None:
+        if self._source is not None:
+            try:
+                self._source.close()
+            except Exception as exc:  # an optional sink never fails a run
+                log.warning("video: closing the frame renderer failed (%s)", exc)
+            self._source = None
+
     def _run(self) -> None:
         writer: FrameWriter | None = None
         path: Path | None = None
@@ -185,7 +219,7 @@ class VideoSink:
                 if writer is None:
                     continue  # no file open, or this episode's file failed
                 try:
-                    writer.add(item)
+                    writer.add(self._render(item))
                     self.stats.encoded += 1
                 except Exception as exc:
                     self._fail(path, exc)
@@ -203,6 +237,7 @@ class VideoSink:
                         writer.abort()
                 writer = None
             if item is None:
+                self._close_source()
                 return
             kind, path = item
             if kind == "open":

@@ -131,3 +131,45 @@ class CameraRenderer:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+#: What :class:`StateRenderer` is given: MuJoCo's integration state (``mj_getState``).
+RENDER_STATE = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def render_state(model: mujoco.MjModel, data: mujoco.MjData, out: np.ndarray | None = None) -> np.ndarray:
+    """The physics state a frame is drawn from (positions, velocities, mocap, time): a copy."""
+    size = mujoco.mj_stateSize(model, RENDER_STATE)
+    if out is None or out.shape != (size,):
+        out = np.empty(size, np.float64)
+    mujoco.mj_getState(model, data, out, RENDER_STATE)
+    return out
+
+
+class StateRenderer:
+    """Frames of one camera drawn from copies of the physics state, on the thread that calls it.
+
+    Why: a video frame rendered on the control thread costs the sim client ~17 ms per tick at
+    256 px. This renderer owns its own ``MjData`` (the model is only read, by both threads; the
+    sim never edits it after building) and its own GL context, both made on first use, so the
+    control thread only copies :func:`render_state` and an encoder thread draws the frame.
+    """
+
+    def __init__(self, model: mujoco.MjModel, size: int, camera: str) -> None:
+        if camera not in CAMERA_NAMES:
+            raise ValueError(f"unknown camera {camera!r}; valid: {list(CAMERA_NAMES)}")
+        self.model = model
+        self.camera = camera
+        self._data = mujoco.MjData(model)
+        self._cam = CameraRenderer(model, size)
+        self._size = mujoco.mj_stateSize(model, RENDER_STATE)
+
+    def frame(self, state: np.ndarray) -> np.ndarray:
+        if state.shape != (self._size,):
+            raise ValueError(f"a render state has {self._size} values, got shape {state.shape}")
+        mujoco.mj_setState(self.model, self._data, state, RENDER_STATE)
+        mujoco.mj_forward(self.model, self._data)  # positions of bodies, cameras and lights
+        return self._cam.render(self._data, self.camera)
+
+    def close(self) -> None:
+        self._cam.close()

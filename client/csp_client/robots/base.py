@@ -12,10 +12,11 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Robot", "RobotError", "RobotFault", "StepResult"]
+__all__ = ["Robot", "RobotError", "RobotFault", "RobotVideos", "StepResult"]
 
 
 class RobotError(RuntimeError):
@@ -45,6 +46,18 @@ class StepResult:
     #: The robot recovered from an error this tick (the arm restarted from rest): the loop
     #: drops its plan and waits for a chunk asked for after this tick.
     recovered: bool = False
+
+
+@dataclass(frozen=True)
+class RobotVideos:
+    """The episode videos a robot was asked to film: files named and what the encoder did.
+
+    ``stats`` is :meth:`csp_client.video_sink.VideoStats.as_dict` (frames encoded and dropped,
+    files, failures, the first error), None when the robot films nothing.
+    """
+
+    paths: tuple[Path, ...] = ()
+    stats: dict[str, object] | None = None
 
 
 class Robot(abc.ABC):
@@ -93,6 +106,10 @@ class Robot(abc.ABC):
 
     def clear_fault(self) -> None:  # noqa: B027 - optional hook
         """The explicit reset of a sticky fault (an operator's decision, never automatic)."""
+
+    def videos(self) -> RobotVideos:
+        """The episode videos of this run (read after :meth:`close`, when they are finished)."""
+        return RobotVideos()
 
     def end_episode(self, result: StepResult | None) -> None:  # noqa: B027 - optional hook
         """Called once after an episode (videos are finished here)."""

@@ -4,9 +4,10 @@ One ``apply`` = one ``env.step`` (one control period of physics). Camera frames 
 the observation when the policy asks for them (the client reads them through
 :class:`~csp_client.cameras.SimCameraSource`, the sim's renderer behind the camera
 interface). An MP4 of each episode can be written from any camera with
-:class:`csp_core.formats.video.VideoWriter` (H.264, ``yuv420p``: plays in browsers). Frames
-are rendered on the control thread right after the step, because MuJoCo's data must not be
-read while it is being stepped, and encoded on the encoder thread of a
+:class:`csp_core.formats.video.VideoWriter` (H.264, ``yuv420p``: plays in browsers). Right
+after the step the control thread copies only the physics state (MuJoCo's data must not be
+read while it is being stepped); the frame is drawn from that copy (its own MjData and GL
+context, :class:`csp_sim.cameras.StateRenderer`) and encoded on the encoder thread of a
 :class:`~csp_client.video_sink.VideoSink` (a bounded queue that drops frames rather than
 ever making a tick wait; an encoder failure warns once and the run goes on).
 ``expose_state=True`` adds the full sim state as ``_sim_state`` to observations, which only
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..video_sink import DEFAULT_MAX_FRAMES, FrameWriter, VideoSink
-from .base import Robot, StepResult
+from ..video_sink import DEFAULT_MAX_FRAMES, FrameSource, FrameWriter, VideoSink
+from .base import Robot, RobotVideos, StepResult
 
 __all__ = ["SimRobot"]
 
@@ -85,26 +86,28 @@ class SimRobot(Robot):
         self._obs: dict[str, np.ndarray] = {}
         self._video: VideoSink | None = None  # started on the first filmed episode
         self._filming = False  # an episode's file is open on the sink
-        self._renderer = None
+        self._state_buf: np.ndarray | None = None
         self.episode = -1
         self.video_paths: list[Path] = []
 
     # ------------------------------------------------------------------ video
-    def _frame(self) -> np.ndarray:
-        if self._renderer is None:
-            from csp_sim.cameras import CameraRenderer
+    def _frame_source(self) -> FrameSource:
+        """Called on the encoder thread: the renderer (its MjData, its GL context) lives there."""
+        from csp_sim.cameras import StateRenderer
 
-            self._renderer = CameraRenderer(self.env.model, self.video_size)
-        return self._renderer.render(self.env.data, self.video_camera)
+        return StateRenderer(self.env.model, self.video_size, self.video_camera)
 
     def _video_frame(self) -> None:
         if self._video is not None and self._filming:
-            self._video.put(self._frame())
+            from csp_sim.cameras import render_state
 
-    @property
-    def video_stats(self) -> dict[str, object] | None:
-        """Frames encoded and dropped, files and failures of the episode videos (None: no video)."""
-        return None if self._video is None else self._video.stats.as_dict()
+            self._state_buf = render_state(self.env.model, self.env.data, self._state_buf)
+            self._video.put(self._state_buf)  # copied by put; drawn and encoded off this thread
+
+    def videos(self) -> RobotVideos:
+        """The files asked for, and frames encoded and dropped, files and failures (None: no video)."""
+        stats = None if self._video is None else self._video.stats.as_dict()
+        return RobotVideos(tuple(self.video_paths), stats)
 
     # ------------------------------------------------------------- interface
     def reset(self, seed: int) -> dict[str, np.ndarray]:
@@ -114,7 +117,10 @@ class SimRobot(Robot):
             path = self.video_pattern.replace("{episode}", str(self.episode))
             if self._video is None:
                 self._video = VideoSink(
-                    self.control_hz, max_frames=self.video_queue, writer_factory=self._video_writer
+                    self.control_hz,
+                    max_frames=self.video_queue,
+                    writer_factory=self._video_writer,
+                    source_factory=self._frame_source,
                 )
             self._video.open(path)
             self._filming = True
@@ -156,7 +162,4 @@ class SimRobot(Robot):
         self.end_episode(None)
         if self._video is not None:
             self._video.close()  # finishes the last file; logs drops and failures once
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
         self.env.close()
