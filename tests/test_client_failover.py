@@ -142,6 +142,16 @@ def test_every_part_of_the_policy_shape_is_compared(what):
     assert policy_shape_change(first, other).startswith(named)
 
 
+def test_an_observation_change_is_named_field_by_field_old_then_new():
+    """The failover's log line is all the operator sees of a skipped server: it must say which
+    fields the run uses and which the other server wants (key, shape, dtype, in order)."""
+    other, _ = SHAPE_CHANGES["observation shape"]
+    old = [(f.key, f.shape, f.dtype) for f in BASE.observation]
+    new = [(f.key, f.shape, f.dtype) for f in other.observation]
+    assert ("object", (4,), "float32") in new and old != new
+    assert policy_shape_change(BASE, other) == f"observation {old} -> {new}"
+
+
 def test_what_is_not_the_policy_shape_may_differ():
     new = dataclasses.replace(BASE, model_version="v2", instructions=("pick",), max_batch=4, method="other")
     assert same_policy_shape(BASE, new) and policy_shape_change(BASE, new) == ""

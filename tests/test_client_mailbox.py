@@ -136,3 +136,58 @@ def test_what_is_queued_is_what_the_link_is_given_and_a_newer_observation_replac
         (req,) = link.sent
         assert req.ticket == second and req.obs is OBS and req.instruction == "pick"
         assert req.coarse_first is True and req.images is images
+
+
+def test_a_request_without_options_asks_for_no_prompt_and_one_final_chunk():
+    """The defaults reach the link: no instruction (the server's own prompt, not a made-up one)
+    and no COARSE-first reply (two replies per request only when the loop asks for them)."""
+    link = RecordingLink()
+    with Mailbox(link) as mb:
+        mb.connect(1.0)
+        ticket = mb.request(OBS, 7)
+        for _ in range(200):
+            if link.sent:
+                break
+            time.sleep(0.01)
+        (req,) = link.sent
+    assert req.ticket == ticket and req.instruction == "" and req.coarse_first is False and req.images is None
+
+
+def test_every_request_is_sent_replaced_or_waiting_in_the_slot(clock):
+    """The summary's accounting: while nothing can be sent, each new observation replaces the
+    one waiting, so of n requests n - 1 were replaced unsent and one waits."""
+    mb = Mailbox(SilentLink())
+    for tick in range(5):
+        mb.request(OBS, tick)
+    assert mb.stats.requests == 5 and mb.stats.replaced_unsent == 4 and mb.stats.sent == 0
+    assert mb._slot is not None and mb._slot.ticket.tick == 4
+
+
+def test_each_reply_is_stamped_with_its_arrival_and_every_error_is_counted_and_passed_on(clock):
+    """The latency the scheduler's threshold learns from is arrival minus send time, both on the
+    mailbox's clock; errors (trusted, untrusted, or for a request no longer pending) are all
+    passed on to the loop, which reports them, and all counted."""
+    mb = Mailbox(SilentLink())
+    t = mb.request(OBS, 0)
+    clock.now += 0.25
+    mb.deliver(chunk(t.request_id, Stage.COARSE))
+    clock.now += 0.5
+    mb.deliver(ReplyError("INTERNAL", "forged", t.request_id, trusted=False))
+    mb.deliver(ReplyError("INVALID_ARGUMENT", "bad obs", t.request_id))
+    mb.deliver(ReplyError("INVALID_ARGUMENT", "late", t.request_id))  # no longer pending
+    coarse, *errors = replies(mb)
+    assert coarse.ticket == t and coarse.received_at == 1000.25 and coarse.latency_s == 0.25
+    assert [e.message for e in errors] == ["forged", "bad obs", "late"]
+    assert all(e.received_at == 1000.75 for e in errors)
+    assert mb.stats.errors == 3 and mb.stats.chunks == 1 and mb.stats.unmatched == 0
+
+
+def test_a_refused_chunk_is_logged_naming_its_request(clock, caplog):
+    """The operator's one clue to a replay: the log line names the request id it claimed."""
+    mb = Mailbox(SilentLink())
+    with caplog.at_level("WARNING", logger="csp_client.mailbox"):
+        mb.deliver(chunk(123456789))
+    assert mb.poll() is None and mb.stats.unmatched == 1
+    assert [r.getMessage() for r in caplog.records] == [
+        "refused a chunk for request 123456789, which is not pending (a replay?)"
+    ]
