@@ -1,7 +1,7 @@
 """Issue 22's figures: a wall, Ctrl-C while homing, and the loop period with two cameras.
 
 Runs the client's real-arm code (whichever ``csp_client`` is first on the path) against the
-strict fakes of ``tests/test_client_panda_fakes.py`` of this checkout, so the code before a
+strict fakes of ``tests/support/franka_fakes.py`` of this checkout, so the code before a
 change can be measured against the same fakes: put the old tree first on ``PYTHONPATH``::
 
     git worktree add /tmp/before <rev>
@@ -48,7 +48,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the fakes of this checkout
 
-from test_client_panda_fakes import (  # noqa: E402
+from support.franka_fakes import (  # noqa: E402
     FakePanda,
     ManualClock,
     can_be_realtime,
@@ -235,7 +235,7 @@ def _video(path: Path, size: tuple[int, int] = (640, 480), fps: float = 30.0) ->
 
 
 def loop_period(kind: str, video: Path, ticks: int = 200) -> dict[str, Any]:
-    from test_client_panda_loop import _served, arm_spec, patched
+    from support.panda_harness import arm_spec, patched, served
 
     from csp_client.loop import LoopConfig
     from csp_client.messages import ObservationField
@@ -270,7 +270,7 @@ def loop_period(kind: str, video: Path, ticks: int = 200) -> dict[str, Any]:
         loop=LoopConfig(max_steps=ticks),
     )
     with restore_policy(), patched(make_backend=make):
-        out = run_client(opts, **_served(still, spec))
+        out = run_client(opts, **served(still, spec))
     periods = 1000.0 * DT + out.results[0].period_error_ms
     return {"p50_ms": float(np.percentile(periods, 50)), "p99_ms": float(np.percentile(periods, 99))}
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from support.panda_harness import arm_spec, fake_backend_factory, patched, served
 from test_client_panda_contact import FAR_HOME, push_policy
-from test_client_panda_loop import _served, arm_spec, fake_backend_factory, patched
 
 from csp_client import cli
 from csp_client.runner import run_client
@@ -42,8 +42,8 @@ def _announce(kind: str, made: list) -> None:
 def main() -> int:
     kind, out = sys.argv[1], Path(sys.argv[2])
     made: list = []
-    served = _served(push_policy, arm_spec())
-    cli.run_client = lambda opts, **kw: run_client(opts, **kw, **served)
+    link_kw = served(push_policy, arm_spec())
+    cli.run_client = lambda opts, **kw: run_client(opts, **kw, **link_kw)
     threading.Thread(target=_announce, args=(kind, made), daemon=True).start()
     home = ",".join(str(v) for v in FAR_HOME)
     argv = ["--robot", "panda", "--server", "fake://", "--panda-backend", kind, "--episodes", "2",

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_client_panda_fakes import (
+from support.franka_fakes import (
     FakeFrankyGripper,
     ManualClock,
     franky,
@@ -287,7 +287,7 @@ def test_panda_py_nullspace_filter_and_dynamics_factor():
 
 def test_panda_py_old_default_nullspace_would_pull_to_panda_py_start():
     """Why the null space is passed: the binding's default is panda-py's start pose."""
-    from test_client_panda_fakes import RecordingCartesianImpedance, panda_py
+    from support.franka_fakes import RecordingCartesianImpedance, panda_py
 
     c = RecordingCartesianImpedance()
     c.set_control(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))

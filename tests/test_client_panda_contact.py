@@ -1,6 +1,6 @@
 """The real arm meets the world (issue 22): a wall, a user stop, Ctrl-C while homing, a bad start.
 
-Each test runs the real backends against the fakes of ``test_client_panda_fakes`` (a wall
+Each test runs the real backends against the fakes of ``support.franka_fakes`` (a wall
 the hand pushes into, raising libfranka's ``cartesian_reflex`` above the force threshold; a
 user stop that refuses motions while held and takes them again once released), either
 tick by tick on a :class:`ManualClock` or as whole ``csp-client`` runs on the real clock.
@@ -15,8 +15,7 @@ import threading
 
 import numpy as np
 import pytest
-from test_client_panda_backends import franky_setup, panda_py_setup
-from test_client_panda_fakes import (
+from support.franka_fakes import (
     FakePanda,
     ManualClock,
     franky,
@@ -24,7 +23,8 @@ from test_client_panda_fakes import (
     panda_py_parts,
     require,
 )
-from test_client_panda_loop import _served, arm_spec, fake_backend_factory, patched
+from support.panda_harness import arm_spec, fake_backend_factory, patched, served
+from test_client_panda_backends import franky_setup, panda_py_setup
 
 from csp_client.loop import LoopConfig
 from csp_client.robots.base import RobotError, RobotFault
@@ -122,8 +122,8 @@ def test_a_run_pushed_into_a_wall_ends_with_the_fault_in_the_summary_json_and_re
     wall_x = wall_ahead(kind)
     made: list = []
     record = tmp_path / "run.hdf5"
-    served = _served(push_policy, arm_spec())
-    monkeypatch.setattr(cli, "run_client", lambda opts, **kw: run_client(opts, **kw, **served))
+    link_kw = served(push_policy, arm_spec())
+    monkeypatch.setattr(cli, "run_client", lambda opts, **kw: run_client(opts, **kw, **link_kw))
     argv = ["--robot", "panda", "--server", "fake://", "--panda-backend", kind, "--episodes", "3",
             "--max-steps", "200", "--record", str(record), "--json", "--collision-force", "10"]  # fmt: skip
     with patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0, wall_x=wall_x)):
@@ -256,7 +256,7 @@ def test_a_stop_while_homing_interrupts_the_run_before_any_request(kind):
     watcher = threading.Thread(target=ctrl_c_while_homing, daemon=True)
     with patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0)):
         watcher.start()
-        out = run_client(opts, stop=stop, **_served(push_policy, arm_spec()))
+        out = run_client(opts, stop=stop, **served(push_policy, arm_spec()))
     watcher.join()
     assert len(out.results) == 1 and out.results[0].interrupted and out.results[0].requests == 0
     fake = made[0].robot if kind == "franky" else made[0].panda
@@ -272,7 +272,7 @@ def test_a_start_pose_outside_the_workspace_is_refused_before_any_motion(start):
     opts = ClientOptions(robot="panda", server="fake://", panda_backend="franky", panda_host="10.0.0.2",
                          episodes=1, loop=LoopConfig(max_steps=40))  # fmt: skip
     with patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0, start=start)):
-        out = run_client(opts, **_served(push_policy, arm_spec()))
+        out = run_client(opts, **served(push_policy, arm_spec()))
     res = out.results[0]
     assert "outside the workspace box" in (res.error or "") and res.steps == 0 and res.requests == 0
     assert not any(isinstance(m, franky.CartesianVelocityMotion) for m, _ in made[0].robot.motions)

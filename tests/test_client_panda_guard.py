@@ -14,9 +14,9 @@ import json
 
 import numpy as np
 import pytest
+from support.franka_fakes import ManualClock, franky_parts, panda_py_parts
+from support.panda_harness import arm_spec, fake_backend_factory, patched, served
 from test_client_panda_contact import _motions, push_policy, wall_ahead
-from test_client_panda_fakes import ManualClock, franky_parts, panda_py_parts
-from test_client_panda_loop import _served, arm_spec, fake_backend_factory, patched
 
 from csp_client.robots.base import RobotFault
 from csp_client.robots.panda import FrankyBackend, PandaPyBackend, PandaRobot
@@ -195,8 +195,8 @@ def test_a_run_at_the_default_thresholds_ends_with_the_guard_fault_everywhere(tm
     with ``--contact-guard-ticks 0`` the same run presses on to its last step (the flag is wired)."""
     from csp_client import cli
 
-    served = _served(push_policy, arm_spec())
-    monkeypatch.setattr(cli, "run_client", lambda opts, **kw: run_client(opts, **kw, **served))
+    link_kw = served(push_policy, arm_spec())
+    monkeypatch.setattr(cli, "run_client", lambda opts, **kw: run_client(opts, **kw, **link_kw))
     for ticks, record in (("5", tmp_path / "on.hdf5"), ("0", tmp_path / "off.hdf5")):
         argv = ["--robot", "panda", "--server", "fake://", "--panda-backend", "panda_py", "--episodes", "2",
                 "--max-steps", "120", "--record", str(record), "--json",
@@ -229,7 +229,7 @@ def test_a_dry_run_on_the_fake_backend_moves_freely_and_never_faults():
 
     opts = ClientOptions(robot="panda", server="fake://", panda_backend="fake", episodes=1,
                          loop=LoopConfig(max_steps=60))  # fmt: skip
-    res = run_client(opts, **_served(push_policy, arm_spec())).results[0]
+    res = run_client(opts, **served(push_policy, arm_spec())).results[0]
     assert res.fault is None and res.error is None and res.steps == 60
 
 

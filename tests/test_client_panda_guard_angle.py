@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support.franka_fakes import ManualClock
 from test_client_panda_contact import _motions, wall_ahead
-from test_client_panda_fakes import ManualClock
 from test_client_panda_guard import BOUND_TICKS, DT, _robot
 
 from csp_client.robots.base import RobotFault

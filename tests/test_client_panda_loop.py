@@ -2,7 +2,7 @@
 
 ``run_client`` builds the robot exactly as ``csp-client --robot panda --home ...`` does, with
 only ``make_backend`` swapped for one whose backend talks to the fakes of
-``test_client_panda_fakes`` on the real clock (gripper moves and 0.1 s width reads included).
+``support.franka_fakes`` on the real clock (:mod:`support.panda_harness`).
 
 Run as a script it prints the figures of issue 14 (add ``--before REV`` to measure the
 robot module as it was at git revision REV against the same fakes)::
@@ -15,24 +15,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import inspect
 import json
 import math
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script: the fakes beside it
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # run as a script: support/ beside it
 
-from test_client_panda_fakes import (
+from support.franka_fakes import (
     FakeFrankyGripper,
     FakeFrankyRobot,
     FakeLibfrankaGripper,
@@ -46,95 +44,13 @@ from test_client_panda_fakes import (
     panda_py,
     panda_py_parts,
 )
+from support.panda_harness import HOME, HZ, arm_spec, circle_policy, fake_backend_factory, patched, served
 
-import csp_client.robots.panda as panda_pkg
 from csp_client.loop import LoopConfig
-from csp_client.policies import fake_spec
 from csp_client.robots.panda import FrankyBackend, PandaPyBackend, PandaRobot
 from csp_client.runner import ClientOptions, run_client
 
-HZ = 20.0
-CHUNK = 16
-HOME = (0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.785)
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def circle_policy(obs: Any, tick: int, instruction: str = "") -> np.ndarray:
-    """4 cm/s circles (period 2 s), the gripper closing and opening every second."""
-    k = np.arange(CHUNK) + tick
-    out = np.zeros((CHUNK, 7))
-    phase = 2 * np.pi * k / (2.0 * HZ)
-    out[:, 0], out[:, 1] = 0.04 * np.cos(phase), 0.04 * np.sin(phase)
-    out[:, 6] = np.where((k // round(HZ)) % 2 == 0, -1.0, 1.0)
-    return out
-
-
-def arm_spec() -> Any:
-    """The fake spec without the mock robot's ``object`` key: what a real arm observes."""
-    spec = fake_spec(CHUNK, HZ)
-    keep = tuple(
-        f for f in spec.observation if "object" not in (getattr(f, "key", None), getattr(f, "name", None))
-    )
-    return dataclasses.replace(spec, observation=keep, coarse_available=False)
-
-
-def _served(policy: Callable[..., np.ndarray], spec: Any) -> dict[str, Any]:
-    """``run_client``'s in-process policy argument (``link=`` since the client's link rework)."""
-    try:
-        from csp_client.transports.inprocess import InProcessLink as served
-    except ImportError:  # the transport API before issue 8's link rework
-        from csp_client.transports.inprocess import InProcessTransport as served
-    key = "link" if "link" in inspect.signature(run_client).parameters else "transport"
-    return {key: served(policy, spec)}
-
-
-def fake_backend_factory(
-    made: list[Any], *, time_scale: float = 0.25, read_s: float = 0.1, **fake_kw: Any
-) -> Callable[..., Any]:
-    """A ``make_backend`` whose backends drive the fakes on the real clock (``fake_kw``: the
-    fake arm's own options, a wall, real-time priority)."""
-
-    def make(
-        kind: str,
-        host: str,
-        *,
-        dynamics_factor: float = 0.1,
-        collision: Any = None,
-        allow_no_realtime: bool = False,
-    ) -> Any:
-        if kind == "franky":
-            be = FrankyBackend(
-                host,
-                dynamics_factor=dynamics_factor,
-                collision=collision,
-                **franky_parts(None, time_scale=time_scale, read_s=read_s, **fake_kw),
-            )
-        elif kind == "panda_py":
-            be = PandaPyBackend(
-                host,
-                dynamics_factor=dynamics_factor,
-                collision=collision,
-                require_realtime=not allow_no_realtime,
-                **panda_py_parts(None, time_scale=time_scale, read_s=read_s, **fake_kw),
-            )
-        else:
-            raise ValueError(kind)
-        made.append(be)
-        return be
-
-    return make
-
-
-@contextmanager
-def patched(**names: Any) -> Iterator[None]:
-    old = {n: getattr(panda_pkg, n) for n in names}
-    for n, v in names.items():
-        setattr(panda_pkg, n, v)
-    try:
-        yield
-    finally:
-        for n, v in old.items():
-            setattr(panda_pkg, n, v)
 
 
 @dataclasses.dataclass
@@ -180,7 +96,7 @@ def run_episodes(
     error = None
     with patched(make_backend=factory(made)):
         try:
-            run_client(opts, on_episode=lambda i, res: done.append(res), **_served(circle_policy, arm_spec()))
+            run_client(opts, on_episode=lambda i, res: done.append(res), **served(circle_policy, arm_spec()))
         except Exception as exc:
             error = f"{type(exc).__name__}: {exc}"
     errs = [r.period_error_ms for r in done]

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_client_panda_fakes import can_be_realtime, marker_policy, restore_policy
-from test_client_panda_loop import _served, arm_spec, fake_backend_factory, patched
+from support.franka_fakes import can_be_realtime, marker_policy, restore_policy
+from support.panda_harness import arm_spec, fake_backend_factory, patched, served
 
 from csp_client.loop import LoopConfig
 from csp_client.messages import ObservationField
@@ -136,7 +136,7 @@ def test_in_a_run_only_the_thread_that_created_the_robot_is_realtime(kind, marke
         restore_policy(),
         patched(make_backend=fake_backend_factory(made, time_scale=0.0, read_s=0.0, realtime=True)),
     ):
-        out = run_client(opts, on_episode=on_episode, **_served(still_policy, camera_spec()))
+        out = run_client(opts, on_episode=on_episode, **served(still_policy, camera_spec()))
     assert out.results[0].steps == 30 and out.results[0].error is None
     assert seen["main"] == marker  # the fake did what libfranka does (or its stand-in)
     names = seen["python names"]

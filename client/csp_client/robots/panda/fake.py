@@ -3,7 +3,7 @@
 It needs neither franky nor panda-python, records every call, and integrates the last twist
 when told to (:meth:`FakePandaBackend.advance`). It does not model either library's rules;
 the tests that check those run the real backends against fakes of only the objects that
-need an arm (``tests/test_client_panda_fakes.py``). Its errors carry libfranka's messages
+need an arm (``tests/support/franka_fakes.py``). Its errors carry libfranka's messages
 (a reflex by default, ``communication_constraints_violation`` with ``error=``), so
 :class:`~.robot.PandaRobot` reads them as it reads the real ones.
 """
