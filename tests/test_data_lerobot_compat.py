@@ -1,26 +1,61 @@
 """What we write loads with LeRobot's own ``LeRobotDataset`` v3.0 code, unchanged.
 
-lerobot itself is not a dependency (it needs torch, torchvision and torchcodec); this test
-runs where it is installed and is skipped elsewhere. Checked with lerobot 0.4.4 (the last
-release for Python 3.11; 0.5+ need 3.12). Video frames are decoded by LeRobot's
+lerobot is no dependency of the project (it needs torch, torchvision and its own pins), so
+``make test`` runs this file in an environment of its own, ``.venv-lerobot`` (``make
+test-lerobot``, pins in ``constraints/lerobot.txt``); elsewhere it is skipped, with the reason
+the Makefile recorded when lerobot could not be had at all. Checked with lerobot 0.4.4 (the
+last release for Python 3.11; 0.5+ need 3.12). Video frames are decoded by LeRobot's
 ``decode_video_frames`` when its backend (torchcodec, or torchvision's pyav reader) works;
 otherwise by the pyav decoder of lerobot's current ``video_utils.py`` (seek to the keyframe,
 decode forward, 1e-4 s tolerance), copied below.
+
+torchvision: the index has it only as CUDA builds, whose compiled ops (``_C.so``) need
+``libtorch_cuda``; with the CPU torch they do not load, which torchvision tolerates except for
+two fake-kernel registrations (``nms``, ``qnms``) that it does unguarded at import.
+``_torchvision_without_its_ops`` declares those two schemas first, so the real torchvision
+Python code imports; LeRobot's loader uses its transforms, never those ops.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 from support.demo_data import write_hdf5
+from support.extras import missing
 
 from csp_core.formats.convert import hdf5_to_lerobot
 
-lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
-torch = pytest.importorskip("torch")
+
+def _torchvision_without_its_ops(torch_module) -> None:
+    """Let torchvision import when its compiled ops cannot load (a CUDA build beside the CPU torch)."""
+    spec = importlib.util.find_spec("torchvision")
+    if spec is None or spec.origin is None:
+        return
+    lib = next(Path(spec.origin).parent.glob("_C*.so"), None)
+    try:
+        if lib is not None:
+            torch_module.ops.load_library(str(lib))  # what torchvision.extension does first
+            return
+    except (ImportError, OSError):  # as torchvision.extension catches it
+        pass
+    for op in ("nms", "qnms"):  # the two schemas torchvision's _meta_registrations needs
+        torch_module.library.define(
+            f"torchvision::{op}", "(Tensor dets, Tensor scores, float iou_threshold) -> Tensor"
+        )
+
+
+try:
+    import torch
+
+    _torchvision_without_its_ops(torch)
+    from lerobot.datasets import lerobot_dataset
+except ImportError:
+    missing("lerobot", "lerobot 0.4.4 (with torch and torchvision)")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 
@@ -94,3 +129,43 @@ def test_lerobot_delta_timestamps(dataset, monkeypatch):
     item = ds[10]
     assert item["action"].shape == (8, 7)
     assert item["action_is_pad"].tolist() == [False, False] + [True] * 6
+
+
+@pytest.mark.parametrize("fps", [10, 30])
+def test_a_dataset_lerobot_writes_is_read_at_its_rate(tmp_path, fps):
+    """The other way: LeRobot's own writer (``create`` / ``add_frame`` / ``save_episode``, its
+    default AV1 video) at 10 and 30 Hz; our reader and the training set take its rate, and
+    every camera frame comes from the time ``frame_index / fps`` of its episode."""
+    from csp_core.formats.convert import open_dataset
+    from csp_training.data import load_demos
+
+    size, lengths = 64, (5, 7)  # SVT-AV1 (LeRobot's default codec) refuses much smaller frames
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "z"]},
+        "action": {"dtype": "float32", "shape": (7,), "names": None},
+        "observation.images.front": {
+            "dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"],
+        },
+    }  # fmt: skip
+    ds = lerobot_dataset.LeRobotDataset.create(
+        "local/foreign", fps=fps, root=tmp_path / "ds", features=feats, robot_type="so100", use_videos=True
+    )
+    for ep, t in enumerate(lengths):
+        for i in range(t):
+            ds.add_frame(
+                {
+                    "observation.state": np.full(3, i, np.float32),
+                    "action": np.full(7, i / 10, np.float32),
+                    "observation.images.front": np.full((size, size, 3), 40 + 100 * ep + 8 * i, np.uint8),
+                    "task": "pick up the cube",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    with open_dataset(tmp_path / "ds") as f:
+        assert f.env_args["control_hz"] == fps and f.instruction == "pick up the cube"
+        for ep, t in enumerate(lengths):
+            frames = f.load(f"demo_{ep}").obs["front_image"]
+            levels = frames.reshape(t, -1).mean(axis=1)
+            assert np.allclose(levels, [40 + 100 * ep + 8 * i for i in range(t)], atol=3.0), levels
+    assert load_demos([tmp_path / "ds"], ["state", "front_image"], chunk=4).control_hz == fps

@@ -384,6 +384,23 @@ def _tasks_table(tasks: Sequence[str]) -> pa.Table:
     return pa.table({"task_index": list(range(len(tasks))), "task": list(tasks)}, schema=schema)
 
 
+def _pandas_index_column(t: pa.Table) -> str | None:
+    """The column holding a pandas table's one index, as ``DataFrame.to_parquet`` stores it.
+
+    LeRobot's own writer (``save_episode_tasks``) indexes its tasks table by the task strings
+    without naming the index, so pandas stores them as ``__index_level_0__``, named in the
+    schema's ``pandas`` metadata; ``pandas.read_parquet`` restores it as the index either way.
+    """
+    try:
+        meta = json.loads((t.schema.metadata or {}).get(b"pandas", b"{}"))
+    except (ValueError, UnicodeDecodeError):
+        return None
+    cols = meta.get("index_columns") if isinstance(meta, dict) else None
+    if isinstance(cols, list) and len(cols) == 1 and isinstance(cols[0], str) and cols[0] in t.column_names:
+        return cols[0]
+    return None
+
+
 # ---------------------------------------------------------------------------------------------
 # writer
 # ---------------------------------------------------------------------------------------------
@@ -827,11 +844,12 @@ class LeRobotDataset:
     def _load_tasks(self) -> list[str]:
         path = self._inside(TASKS_PATH, "meta/tasks.parquet")
         t = self._read_parquet(path)
-        for col in ("task_index", "task"):
+        text_col = "task" if "task" in t.column_names else _pandas_index_column(t)
+        for col in ("task_index", text_col or "task"):
             if col not in t.column_names:
                 raise LeRobotFormatError(f"{path}: missing column {col!r}")
         idx = t.column("task_index").to_pylist()
-        text = t.column("task").to_pylist()
+        text = t.column(text_col).to_pylist()
         out = [""] * len(idx)
         for i, s in zip(idx, text, strict=True):
             if not isinstance(i, int) or not 0 <= i < len(idx):
