@@ -91,7 +91,8 @@ def vision_runs(tmp_path_factory):
 
 def test_training_from_pixels_reports_throughput_and_data_wait(vision_runs):
     for res, _ in vision_runs.values():
-        assert res.samples_per_s > 0 and 0.0 <= res.data_wait_share <= 1.0
+        # the share's value is checked against a controlled clock in test_train_wait_share.py
+        assert res.samples_per_s > 0 and res.data_wait_share is not None
         assert "object" not in res.obs_keys
     log = [json.loads(x) for x in (vision_runs["csp"][1] / "train_log.jsonl").read_text().splitlines()]
     assert any("data_wait_share" in r for r in log)
