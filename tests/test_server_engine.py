@@ -8,9 +8,10 @@ import pytest
 from support import FixtureConfig, build_bundle
 
 from csp_core.bundle import read_manifest
-from csp_core.contract import InstructionError, InstructionTable
+from csp_core.contract import InstructionError, InstructionTable, Stage
 from csp_core.onnx_backend import resolve_providers
 from csp_core.onnx_sessions import open_session
+from csp_core.runtime import ChunkDecoder
 from csp_server.engine import EngineConfig, InferRequest, PolicyEngine
 from csp_server.errors import ServeError
 
@@ -60,13 +61,13 @@ def test_staged_coarse_and_final_match_the_fused_graph_and_decode(bundle):
         return fused, coarse, final
 
     fused, coarse, final = run_engine(bundle, body)
-    assert fused.stage == final.stage == "FINAL" and coarse.stage == "COARSE"
+    assert fused.stage is final.stage is Stage.FINAL and coarse.stage is Stage.COARSE
     np.testing.assert_allclose(final.actions, fused.actions, atol=1e-5)
-    # the coarse chunk is exactly Manifest.decode(coeff_low, None, gripper) of the low stage
+    # the coarse chunk is exactly the decoder's (coeff_low, None, gripper) of the low stage
     feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
     low = open_session(bundle / "low.onnx", shared_pool=False)
     coeff_low, gripper = low.run(None, feeds)
-    np.testing.assert_allclose(coarse.actions, m.decode(coeff_low, None, gripper)[0], atol=1e-5)
+    np.testing.assert_allclose(coarse.actions, ChunkDecoder(m).decode(coeff_low, None, gripper)[0], atol=1e-5)
     assert not np.allclose(coarse.actions, final.actions)
     assert coarse.total_ms <= final.total_ms
 
@@ -124,7 +125,7 @@ def test_fused_only_bundle_serves_final_chunks_even_when_coarse_is_asked(tmp_pat
         assert req.coarse is None
         return await req.final
 
-    assert run_engine(tmp_path, body).stage == "FINAL"
+    assert run_engine(tmp_path, body).stage is Stage.FINAL
 
 
 def test_language_table_and_sessions(bundle):
@@ -259,3 +260,113 @@ def test_one_non_finite_element_refuses_that_request_only(bundle):
     assert len(refused) >= round(sum(1 / (r.batch_size - 1) for r in served))
     assert all(np.isfinite(r.actions).all() for r in served)
     assert f"csp_nonfinite_chunks_total {3.0 + len(refused)}" in metrics
+
+
+def _graph_outputs(path, feeds):
+    """Every output of one bundle graph, by name, run on its own (not through the engine)."""
+    session = open_session(path, shared_pool=False)
+    return dict(zip((o.name for o in session.get_outputs()), session.run(None, feeds), strict=True))
+
+
+def test_chunks_carry_their_own_coefficients_and_timings(bundle):
+    """Issue 24: what a chunk says besides its actions. Its coefficients (sent to a client that
+    asks for them, and recorded) are the graphs' own for this observation, on the fused and the
+    staged path; its times count from the request's arrival (a transport sets it when the bytes
+    came in, before decoding): a request that arrived an hour ago reports an hour of queueing,
+    not a few milliseconds, and queue <= queue + compute <= total <= what the caller waited."""
+    m = read_manifest(bundle)
+    obs = observation(np.random.default_rng(6), m)
+    lang = np.load(bundle / "language.npy")[0]
+    feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
+    fused = _graph_outputs(bundle / "policy.onnx", feeds)
+    low = _graph_outputs(bundle / "low.onnx", feeds)
+    high = _graph_outputs(bundle / "high.onnx", feeds | {"coeff_low": low["coeff_low"]})
+    ago_ms = 3600e3
+
+    async def body(eng):
+        t0 = time.perf_counter()
+        plain = await eng.infer(InferRequest(obs, lang, arrival=t0 - ago_ms / 1000.0))
+        waited = [(time.perf_counter() - t0) * 1000.0]
+        t0 = time.perf_counter()
+        req = eng.submit(InferRequest(obs, lang, want_coarse=True, arrival=t0 - ago_ms / 1000.0))
+        coarse = await req.coarse
+        final = await req.final
+        waited.append((time.perf_counter() - t0) * 1000.0)
+        return plain, coarse, final, waited
+
+    plain, coarse, final, waited = run_engine(bundle, body)
+    np.testing.assert_allclose(plain.coeff_low, fused["coeff_low"][0], atol=1e-5)
+    np.testing.assert_allclose(plain.coeff_high, fused["coeff_high"][0], atol=1e-5)
+    np.testing.assert_allclose(coarse.coeff_low, low["coeff_low"][0], atol=1e-5)
+    assert coarse.coeff_high is None  # the coarse chunk has no high band yet
+    np.testing.assert_allclose(final.coeff_low, low["coeff_low"][0], atol=1e-5)
+    np.testing.assert_allclose(final.coeff_high, high["coeff_high"][0], atol=1e-5)
+    for chunk, wait_ms in ((plain, waited[0]), (coarse, waited[1]), (final, waited[1])):
+        assert ago_ms <= chunk.queue_ms <= chunk.total_ms <= ago_ms + wait_ms, chunk
+        assert 0.0 < chunk.infer_ms <= chunk.total_ms - chunk.queue_ms + 1e-6, chunk
+        assert chunk.batch_size == 1 and chunk.model_version is None  # a local backend has no version
+    assert coarse.queue_ms == final.queue_ms  # one batch, one start
+    assert coarse.infer_ms < final.infer_ms  # the low stage alone, then both stages
+
+
+def test_a_non_finite_chunk_is_refused_on_the_actions_field_and_counted_once(bundle):
+    """The refusal a client gets names the field that went wrong (``actions``, not the request's
+    observation), and the counter counts refused chunks: a request that did not ask for the
+    coarse chunk is counted for its final chunk only, even when its coarse stage was poisoned
+    too and another request of the batch took the coarse chunk."""
+    m = read_manifest(bundle)
+    rng = np.random.default_rng(8)
+    table = np.load(bundle / "language.npy")
+    observations = [observation(rng, m) for _ in range(2)]
+
+    async def body(eng):
+        original = eng.runtime.run_low
+        poisoned_requests = []
+
+        def poisoned(feeds):
+            coeff_low, gripper = original(feeds)
+            coeff_low[0, -1, -1] = np.nan  # the batch's first request: coarse and final chunks
+            poisoned_requests.append(len(coeff_low))
+            return coeff_low, gripper
+
+        eng.runtime.run_low = poisoned
+        for i in range(2):  # two sessions active: the batcher waits for the second request
+            eng.sessions.touch(f"s{i}", m.instructions[0], 0)
+        quiet = eng.submit(InferRequest(observations[0], table[0]))  # no coarse chunk wanted
+        eager = eng.submit(InferRequest(observations[1], table[0], want_coarse=True))
+        with pytest.raises(ServeError, match="not finite") as info:
+            await quiet.final
+        return info.value, await eager.coarse, await eager.final, poisoned_requests, eng.metrics.render()
+
+    err, coarse, final, batches, metrics = run_engine(bundle, body, max_batch=8, max_wait_ms=2000)
+    assert batches == [2]  # one staged batch of both requests
+    assert (err.code, err.field) == ("OUT_OF_RANGE", "actions")
+    assert np.isfinite(coarse.actions).all() and np.isfinite(final.actions).all()
+    assert coarse.batch_size == final.batch_size == 2
+    assert "csp_nonfinite_chunks_total 1.0" in metrics.decode()
+
+
+def test_a_policy_without_coefficients_is_served_with_chunks_that_carry_none(tmp_path):
+    """A baseline that is not spectral exports a fused graph with ``actions`` only (csp-train's
+    export): its chunks are served, with no coefficients, rather than failing on the missing
+    ones (a client that asks for coefficients gets none, as documented)."""
+    import onnx
+
+    build_bundle(tmp_path, FixtureConfig(graphs=("fused",), hidden=16))
+    model = onnx.load(tmp_path / "policy.onnx")
+    actions_only = [o for o in model.graph.output if o.name == "actions"]
+    del model.graph.output[:]
+    model.graph.output.extend(actions_only)
+    onnx.save(model, tmp_path / "policy.onnx")
+    m = read_manifest(tmp_path)
+    obs = observation(np.random.default_rng(9), m)
+    lang = np.load(tmp_path / "language.npy")[0]
+    feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
+    (expected,) = open_session(tmp_path / "policy.onnx", shared_pool=False).run(None, feeds)
+
+    async def body(eng):
+        return await eng.infer(InferRequest(obs, lang))
+
+    chunk = run_engine(tmp_path, body)
+    assert chunk.coeff_low is None and chunk.coeff_high is None
+    np.testing.assert_allclose(chunk.actions, expected[0], atol=1e-6)

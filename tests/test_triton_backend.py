@@ -364,3 +364,30 @@ def test_a_hung_host_costs_the_hedge_cap_not_the_deadline(fleet):
         b._open(host_b)
     host_a = next(h for h in b.hosts if h.addr == "a:8001")
     assert b._hedged(host_a, 2.0, exclude=[host_a], accept=None) == 2.0
+
+
+def test_the_engine_reports_the_triton_version_on_every_chunk(bundle, fleet):
+    """What the gateway tells a robot (issue 24): every chunk it serves, fused or staged, coarse
+    or final, names the model version the Triton hosts computed it with (the bundle's model
+    version @ Triton's version), so a robot sees a hot reload on the chunk it comes with."""
+    import asyncio
+
+    from csp_server.engine import EngineConfig, InferRequest, PolicyEngine
+
+    async def main():
+        url = "triton://a:8001,triton://b:8001?probe_interval_s=10"
+        eng = PolicyEngine(bundle, EngineConfig(warmup_iters=1), backend=factory(url))
+        await eng.start()
+        await eng.load_async()
+        try:
+            state, _ = sample_inputs(eng.manifest)
+            lang = eng.language.embed("press the C key")
+            plain = await eng.infer(InferRequest(state, lang))
+            req = eng.submit(InferRequest(state, lang, want_coarse=True))
+            return plain, await req.coarse, await req.final
+        finally:
+            await eng.close(5)
+
+    chunks = asyncio.run(main())
+    assert [c.model_version for c in chunks] == ["fixture-1@1"] * 3
+    assert all(np.isfinite(c.actions).all() for c in chunks)

@@ -180,7 +180,11 @@ TARGETS: dict[str, Target] = {
     "engine_guard": Target(
         "server/csp_server",
         "csp_server/engine.py",
-        ("tests/test_server_engine.py",),
+        (
+            "tests/test_server_engine.py",
+            # the version a remote backend computed with, on each chunk
+            "tests/test_triton_backend.py::test_the_engine_reports_the_triton_version_on_every_chunk",
+        ),
         functions=(("PolicyEngine._results", None),),
     ),
     "convert": Target(
