@@ -3,73 +3,23 @@
 Skipped cleanly when the simulator (mujoco, csp_sim) is not importable.
 """
 
-import functools
-
 import numpy as np
 import pytest
 
 sim_env = pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
 
+from support.sim import oracle_mailbox, require_offscreen_gl  # noqa: E402
+
 from csp_client.loop import ControlLoop, LoopConfig  # noqa: E402
-from csp_client.mailbox import Mailbox  # noqa: E402
-from csp_client.policies import SimExpertPolicy, fake_spec  # noqa: E402
+from csp_client.policies import fake_spec  # noqa: E402
 from csp_client.recorder import EpisodeRecorder, RolloutWriter  # noqa: E402
 from csp_client.robots.sim import SimRobot  # noqa: E402
 from csp_client.transports.inprocess import InProcessLink  # noqa: E402
 from csp_core.dataset import DatasetFile  # noqa: E402
 
 
-def _gl_errors():
-    """What failing to get an offscreen GL context raises: no PyOpenGL or EGL platform
-    (ImportError), no EGL device display or context (ImportError, RuntimeError), a GL library
-    missing (PyOpenGL's errors), a backend without GL, e.g. GLFW with no display (MuJoCo's
-    FatalError)."""
-    import mujoco
-
-    errors = (ImportError, RuntimeError, mujoco.FatalError)
-    try:
-        from OpenGL.error import Error as PyOpenGLError
-    except ImportError:
-        return errors
-    return (*errors, PyOpenGLError)
-
-
-@functools.cache
-def _no_offscreen_gl():
-    """Why this process cannot render offscreen (None when it can): one 8 px frame of an empty
-    scene through the sim's own renderer, with the GL backend MuJoCo picked at its import."""
-    import mujoco
-
-    from csp_sim.cameras import CameraRenderer
-
-    model = mujoco.MjModel.from_xml_string(
-        '<mujoco><worldbody><camera name="agentview"/></worldbody></mujoco>'
-    )
-    renderer = CameraRenderer(model, 8)
-    try:
-        renderer.render(mujoco.MjData(model), "agentview")
-    except _gl_errors() as exc:
-        return f"{type(exc).__name__}: {exc}"
-    finally:
-        renderer.close()
-    return None
-
-
-def _require_offscreen_gl():
-    if why := _no_offscreen_gl():
-        pytest.skip(f"offscreen rendering unavailable: {why}")
-
-
-def _oracle(task, hz=20.0):
-    probe = sim_env.PandaEnv(task, control_hz=hz)
-    obj = int(probe.reset(0)["object"].shape[0])
-    probe.close()
-    spec = fake_spec(16, hz, object_dim=obj)
-    return Mailbox(InProcessLink(SimExpertPolicy(task, None, spec), spec)), spec
-
-
 def test_sim_reach_succeeds_records_and_replays_exactly(tmp_path):
-    tr, spec = _oracle("reach")
+    tr, spec = oracle_mailbox("reach")
     spec = tr.connect(5.0)
     rec = EpisodeRecorder(spec.action_dim, spec.chunk)
     with SimRobot("reach", control_hz=spec.control_hz, expose_state=True) as robot, tr:
@@ -98,10 +48,10 @@ def test_sim_video_is_browser_playable_h264(tmp_path):
     """The episode video goes through csp_core.formats.video (H.264, yuv420p), not OpenCV's mp4v."""
     from csp_core.formats.video import probe_video, read_video
 
-    tr, spec = _oracle("reach")
+    tr, spec = oracle_mailbox("reach")
     spec = tr.connect(5.0)
     video = tmp_path / "ep_{episode}.mp4"
-    _require_offscreen_gl()  # only a missing GL skips; any error of the test itself fails it
+    require_offscreen_gl()  # only a missing GL skips; any error of the test itself fails it
     robot = SimRobot("reach", control_hz=20.0, expose_state=True, video=video, video_size=64)
     with robot, tr:
         ControlLoop(robot, tr, spec, LoopConfig(max_steps=20)).run_episode(0)
@@ -153,7 +103,7 @@ def test_sim_cameras_are_sources_behind_the_camera_interface_without_flags(tmp_p
     link = _image_link()
     opts = ClientOptions(robot="sim", task="reach", server="fake://")
     opts.loop.max_steps = 30
-    _require_offscreen_gl()
+    require_offscreen_gl()
     out = run_client(opts, link=link)
     s = out.summary.as_dict()
     assert s["cameras"]["agentview_image"]["source"] == "sim:agentview_image"

@@ -150,19 +150,13 @@ def test_a_writer_that_cannot_open_is_a_failure_not_a_crash(tmp_path):
 sim_env = pytest.importorskip("csp_sim.env", reason="the sim (csp_sim + mujoco) is not available")
 
 
-def _gl_or_skip():
-    from tests.test_client_sim import _require_offscreen_gl
+def test_sim_loop_keeps_ticking_while_the_encoder_is_blocked(tmp_path, offscreen_gl):
+    from support.sim import oracle_mailbox
 
-    _require_offscreen_gl()
-
-
-def test_sim_loop_keeps_ticking_while_the_encoder_is_blocked(tmp_path):
     from csp_client.loop import ControlLoop, LoopConfig
     from csp_client.robots.sim import SimRobot
-    from tests.test_client_sim import _oracle
 
-    _gl_or_skip()
-    tr, _ = _oracle("reach")
+    tr, _ = oracle_mailbox("reach")
     spec = tr.connect(5.0)
     gate, entered = threading.Event(), threading.Event()
     f = Factory(lambda: GatedWriter(gate, entered))
@@ -184,14 +178,16 @@ def test_sim_loop_keeps_ticking_while_the_encoder_is_blocked(tmp_path):
     assert w.frames[0].shape == (16, 16, 3)  # drawn from the state on the encoder thread
 
 
-def test_video_frames_are_drawn_on_the_encoder_thread_never_the_control_thread(tmp_path, monkeypatch):
+def test_video_frames_are_drawn_on_the_encoder_thread_never_the_control_thread(
+    tmp_path, monkeypatch, offscreen_gl
+):
     """The control thread only copies the physics state; rendering (~17 ms at 256 px) is elsewhere."""
+    from support.sim import oracle_mailbox
+
     from csp_client.loop import ControlLoop, LoopConfig
     from csp_client.robots.sim import SimRobot
     from csp_sim import cameras
-    from tests.test_client_sim import _oracle
 
-    _gl_or_skip()
     drawn_on: list[str] = []
     real = cameras.CameraRenderer.render
 
@@ -200,7 +196,7 @@ def test_video_frames_are_drawn_on_the_encoder_thread_never_the_control_thread(t
         return real(self, data, camera)
 
     monkeypatch.setattr(cameras.CameraRenderer, "render", spy)
-    tr, _ = _oracle("reach")
+    tr, _ = oracle_mailbox("reach")
     spec = tr.connect(5.0)
     f = Factory(lambda: RecordingWriter())
     robot = SimRobot(
@@ -227,13 +223,12 @@ class RecordingWriter:
         pass
 
 
-def test_a_frame_drawn_from_a_state_copy_is_the_frame_of_the_live_data():
+def test_a_frame_drawn_from_a_state_copy_is_the_frame_of_the_live_data(offscreen_gl):
     """What the encoder thread draws is what the sim shows at that tick (positions, gripper, objects)."""
     import mujoco
 
     from csp_sim.cameras import CameraRenderer, StateRenderer, render_state
 
-    _gl_or_skip()
     env = sim_env.PandaEnv("reach", control_hz=20.0)
     try:
         env.reset(3)
@@ -259,10 +254,10 @@ def test_a_frame_drawn_from_a_state_copy_is_the_frame_of_the_live_data():
         env.close()
 
 
-def test_cli_json_summary_and_exit_code_survive_a_failing_encoder(tmp_path, monkeypatch, capsys, caplog):
+def test_cli_json_summary_and_exit_code_survive_a_failing_encoder(
+    tmp_path, monkeypatch, capsys, caplog, offscreen_gl
+):
     from csp_client import cli
-
-    _gl_or_skip()
 
     def full_disk(path, fps):
         return FailingWriter(3)
