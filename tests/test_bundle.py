@@ -7,6 +7,7 @@ import pytest
 
 from csp_core.bundle import BundleError, Manifest, load_language_table, read_manifest, write_manifest
 from csp_core.contract import ObservationField
+from csp_core.runtime import ChunkDecoder
 from csp_core.spectral import dct, idct
 
 
@@ -65,9 +66,9 @@ def test_decode_inverts_the_dct_and_coarse_keeps_only_low_band():
     rng = np.random.default_rng(0)
     actions = rng.normal(size=(2, 16, 7)).astype(np.float32)
     c = dct(actions[..., :6])
-    full = m.decode(c[:, :4], c[:, 4:], actions[..., 6:])
+    full = ChunkDecoder(m).decode(c[:, :4], c[:, 4:], actions[..., 6:])
     np.testing.assert_allclose(full, actions, atol=1e-5)
-    coarse = m.decode(c[:, :4], None, actions[..., 6:])
+    coarse = ChunkDecoder(m).decode(c[:, :4], None, actions[..., 6:])
     np.testing.assert_allclose(dct(coarse[..., :6])[:, 4:], 0.0, atol=1e-5)
 
 
@@ -90,12 +91,12 @@ def test_decode_undoes_the_normalization_of_coefficients_and_gripper():
     rng = np.random.default_rng(1)
     low, high = rng.normal(size=(2, 4, 6)), rng.normal(size=(2, 12, 6))
     grip = rng.normal(size=(2, 16, 1))
-    out = m.decode(low.astype(np.float32), high.astype(np.float32), grip.astype(np.float32))
+    out = ChunkDecoder(m).decode(low.astype(np.float32), high.astype(np.float32), grip.astype(np.float32))
     assert out.dtype == np.float32 and out.shape == (2, 16, 7)
     want = idct(np.concatenate([low, high], axis=1) * std + mean)
     np.testing.assert_allclose(out[..., :6], want, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(out[..., 6:], grip * 1.7 + 0.3, rtol=1e-6)
-    coarse = m.decode(low.astype(np.float32), None, grip.astype(np.float32))
+    coarse = ChunkDecoder(m).decode(low.astype(np.float32), None, grip.astype(np.float32))
     want_coarse = idct(np.concatenate([low, np.zeros((2, 12, 6))], axis=1) * std + mean)
     np.testing.assert_allclose(coarse[..., :6], want_coarse, rtol=1e-5, atol=1e-5)  # high band at its mean
 
@@ -249,7 +250,7 @@ def test_decode_is_float32_arithmetic_bit_for_bit():
     )
     want = idct(coeffs.astype(f32))
     grip_want = grip * np.asarray(n["gripper_std"], f32) + np.asarray(n["gripper_mean"], f32)
-    out = m.decode(low, high, grip)
+    out = ChunkDecoder(m).decode(low, high, grip)
     np.testing.assert_array_equal(out[..., :6], want)
     np.testing.assert_array_equal(out[..., 6:], grip_want)
 

@@ -9,7 +9,7 @@ from support import FixtureConfig, build_bundle, sample_inputs
 from csp_core.bundle import BundleError, Manifest, write_manifest
 from csp_core.contract import InstructionError, ObservationField, PolicySpec
 from csp_core.onnx_backend import OnnxRuntimeBackend
-from csp_core.runtime import BundleRuntime
+from csp_core.runtime import BundleRuntime, ChunkDecoder, ComputeBackend
 from csp_core.spectral import idct
 from csp_server.engine import EngineConfig, InferRequest, PolicyEngine
 
@@ -21,7 +21,7 @@ def bundle(tmp_path_factory):
     return d
 
 
-class CountingBackend:
+class CountingBackend(ComputeBackend):
     """A backend that wraps another and records which graphs ran: what a Triton backend sees."""
 
     def __init__(self, inner):
@@ -33,6 +33,9 @@ class CountingBackend:
 
     def io(self, role):
         return self.inner.io(role)
+
+    def info(self):
+        return self.inner.info()
 
     def run(self, role, outputs, feeds):
         self.calls.append((role, len(feeds["lang"])))
@@ -136,7 +139,7 @@ def tiny_bundle(root, graphs=("fused", "low", "high"), gripper=True, observation
     return root
 
 
-class FakeBackend:
+class FakeBackend(ComputeBackend):
     """Outputs that depend on the feeds, so batching, routing and decoding are all visible."""
 
     def __init__(self, manifest, roles, outputs=None, inputs=None):
@@ -224,10 +227,11 @@ def test_stages_decode_bit_for_bit_like_the_manifest_and_unbatch(tmp_path):
     np.testing.assert_allclose(g[0, :, 0], base / 10 + 0.37 * np.arange(4), rtol=1e-6)
     np.testing.assert_array_equal(out.coeff_low, cl[0])
     np.testing.assert_array_equal(out.coeff_high, ch[0])
-    np.testing.assert_array_equal(out.actions, rt.manifest.decode(cl, ch, g)[0])  # same float32 math
+    decoder = ChunkDecoder(rt.manifest)  # the one decoder: the same float32 math
+    np.testing.assert_array_equal(out.actions, decoder.decode(cl, ch, g)[0])
     assert out.actions.dtype == np.float32 and out.actions.shape == (4, 3)
     coarse = rt.coarse(one_obs(), "b")
-    np.testing.assert_array_equal(coarse, rt.manifest.decode(cl, None, g)[0])
+    np.testing.assert_array_equal(coarse, decoder.decode(cl, None, g)[0])
     np.testing.assert_array_equal(rt(one_obs(), "b"), out.actions)
     batch = {"s": [[0.5, 1.5], [1.0, 1.0]], "cam": np.zeros((2, 2, 2, 3), np.uint8)}
     two = rt.infer(batch, ["b", "a"])

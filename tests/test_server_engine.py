@@ -8,9 +8,10 @@ import pytest
 from support import FixtureConfig, build_bundle
 
 from csp_core.bundle import read_manifest
-from csp_core.contract import InstructionError, InstructionTable
+from csp_core.contract import InstructionError, InstructionTable, Stage
 from csp_core.onnx_backend import resolve_providers
 from csp_core.onnx_sessions import open_session
+from csp_core.runtime import ChunkDecoder
 from csp_server.engine import EngineConfig, InferRequest, PolicyEngine
 from csp_server.errors import ServeError
 
@@ -60,13 +61,13 @@ def test_staged_coarse_and_final_match_the_fused_graph_and_decode(bundle):
         return fused, coarse, final
 
     fused, coarse, final = run_engine(bundle, body)
-    assert fused.stage == final.stage == "FINAL" and coarse.stage == "COARSE"
+    assert fused.stage is final.stage is Stage.FINAL and coarse.stage is Stage.COARSE
     np.testing.assert_allclose(final.actions, fused.actions, atol=1e-5)
-    # the coarse chunk is exactly Manifest.decode(coeff_low, None, gripper) of the low stage
+    # the coarse chunk is exactly the decoder's (coeff_low, None, gripper) of the low stage
     feeds = {f"obs.{k}": v[None] for k, v in obs.items()} | {"lang": lang[None]}
     low = open_session(bundle / "low.onnx", shared_pool=False)
     coeff_low, gripper = low.run(None, feeds)
-    np.testing.assert_allclose(coarse.actions, m.decode(coeff_low, None, gripper)[0], atol=1e-5)
+    np.testing.assert_allclose(coarse.actions, ChunkDecoder(m).decode(coeff_low, None, gripper)[0], atol=1e-5)
     assert not np.allclose(coarse.actions, final.actions)
     assert coarse.total_ms <= final.total_ms
 
@@ -124,7 +125,7 @@ def test_fused_only_bundle_serves_final_chunks_even_when_coarse_is_asked(tmp_pat
         assert req.coarse is None
         return await req.final
 
-    assert run_engine(tmp_path, body).stage == "FINAL"
+    assert run_engine(tmp_path, body).stage is Stage.FINAL
 
 
 def test_language_table_and_sessions(bundle):

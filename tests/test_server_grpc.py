@@ -476,17 +476,18 @@ def test_a_flood_of_calls_on_one_connection_is_held_to_its_stream_limit(bundle):
     limit, flood = 4, 200
     with ServerThread(config(bundle, grpc_max_streams=limit)) as srv:
         service = srv.app.service
-        final, running, peak = service.final, [0], [0]
+        handle, running, peak = service.handle, [0], [0]
 
-        async def counted(req, transport):
+        async def counted(call, data, wire):
             running[0] += 1
             peak[0] = max(peak[0], running[0])
             try:
-                return await final(req, transport)
+                async for reply in handle(call, data, wire):
+                    yield reply
             finally:
                 running[0] -= 1
 
-        service.final = counted  # the handlers run on the server's one event loop: no lock needed
+        service.handle = counted  # the handlers run on the server's one event loop: no lock needed
         target = srv.endpoints["grpc"].removeprefix("grpc://")
         attacker = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
         robot = grpc.insecure_channel(target, options=[("grpc.use_local_subchannel_pool", 1)])
@@ -507,7 +508,7 @@ def test_a_flood_of_calls_on_one_connection_is_held_to_its_stream_limit(bundle):
                     code = exc.code()
                 codes[code] = codes.get(code, 0) + 1
         finally:
-            service.final = final
+            service.handle = handle
             attacker.close()
             robot.close()
     assert set(codes) <= {grpc.StatusCode.OK, grpc.StatusCode.UNAVAILABLE}, codes

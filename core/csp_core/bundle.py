@@ -19,7 +19,7 @@ other (the server has no torch):
 * outputs: low stage ``coeff_low`` ``(B, split, S)`` and ``gripper`` ``(B, K, G)``; high stage
   ``coeff_high`` ``(B, K - split, S)``; fused graph ``actions`` ``(B, K, A)`` in physical
   units, plus ``coeff_low``/``coeff_high`` so a server can also send coefficients.
-  Stage coefficients are in the *normalized* coefficient space; :meth:`Manifest.decode`
+  Stage coefficients are in the *normalized* coefficient space; :class:`csp_core.runtime.ChunkDecoder`
   turns them into physical actions with the one inverse DCT in :mod:`csp_core.spectral`.
 
 Non-spectral methods (``time_chunk``) have only the fused graph.
@@ -48,7 +48,6 @@ import numpy as np
 
 from csp_core.contract import ObservationField, PolicySpec
 from csp_core.safe_paths import UnsafePathError, check_relative, resolve_inside
-from csp_core.spectral import idct, merge_coefficients
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
@@ -280,27 +279,6 @@ class Manifest:
             _bounded_int(self.language["max_tokens"], 1, MAX_TOKENS, where, "language.max_tokens")
 
     # -- decoding -------------------------------------------------------------------------
-    def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:
-        """Normalized stage outputs -> physical action chunk(s) ``(B, K, A)``.
-
-        ``coeff_high=None`` gives the *coarse* chunk: high band zero in normalized space is
-        its training mean, so the coarse chunk is the low-stage motion plus the mean fine
-        correction, not an arbitrary zero.
-        """
-        n = self.normalization
-        mean = np.asarray(n["coeff_mean"], dtype=np.float32)
-        std = np.asarray(n["coeff_std"], dtype=np.float32)
-        coeffs = merge_coefficients(coeff_low, coeff_high, self.chunk)
-        coeffs = coeffs * std + mean
-        b = coeffs.shape[0]
-        out = np.empty((b, self.chunk, self.action_dim), dtype=np.float32)
-        out[..., self.spectral_dims] = idct(coeffs.astype(np.float32))
-        g = self.gripper_dims
-        if g:
-            gm = np.asarray(n["gripper_mean"], dtype=np.float32)
-            gs = np.asarray(n["gripper_std"], dtype=np.float32)
-            out[..., g] = gripper * gs + gm
-        return out
 
 
 def read_manifest(bundle_dir: str | os.PathLike[str]) -> Manifest:

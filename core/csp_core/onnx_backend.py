@@ -18,6 +18,7 @@ import onnxruntime as ort
 
 from csp_core.bundle import Manifest, check_graph_shapes
 from csp_core.onnx_sessions import open_session
+from csp_core.runtime import BackendInfo, ComputeBackend
 
 __all__ = ["OnnxRuntimeBackend", "resolve_providers"]
 
@@ -52,8 +53,12 @@ def resolve_providers(spec: str, available: Sequence[str]) -> list[str]:
     return out
 
 
-class OnnxRuntimeBackend:
-    """One onnxruntime session per graph role; ``run`` is a direct ``session.run``."""
+class OnnxRuntimeBackend(ComputeBackend):
+    """One onnxruntime session per graph role; ``run`` is a direct ``session.run``.
+
+    Always healthy, one batch at a time, no batch limit of its own (the protocol's defaults);
+    its :meth:`info` names the providers each session actually loaded.
+    """
 
     def __init__(
         self,
@@ -91,6 +96,10 @@ class OnnxRuntimeBackend:
         for role, sess in self._sessions.items():
             declared = {a.name: a.shape for a in (*sess.get_inputs(), *sess.get_outputs())}
             check_graph_shapes(manifest, role, declared, where=str(root))
+        self._info = BackendInfo.of_sessions({role: s.get_providers() for role, s in self._sessions.items()})
+
+    def info(self) -> BackendInfo:
+        return self._info
 
     def roles(self) -> Collection[str]:
         return self._sessions.keys()

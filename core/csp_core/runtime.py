@@ -5,10 +5,16 @@ policy through :class:`BundleRuntime`, so they accept the same instructions, fee
 graphs the same way and decode chunks with the same inverse DCT. What differs between them
 lives on top: the server's engine adds batching and scheduling, ``csp-eval`` a sim loop.
 
-Tensor compute sits behind :class:`ComputeBackend`, a four-method interface: the local
-onnxruntime backend (:mod:`csp_core.onnx_backend`) today, a remote engine such as Triton
-as another backend, never as a second runtime. The runtime itself imports neither
+Tensor compute sits behind :class:`ComputeBackend`: the local onnxruntime backend
+(:mod:`csp_core.onnx_backend`) today, a remote engine such as Triton as another backend,
+never as a second runtime. A backend states what it is once (:class:`BackendInfo`: the
+providers it loaded, GPU or not, its batch limits) and how it is now (:meth:`health`), so
+nothing above it probes for optional methods. The runtime itself imports neither
 onnxruntime nor torch.
+
+The stage sequence is written once, here (:meth:`BundleRuntime.compute`): the fused graph
+in one call, or low -> (coarse chunk to a callback, which says whether the high stage is
+still wanted) -> high -> decode. The server's engine batches and schedules around it.
 
 Stages (the paper's two trunks):
 
@@ -20,9 +26,11 @@ Stages (the paper's two trunks):
 
 from __future__ import annotations
 
+import contextlib
 import os
+import time
 from collections.abc import Callable, Collection, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -35,7 +43,11 @@ from csp_core.spectral import idct, merge_coefficients
 __all__ = [
     "GRAPH_INPUTS",
     "GRAPH_OUTPUTS",
+    "BackendHealth",
+    "BackendInfo",
+    "BatchScope",
     "BundleRuntime",
+    "ChunkDecoder",
     "ComputeBackend",
     "StageOutputs",
 ]
@@ -51,8 +63,70 @@ GRAPH_OUTPUTS: dict[str, tuple[str, ...]] = {
 GRAPH_INPUTS: dict[str, tuple[str, ...]] = {"high": ("coeff_low",)}
 
 
+GPU_PROVIDERS = frozenset({"CUDAExecutionProvider", "TensorrtExecutionProvider"})
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """What a backend is, stated once when it has opened (the engine reads it at load).
+
+    ``providers``: graph role (or ``"remote"``) -> the execution providers it actually loaded,
+    in order (``session.get_providers()``, never the requested list: an image that cannot
+    load CUDA runs on CPU and says so). ``gpu``: every graph runs on a GPU. ``max_batch``:
+    the largest batch its models take (None: no limit of its own). ``max_inflight``: batches
+    it may compute at once (more than 1 for a remote backend, whose round trips overlap).
+    """
+
+    providers: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
+    gpu: bool = False
+    max_batch: int | None = None
+    max_inflight: int = 1
+
+    @staticmethod
+    def of_sessions(providers: Mapping[str, Sequence[str]]) -> BackendInfo:
+        """Local sessions: GPU when every graph loaded CUDA or TensorRT."""
+        provs = {role: tuple(p) for role, p in providers.items()}
+        gpu = bool(provs) and all(GPU_PROVIDERS & set(p) for p in provs.values())
+        return BackendInfo(provs, gpu)
+
+    @property
+    def provider_list(self) -> list[str]:
+        """Every provider loaded, first-seen order (``/v1/spec``, the log line, the gauge)."""
+        out: list[str] = []
+        for provs in self.providers.values():
+            out += [p for p in provs if p not in out]
+        return out
+
+
+@dataclass(frozen=True)
+class BackendHealth:
+    """Whether the backend can compute now; ``reason`` says why not, ``hosts`` is a remote
+    backend's per-host state (``/readyz``)."""
+
+    ok: bool = True
+    reason: str = ""
+    hosts: tuple[Mapping[str, Any], ...] = ()
+
+
+class BatchScope(Protocol):
+    """What :meth:`ComputeBackend.batch_context` yields: after the batch's stages, the
+    version of the model that computed them (None: the bundle's own)."""
+
+    model_version: str | None
+
+
+@dataclass
+class _LocalScope:
+    model_version: str | None = None
+
+
 class ComputeBackend(Protocol):
-    """Runs a bundle's graphs by role. Implementations: local onnxruntime, Triton."""
+    """Runs a bundle's graphs by role. Implementations: local onnxruntime, Triton.
+
+    ``roles``, ``io``, ``run`` and ``close`` are required; ``info``, ``health`` and
+    ``batch_context`` have the defaults of a local backend that states nothing (subclass this
+    protocol to inherit them).
+    """
 
     def roles(self) -> Collection[str]:
         """The graph roles this backend can run ("fused", "low", "high", ...)."""
@@ -68,17 +142,73 @@ class ComputeBackend(Protocol):
 
     def close(self) -> None: ...
 
+    def info(self) -> BackendInfo:
+        """What this backend is (once open); the engine reads it once, at load."""
+        return BackendInfo()
+
+    def health(self) -> BackendHealth:
+        """Whether it can compute now (a remote backend: at least one host is up)."""
+        return BackendHealth()
+
+    def batch_context(
+        self, first: float | None = None, last: float | None = None
+    ) -> contextlib.AbstractContextManager[BatchScope]:
+        """One batch's stages on this thread: ``first``/``last`` are its earliest and latest
+        deadlines (``time.monotonic()``; None: none), for a remote backend's call timeouts
+        and to keep one chunk's stages on one model version."""
+        return contextlib.nullcontext(_LocalScope())
+
 
 BackendFactory = Callable[[Path, Manifest, Sequence[str]], ComputeBackend]
 
 
 @dataclass
 class StageOutputs:
-    """What one run produced: physical ``actions`` ``(B, K, A)``, normalized coefficients."""
+    """What one run produced: physical ``actions`` ``(B, K, A)``, normalized coefficients,
+    and the graphs' own time in milliseconds (both stages for a staged run)."""
 
     actions: np.ndarray
     coeff_low: np.ndarray | None = None
     coeff_high: np.ndarray | None = None
+    infer_ms: float = 0.0
+
+
+#: ``on_coarse(actions, coeff_low, low_ms) -> still wanted``: the coarse chunk of a staged run;
+#: False skips the high stage (every request of the batch is gone).
+CoarseCallback = Callable[[np.ndarray, np.ndarray, float], bool]
+#: ``timer(role, seconds)``: each graph call's time ("fused", "low", "high").
+StageTimer = Callable[[str, float], None]
+
+
+class ChunkDecoder:
+    """Normalized stage outputs -> physical chunks: the one decoder of a manifest's chunks.
+
+    Normalization as float32 arrays once (decoding runs on every chunk). ``coeff_high=None``
+    gives the *coarse* chunk: high band zero in normalized space is its training mean, so the
+    coarse chunk is the low-stage motion plus the mean fine correction, not an arbitrary zero.
+    """
+
+    def __init__(self, manifest: Manifest) -> None:
+        norm = manifest.normalization
+        self.chunk = manifest.chunk
+        self.action_dim = manifest.action_dim
+        self._spectral = list(manifest.spectral_dims)
+        self._gripper = manifest.gripper_dims
+        self._coeff_mean = np.asarray(norm.get("coeff_mean", 0.0), dtype=np.float32)
+        self._coeff_std = np.asarray(norm.get("coeff_std", 1.0), dtype=np.float32)
+        self._grip_mean = np.asarray(norm.get("gripper_mean", 0.0), dtype=np.float32)
+        self._grip_std = np.asarray(norm.get("gripper_std", 1.0), dtype=np.float32)
+
+    def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:
+        """``(B, split, S)`` low, ``(B, K - split, S)`` high or None, ``(B, K, G)`` gripper ->
+        ``(B, K, A)`` float32."""
+        k = self.chunk
+        coeffs = merge_coefficients(coeff_low, coeff_high, k) * self._coeff_std + self._coeff_mean
+        out = np.empty((coeffs.shape[0], k, self.action_dim), dtype=np.float32)
+        out[..., self._spectral] = idct(coeffs.astype(np.float32, copy=False))
+        if self._gripper:
+            out[..., self._gripper] = gripper * self._grip_std + self._grip_mean
+        return out
 
 
 def _onnxruntime_factory(threads: int) -> BackendFactory:
@@ -141,14 +271,7 @@ class BundleRuntime:
         self.roles: frozenset[str] = frozenset()
         self.has_stages = m.has_stages and {"low", "high"} <= set(roles)
         self.has_fused = "fused" in roles
-        # Decoding runs on every chunk: normalization as float32 arrays once, not per call.
-        norm = m.normalization
-        self._spectral = list(m.spectral_dims)
-        self._gripper = m.gripper_dims
-        self._coeff_mean = np.asarray(norm.get("coeff_mean", 0.0), dtype=np.float32)
-        self._coeff_std = np.asarray(norm.get("coeff_std", 1.0), dtype=np.float32)
-        self._grip_mean = np.asarray(norm.get("gripper_mean", 0.0), dtype=np.float32)
-        self._grip_std = np.asarray(norm.get("gripper_std", 1.0), dtype=np.float32)
+        self.decoder = ChunkDecoder(m)
         if not lazy:
             self.open()
 
@@ -276,19 +399,49 @@ class BundleRuntime:
         return coeff_high
 
     def decode(self, coeff_low: np.ndarray, coeff_high: np.ndarray | None, gripper: np.ndarray) -> np.ndarray:
-        """Normalized stage outputs -> physical chunk(s) ``(B, K, A)``; see Manifest.decode."""
-        k = self.manifest.chunk
-        coeffs = merge_coefficients(coeff_low, coeff_high, k) * self._coeff_std + self._coeff_mean
-        out = np.empty((coeffs.shape[0], k, self.manifest.action_dim), dtype=np.float32)
-        out[..., self._spectral] = idct(coeffs.astype(np.float32, copy=False))
-        if self._gripper:
-            out[..., self._gripper] = gripper * self._grip_std + self._grip_mean
-        return out
+        """Normalized stage outputs -> physical chunk(s) ``(B, K, A)`` (:class:`ChunkDecoder`)."""
+        return self.decoder.decode(coeff_low, coeff_high, gripper)
 
     def run_stages(self, feeds: dict[str, np.ndarray]) -> StageOutputs:
+        out = self.compute(feeds, stages=True)
+        assert out is not None  # no callback: never skipped
+        return out
+
+    def compute(
+        self,
+        feeds: dict[str, np.ndarray],
+        *,
+        stages: bool,
+        on_coarse: CoarseCallback | None = None,
+        timer: StageTimer | None = None,
+    ) -> StageOutputs | None:
+        """The stage sequence on batched feeds: the fused graph in one call, or (``stages``)
+        low -> ``on_coarse`` -> high -> decode; None when ``on_coarse`` said the rest is not
+        wanted. ``timer`` gets each graph call's seconds; ``infer_ms`` is their sum."""
+        if not stages:
+            t0 = time.perf_counter()
+            out = self.run_fused(feeds)
+            dt = time.perf_counter() - t0
+            if timer is not None:
+                timer("fused", dt)
+            out.infer_ms = dt * 1000.0
+            return out
+        t0 = time.perf_counter()
         coeff_low, gripper = self.run_low(feeds)
+        low_s = time.perf_counter() - t0
+        if timer is not None:
+            timer("low", low_s)
+        if on_coarse is not None and not on_coarse(
+            self.decode(coeff_low, None, gripper), coeff_low, low_s * 1000.0
+        ):
+            return None
+        t2 = time.perf_counter()
         coeff_high = self.run_high(feeds, coeff_low)
-        return StageOutputs(self.decode(coeff_low, coeff_high, gripper), coeff_low, coeff_high)
+        high_s = time.perf_counter() - t2
+        if timer is not None:
+            timer("high", high_s)
+        actions = self.decode(coeff_low, coeff_high, gripper)
+        return StageOutputs(actions, coeff_low, coeff_high, (low_s + high_s) * 1000.0)
 
     # -- convenience ----------------------------------------------------------------------
     def infer(

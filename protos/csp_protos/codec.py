@@ -44,6 +44,8 @@ __all__ = [
     "decode_image",
     "dtype_from_proto",
     "dtype_to_proto",
+    "encode_chunk",
+    "encode_error",
     "encode_image",
     "from_tensor",
     "image_header_size",
@@ -621,3 +623,44 @@ def decode_chunk(msg: pb.ActionChunk, limits: Limits = DEFAULT_LIMITS) -> ChunkM
         coeff_low=from_tensor(msg.coeff_low, "coeff_low", limits) if msg.HasField("coeff_low") else None,
         coeff_high=from_tensor(msg.coeff_high, "coeff_high", limits) if msg.HasField("coeff_high") else None,
     )
+
+
+def encode_chunk(
+    actions: np.ndarray,
+    *,
+    stage: Stage,
+    timings: Timings,
+    start_tick: int = 0,
+    model_version: str = "",
+    session_id: str = "",
+    request_id: int = 0,
+    coeff_low: np.ndarray | None = None,
+    coeff_high: np.ndarray | None = None,
+) -> pb.ActionChunk:
+    """Plain values -> ``ActionChunk`` (the inverse of :func:`decode_chunk`); coefficients
+    only when given. ``Stage`` values are ``csp.v1.Stage``'s."""
+    out = pb.ActionChunk(
+        start_tick=start_tick,
+        stage=int(stage),
+        model_version=model_version,
+        session_id=session_id,
+        request_id=request_id,
+    )
+    to_tensor(actions, out.actions)
+    if coeff_low is not None:
+        to_tensor(coeff_low, out.coeff_low)
+    if coeff_high is not None:
+        to_tensor(coeff_high, out.coeff_high)
+    t = out.timings
+    t.queue_ms = timings.queue_ms
+    t.infer_ms = timings.infer_ms
+    t.total_ms = timings.total_ms
+    t.batch_size = timings.batch_size
+    return out
+
+
+def encode_error(
+    code: str, message: str, field: str = "", request_id: int = 0, session_id: str = ""
+) -> pb.Error:
+    """Plain values -> ``csp.v1.Error`` (a gRPC status name as ``code``)."""
+    return pb.Error(code=code, message=message, field=field, request_id=request_id, session_id=session_id)

@@ -105,9 +105,10 @@ class ServerApp:
         }
         if not self.engine.ready:
             info["reason"] = self.engine.not_ready_reason
-        status = getattr(self.engine.runtime.backend, "status", None)
-        if callable(status):  # a gateway: each Triton host, up or not and why
-            info["triton"] = status()
+        if self.engine.runtime.backend is not None:
+            hosts = self.engine.backend.health().hosts
+            if hosts:  # a gateway: each Triton host, up or not and why
+                info["triton"] = list(hosts)
         return info
 
     def _warn_exposed(self, name: str, host: str) -> None:

@@ -21,16 +21,21 @@ instruction lookup, feeds and decoding. This module adds only what a server need
   deadline) or whose deadline passed is removed before its batch runs.
 * **One global thread pool.** In the server process all sessions (low, high, fused) share
   onnxruntime's global intra/inter-op pools instead of each creating its own threads.
-* **Several batches in flight only for a remote backend.** A backend that computes
-  elsewhere (Triton, :mod:`csp_server.triton.backend`) says ``max_inflight > 1``: then the
-  batching thread hands each batch to one of that many workers and goes on gathering, so
-  network round trips overlap and several hosts compute at once. It may also offer
+* **Several batches in flight only for a remote backend.** A backend states what it is once
+  (:class:`csp_core.runtime.BackendInfo`, read at load): one that computes elsewhere (Triton,
+  :mod:`csp_server.triton.backend`) says ``max_inflight > 1``, and then the batching thread
+  hands each batch to one of that many workers and goes on gathering, so network round trips
+  overlap and several hosts compute at once. Each batch runs inside the backend's
   ``batch_context(first, last)`` (the batch's earliest and latest deadlines, for its call
-  timeouts and to keep one chunk's stages on one model version) and ``healthy()``.
+  timeouts and to keep one chunk's stages on one model version) and is refused while its
+  ``health()`` says it cannot compute.
 * **Real providers.** The log line, ``/v1/spec`` and ``csp_execution_provider`` report the
-  providers the sessions actually loaded (``session.get_providers()``), never the requested
-  list: an image that cannot load CUDA runs on CPU and says so, and with ``require_gpu``
-  it stays not ready.
+  providers the backend says its sessions actually loaded (``session.get_providers()``),
+  never the requested list: an image that cannot load CUDA runs on CPU and says so, and with
+  ``require_gpu`` it stays not ready.
+* **The runtime runs the stages** (:meth:`csp_core.runtime.BundleRuntime.compute`); this
+  module only chooses the path (stages when a request of the batch wants its coarse chunk
+  or there is no fused graph) and turns the coarse callback into an early delivery.
 """
 
 from __future__ import annotations
@@ -49,7 +54,8 @@ import numpy as np
 from prometheus_client import Gauge
 
 from csp_core.bundle import Manifest
-from csp_core.runtime import BundleRuntime, ComputeBackend
+from csp_core.contract import Stage
+from csp_core.runtime import BackendInfo, BundleRuntime, ComputeBackend, StageOutputs
 from csp_core.settings import option
 from csp_server.batching import BatchQueue
 from csp_server.errors import ServeError
@@ -157,7 +163,7 @@ class PolicyEngine:
         self._inflight = 0
         self._idle: asyncio.Event | None = None
         self._latency_ema = 0.005  # seconds, arrival -> final chunk, smoothed
-        self._providers: dict[str, list[str]] = {}  # graph role -> providers its session loaded
+        self.backend_info = BackendInfo()  # what the backend stated when it opened (load())
         self._slots: threading.Semaphore | None = None  # batches in flight (remote backends)
         self._workers: Any = None
         self.not_ready_reason = "model is not loaded yet"
@@ -166,37 +172,23 @@ class PolicyEngine:
 
     @property
     def providers(self) -> list[str]:
-        """Execution providers the sessions actually loaded (``session.get_providers()``), in order."""
-        out: list[str] = []
-        for provs in self._providers.values():
-            out += [p for p in provs if p not in out]
-        return out
+        """Execution providers the backend's sessions actually loaded, in order."""
+        return self.backend_info.provider_list
 
-    def _read_providers(self) -> None:
+    @property
+    def backend(self) -> ComputeBackend:
         backend = self.runtime.backend
-        loaded = getattr(backend, "loaded_providers", None)
-        if callable(loaded):  # a remote backend says what it runs on
-            self._providers = {"remote": list(loaded())}
-            return
-        sessions = getattr(backend, "_sessions", None) or {}  # csp_core.onnx_backend.OnnxRuntimeBackend
-        self._providers = {role: list(s.get_providers()) for role, s in sessions.items()}
-        if not self._providers:
-            self._providers = {"backend": list(getattr(backend, "providers", []))}
+        if backend is None:
+            raise ServeError("UNAVAILABLE", self.not_ready_reason)
+        return backend
 
     def gpu_loaded(self) -> bool:
         """True when every graph runs on a GPU provider (CUDA or TensorRT; or Triton GPU instances)."""
-        check = getattr(self.runtime.backend, "gpu_loaded", None)
-        if callable(check):
-            return bool(check())
-        gpu = {"CUDAExecutionProvider", "TensorrtExecutionProvider"}
-        return bool(self._providers) and all(gpu & set(p) for p in self._providers.values())
+        return self.backend_info.gpu
 
     def healthy(self) -> bool:
         """Ready, and the backend can compute now (a remote one: at least one host is up)."""
-        if not self.ready:
-            return False
-        check = getattr(self.runtime.backend, "healthy", None)
-        return bool(check()) if callable(check) else True
+        return self.ready and self.backend.health().ok
 
     @property
     def spec(self) -> Any:
@@ -210,7 +202,7 @@ class PolicyEngine:
             self.runtime.open()
         except Exception as exc:
             raise ServeError("INTERNAL", str(exc)) from None
-        self._read_providers()
+        self.backend_info = info = self.backend.info()
         gauge = Gauge(
             "csp_execution_provider",
             "1 for each execution provider the model's sessions actually loaded",
@@ -219,11 +211,11 @@ class PolicyEngine:
         )
         for p in self.providers:
             gauge.labels(p).set(1)
-        cap = getattr(self.runtime.backend, "max_batch", None)
+        cap = info.max_batch
         if cap and cap < self.config.max_batch:
             log.warning("max batch %d -> %d: the backend's models take no more", self.config.max_batch, cap)
             self.config.max_batch = int(cap)
-        n = max(1, int(getattr(self.runtime.backend, "max_inflight", 1) or 1))
+        n = max(1, info.max_inflight)
         if n > 1:
             from concurrent.futures import ThreadPoolExecutor
 
@@ -234,7 +226,7 @@ class PolicyEngine:
             "loaded %s with providers %s (sessions: %s; graphs %s)",
             self.bundle_dir,
             self.providers,
-            self._providers,
+            dict(info.providers),
             sorted(self.runtime.roles),
         )
         if self.config.require_gpu and not self.gpu_loaded():
@@ -249,15 +241,13 @@ class PolicyEngine:
     def _warmup(self) -> None:
         """Run every graph at the batch sizes it will see, so the first real request is not slow."""
         sizes = sorted({1, min(2, self.config.max_batch), self.config.max_batch})
-        paths = [(False, True)] if self.runtime.has_fused else []
+        paths = [False] if self.runtime.has_fused else []
         if self.has_stages:
-            paths.append((True, False))
+            paths.append(True)
         for _ in range(max(1, self.config.warmup_iters)):
             for b in sizes:
-                for coarse, fused in paths:
-                    self._compute_arrays(
-                        self.runtime.example_feeds(b), coarse=coarse, fused=fused, observe=False
-                    )
+                for stages in paths:
+                    self.runtime.compute(self.runtime.example_feeds(b), stages=stages)
 
     # -- running ------------------------------------------------------------------------------
     async def start(self) -> None:
@@ -278,9 +268,9 @@ class PolicyEngine:
             raise ServeError("UNAVAILABLE", "server is shutting down")
         if not self.ready or self._loop is None:
             raise ServeError("UNAVAILABLE", self.not_ready_reason)
-        if not self.healthy():
-            reason = getattr(self.runtime.backend, "unhealthy_reason", None)
-            raise ServeError("UNAVAILABLE", reason() if callable(reason) else "the compute backend is down")
+        health = self.backend.health()
+        if not health.ok:
+            raise ServeError("UNAVAILABLE", health.reason or "the compute backend is down")
         req.final = self._loop.create_future()
         if req.want_coarse and self.has_stages:
             req.coarse = self._loop.create_future()
@@ -363,41 +353,8 @@ class PolicyEngine:
             set_exception(r.final, e)
 
     # -- compute (worker thread) ----------------------------------------------------------------
-    def _compute_arrays(
-        self,
-        feeds: dict[str, np.ndarray],
-        coarse: bool,
-        fused: bool,
-        on_coarse: Callable[[np.ndarray, np.ndarray, float], None] | None = None,
-        still_wanted: Callable[[], bool] | None = None,
-        observe: bool = True,
-    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, float] | None:
-        """Run the graphs on batched feeds -> (actions, coeff_low, coeff_high, infer_ms);
-        timed into ``csp_inference_seconds`` unless ``observe`` is False (warm-up)."""
-        rt = self.runtime
-        if fused and not coarse:
-            t0 = time.perf_counter()
-            out = rt.run_fused(feeds)
-            dt = time.perf_counter() - t0
-            if observe:
-                self.metrics.inference.labels("fused").observe(dt)
-            return out.actions, out.coeff_low, out.coeff_high, dt * 1000.0
-        t0 = time.perf_counter()
-        coeff_low, gripper = rt.run_low(feeds)
-        t1 = time.perf_counter()
-        if observe:
-            self.metrics.inference.labels("low").observe(t1 - t0)
-        if on_coarse is not None:
-            on_coarse(rt.decode(coeff_low, None, gripper), coeff_low, (t1 - t0) * 1000.0)
-        if still_wanted is not None and not still_wanted():
-            return None
-        t2 = time.perf_counter()
-        coeff_high = rt.run_high(feeds, coeff_low)
-        t3 = time.perf_counter()
-        if observe:
-            self.metrics.inference.labels("high").observe(t3 - t2)
-        actions = rt.decode(coeff_low, coeff_high, gripper)
-        return actions, coeff_low, coeff_high, ((t1 - t0) + (t3 - t2)) * 1000.0
+    def _observe(self, role: str, seconds: float) -> None:
+        self.metrics.inference.labels(role).observe(seconds)
 
     def _run_batch(self, batch: list[InferRequest]) -> None:
         loop = self._loop
@@ -409,50 +366,39 @@ class PolicyEngine:
             self.metrics.queue_time.observe(t_start - r.arrival)
         feeds = self.runtime.stack([r.obs for r in batch], [r.lang for r in batch])
         want_coarse = self.has_stages and any(r.coarse is not None for r in batch)
-        use_fused = self.runtime.has_fused
 
-        def on_coarse(actions: np.ndarray, coeff_low: np.ndarray, infer_ms: float) -> None:
-            version = getattr(chunk, "model_version", None)
-            results = self._results("COARSE", batch, t_start, infer_ms, actions, coeff_low, None, version)
+        def on_coarse(actions: np.ndarray, coeff_low: np.ndarray, infer_ms: float) -> bool:
+            out = StageOutputs(actions, coeff_low, None, infer_ms)
+            results = self._results(Stage.COARSE, batch, t_start, out, scope.model_version)
             loop.call_soon_threadsafe(self._deliver, batch, results, True)
-
-        def still_wanted() -> bool:
             now = time.monotonic()
-            return any(r.dead(now) is None for r in batch)
+            return any(r.dead(now) is None for r in batch)  # the high stage only for someone
 
         # A remote backend times its calls by the batch's deadlines (None: no deadline) and
         # keeps the batch's stages on one model version; the chunk reports that version.
         deadlines = [r.deadline for r in batch if r.deadline is not None]
         first = min(deadlines) if deadlines else None
         last = max(deadlines) if len(deadlines) == n else None
-        context = getattr(self.runtime.backend, "batch_context", None)
-        scope: Any = context(first, last) if callable(context) else contextlib.nullcontext()
-        with scope as chunk:
-            out = self._compute_arrays(
+        with self.backend.batch_context(first, last) as scope:
+            out = self.runtime.compute(
                 feeds,
-                coarse=want_coarse or not use_fused,
-                fused=use_fused,
+                stages=want_coarse or not self.runtime.has_fused,
                 on_coarse=on_coarse if want_coarse else None,
-                still_wanted=still_wanted if want_coarse else None,
+                timer=self._observe,
             )
         if out is None:
             self.metrics.dropped.labels("after_coarse").inc()
             loop.call_soon_threadsafe(self._deliver, batch, None, False)
             return
-        actions, coeff_low, coeff_high, infer_ms = out
-        version = getattr(chunk, "model_version", None)
-        results = self._results("FINAL", batch, t_start, infer_ms, actions, coeff_low, coeff_high, version)
+        results = self._results(Stage.FINAL, batch, t_start, out, scope.model_version)
         loop.call_soon_threadsafe(self._deliver, batch, results, False)
 
     def _results(
         self,
-        stage: str,
+        stage: Stage,
         batch: list[InferRequest],
         t_start: float,
-        infer_ms: float,
-        actions: np.ndarray,
-        coeff_low: np.ndarray | None,
-        coeff_high: np.ndarray | None,
+        out: StageOutputs,
         model_version: str | None = None,
     ) -> list[ChunkResult | ServeError | None]:
         """Per-request results of one batch; a request whose chunk is not finite gets an error.
@@ -462,14 +408,15 @@ class PolicyEngine:
         """
         done = time.perf_counter()
         n = len(batch)
+        actions, coeff_low, coeff_high = out.actions, out.coeff_low, out.coeff_high
         finite = np.isfinite(actions.reshape(n, -1)).all(axis=1)
-        out: list[ChunkResult | ServeError | None] = []
+        results: list[ChunkResult | ServeError | None] = []
         for i, r in enumerate(batch):
-            if stage == "COARSE" and r.coarse is None:
-                out.append(None)
+            if stage is Stage.COARSE and r.coarse is None:
+                results.append(None)
             elif not finite[i]:
                 self.metrics.nonfinite.inc()
-                out.append(
+                results.append(
                     ServeError(
                         "OUT_OF_RANGE",
                         "the policy's actions for this observation are not finite"
@@ -478,20 +425,20 @@ class PolicyEngine:
                     )
                 )
             else:
-                out.append(
+                results.append(
                     ChunkResult(
                         stage,
                         actions[i],
                         None if coeff_low is None else coeff_low[i],
                         None if coeff_high is None else coeff_high[i],
                         (t_start - r.arrival) * 1000.0,
-                        infer_ms,
+                        out.infer_ms,
                         (done - r.arrival) * 1000.0,
                         n,
                         model_version,
                     )
                 )
-        return out
+        return results
 
     def _deliver(
         self,

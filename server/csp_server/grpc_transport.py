@@ -46,9 +46,8 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
 from csp_core.settings import option
 from csp_protos.codec import pb
-from csp_server.errors import ServeError
 from csp_server.memory import MEMORY, MessageMemory
-from csp_server.service import PolicyService
+from csp_server.service import CSP_V1, Call, PolicyService
 
 __all__ = ["GrpcOptions", "GrpcTransport"]
 
@@ -136,9 +135,9 @@ class _Servicer:
             if not self.service.authorized(header):
                 self.service.metrics.errors.labels("grpc", "UNAUTHENTICATED").inc()
                 return grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (authorization: Bearer ...)"
-        if not self.service.engine.ready:
-            self.service.metrics.errors.labels("grpc", "UNAVAILABLE").inc()
-            return grpc.StatusCode.UNAVAILABLE, self.service.engine.not_ready_reason
+        if (err := self.service.unavailable()) is not None:
+            self.service.metrics.errors.labels("grpc", err.code).inc()
+            return grpc.StatusCode[err.code], str(err)
         return None
 
     async def _check(self, context: grpc.aio.ServicerContext) -> None:
@@ -165,30 +164,26 @@ class _Servicer:
         try:
             refusal = self._refusal(context)
             if refusal is None:
-                self.service.received("grpc")
-                try:
-                    with self.memory.held(size):  # token first, then the in-flight budget
-                        msg = self.service.parse(request, "grpc")
-                        req = await self.service.prepare_async(
-                            msg,
-                            "grpc",
-                            context.peer(),
-                            self.service.deadline(context.time_remaining()),
-                            arrival,
-                        )
-                        res = await self.service.final(req, "grpc")
-                    return self.service.chunk_message(res, msg)
-                except ServeError as exc:  # exc and its traceback go at the end of this block
-                    refusal = self._status(self.service.failed("grpc", exc))
-            request = msg = req = None  # type: ignore[assignment]  # see above
+                call = Call(
+                    "grpc",
+                    context.peer(),
+                    arrival,
+                    self.service.deadline(context.time_remaining()),
+                    unary=True,
+                    memory=self.memory,
+                    size=size,
+                )
+                async with contextlib.aclosing(self.service.handle(call, request, CSP_V1)) as replies:
+                    async for reply in replies:
+                        if isinstance(reply, pb.ActionChunk):
+                            return reply
+                        refusal = grpc.StatusCode[reply.code], reply.message
+            request = replies = None  # type: ignore[assignment]  # see above
+            assert refusal is not None
             await context.abort(*refusal)
             raise AssertionError("unreachable: abort raises")
         finally:  # answered, refused or unauthenticated: a large request's memory goes back
             self.memory.freed(size, "grpc")
-
-    @staticmethod
-    def _status(err: ServeError) -> tuple[grpc.StatusCode, str]:
-        return grpc.StatusCode[err.code], str(err)
 
     async def StreamInfer(
         self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
@@ -202,25 +197,21 @@ class _Servicer:
         pending: set[asyncio.Task[None]] = set()
 
         async def answer(data: bytes, arrival: float) -> None:
-            msg: pb.Observation | None = None
-            self.service.received("grpc_stream")
+            call = Call(
+                "grpc_stream",
+                default_session,
+                arrival,
+                self.service.deadline(context.time_remaining()),
+                error_echo=default_session,
+                memory=self.memory,
+                size=len(data),
+            )
             try:
-                with self.memory.held(len(data)):
-                    msg = self.service.parse(data, "grpc_stream")
-                    req = await self.service.prepare_async(
-                        msg,
-                        "grpc_stream",
-                        default_session,
-                        self.service.deadline(context.time_remaining()),
-                        arrival,
-                    )
-                    async for res in self.service.results(req, "grpc_stream"):
-                        out.put_nowait(pb.StreamReply(chunk=self.service.chunk_message(res, msg)))
-            except ServeError as exc:  # not bound to a name: its traceback holds this frame
-                reply = self.service.error_message(
-                    self.service.failed("grpc_stream", exc), msg, default_session
-                )
-                out.put_nowait(pb.StreamReply(error=reply))
+                async for reply in self.service.handle(call, data, CSP_V1):
+                    if isinstance(reply, pb.ActionChunk):
+                        out.put_nowait(pb.StreamReply(chunk=reply))
+                    else:
+                        out.put_nowait(pb.StreamReply(error=reply))
             finally:
                 out.put_nowait(_ANSWERED)
                 self.memory.freed(len(data), "grpc_stream")
@@ -251,7 +242,7 @@ class _Servicer:
                 t.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await read_task
-            self.service.engine.sessions.forget(default_session)
+            self.service.forget(default_session)
 
 
 def _enable_reflection(server: grpc.aio.Server) -> bool:

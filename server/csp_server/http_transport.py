@@ -110,7 +110,7 @@ def create_app(
     @app.get("/v1/spec")
     async def spec(request: Request) -> Response:
         # plus the execution providers the sessions actually loaded (not the requested ones)
-        return denied(request) or JSONResponse({**service.spec_dict, "providers": service.engine.providers})
+        return denied(request) or JSONResponse({**service.spec_dict, "providers": service.providers})
 
     known = {r.path for r in app.routes if isinstance(r, APIRoute)}
 

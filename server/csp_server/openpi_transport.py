@@ -37,7 +37,8 @@ from websockets.http11 import Request, Response
 from csp_server.errors import ServeError
 from csp_server.memory import MEMORY, MessageMemory
 from csp_server.openpi_aliases import apply_aliases
-from csp_server.service import PolicyService
+from csp_server.requests import ChunkResult
+from csp_server.service import Call, Mapped, PolicyService
 
 __all__ = ["OpenpiTransport", "pack", "unpack"]
 
@@ -108,8 +109,34 @@ def unpack(data: bytes) -> Any:
         ) from None
 
 
-def _error_text(err: ServeError) -> str:
-    return f"error: {err.code}: {err}"
+class _OpenpiWire:
+    """openpi's msgpack frames: a dict of observations (and ``prompt``) in, a dict with
+    ``actions`` out, an error as a text frame (:class:`csp_server.service.Wire`)."""
+
+    def __init__(self, aliases: Mapping[str, str]) -> None:
+        self.aliases = aliases
+
+    def parse(self, data: bytes | str) -> Mapped:
+        if isinstance(data, str):
+            raise ServeError("INVALID_ARGUMENT", "expected a binary msgpack frame, got text", "frame")
+        obs = unpack(data)
+        if not isinstance(obs, dict):
+            raise ServeError("INVALID_ARGUMENT", "the request must be a dict of observations", "frame")
+        obs = apply_aliases(obs, self.aliases)
+        prompt = obs.pop("prompt", "")
+        if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU":
+            prompt = str(prompt.item())
+        if isinstance(prompt, bytes):
+            prompt = prompt.decode("utf-8", "replace")
+        if not isinstance(prompt, str):
+            raise ServeError("INVALID_ARGUMENT", "must be a string", "prompt")
+        return Mapped(obs, prompt)
+
+    def chunk(self, service: PolicyService, res: ChunkResult, parsed: Any, call: Call) -> bytes:
+        return pack(service.openpi_reply(res))
+
+    def error(self, service: PolicyService, err: ServeError, parsed: Any, call: Call) -> str:
+        return f"error: {err.code}: {err}"
 
 
 class OpenpiTransport:
@@ -129,6 +156,7 @@ class OpenpiTransport:
         self.max_frame_bytes = max_frame_bytes
         # client key -> bundle key (--openpi-aliases; checked by csp_server.openpi_aliases)
         self.aliases = dict(aliases or {})
+        self._wire = _OpenpiWire(self.aliases)
         self._server: Server | None = None
         self._ids = itertools.count(1)
         self._inflight = 0
@@ -158,9 +186,8 @@ class OpenpiTransport:
             return connection.respond(
                 HTTPStatus.UNAUTHORIZED, "missing or wrong api key (Authorization: Api-Key ...)\n"
             )
-        if not self.service.engine.ready:
-            reason = self.service.engine.not_ready_reason
-            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, f"{reason}\n")
+        if (err := self.service.unavailable()) is not None:
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, f"{err}\n")
         return None
 
     async def _handle(self, ws: ServerConnection) -> None:
@@ -186,34 +213,16 @@ class OpenpiTransport:
                     if self._inflight == 0:
                         self._idle.set()
         finally:
-            self.service.engine.sessions.forget(session)
+            self.service.forget(session)
 
     async def _answer(self, frame: str | bytes, session: str, arrival: float) -> bytes | str:
-        self.service.received("openpi")
-        try:
-            if isinstance(frame, str):
-                raise ServeError("INVALID_ARGUMENT", "expected a binary msgpack frame, got text", "frame")
-            with self.memory.held(len(frame)):  # the in-flight budget of large messages
-                obs = unpack(frame)
-                if not isinstance(obs, dict):
-                    raise ServeError(
-                        "INVALID_ARGUMENT", "the request must be a dict of observations", "frame"
-                    )
-                obs = apply_aliases(obs, self.aliases)
-                prompt = obs.pop("prompt", "")
-                if isinstance(prompt, np.ndarray) and prompt.dtype.kind in "SU":
-                    prompt = str(prompt.item())
-                if isinstance(prompt, bytes):
-                    prompt = prompt.decode("utf-8", "replace")
-                if not isinstance(prompt, str):
-                    raise ServeError("INVALID_ARGUMENT", "must be a string", "prompt")
-                req = await self.service.prepare_mapping_async(obs, "openpi", session, prompt, arrival)
-                res = await self.service.final(req, "openpi")
-                return pack(self.service.openpi_reply(res))
-        except ServeError as exc:
-            # not bound to a name: its traceback holds this frame, which holds the frame's bytes
-            # (a cycle that kept refused 24 MiB frames alive until the garbage collector ran)
-            return _error_text(self.service.failed("openpi", exc))
+        """One frame's reply: the openpi wire around :meth:`PolicyService.handle` (final only)."""
+        size = len(frame) if isinstance(frame, bytes) else 0
+        call = Call("openpi", session, arrival, unary=True, memory=self.memory, size=size)
+        reply: bytes | str = ""
+        async for item in self.service.handle(call, frame, self._wire):
+            reply = item  # unary: one reply, the final chunk or the error
+        return reply
 
     async def start(self) -> int:
         self._server = await serve(

@@ -461,7 +461,7 @@ class Recorder:
         if kind == "act":
             res, model_version = item[3], item[4]
             out = pb.ActionChunk(
-                stage=pb.COARSE if res.stage == "COARSE" else pb.FINAL,
+                stage=int(res.stage),
                 model_version=getattr(res, "model_version", None) or model_version,
             )
             to_tensor(np.asarray(res.actions, dtype=np.float32), out.actions)

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from csp_core.contract import Stage
+
 __all__ = ["ChunkResult", "InferRequest", "set_exception", "set_result"]
 
 
@@ -22,7 +24,7 @@ __all__ = ["ChunkResult", "InferRequest", "set_exception", "set_result"]
 class ChunkResult:
     """One delivered chunk: ``actions`` (K, A); coefficients (normalized) when present."""
 
-    stage: str  # "COARSE" or "FINAL"
+    stage: Stage  # COARSE or FINAL
     actions: np.ndarray
     coeff_low: np.ndarray | None
     coeff_high: np.ndarray | None

@@ -1,10 +1,19 @@
 """What every transport does the same way, so each wire is only framing.
 
 Validation (through the one codec, :mod:`csp_protos.codec`), instruction -> embedding with
-per-session memory, deadlines, the token check, the spec, turning engine results into
-``ActionChunk`` messages, and the metrics for all of it. A transport awaits
-:meth:`PolicyService.prepare_async` (or :meth:`prepare_mapping_async` for openpi dicts), then
-iterates :meth:`PolicyService.results`, and reports failures through :meth:`PolicyService.failed`.
+per-session memory, deadlines, the token check, readiness, the spec, turning engine results
+into replies, and the metrics for all of it.
+
+One pipeline: :meth:`PolicyService.handle` is the only per-observation path, whatever the
+transport::
+
+    received -> parse -> ready? -> prepare -> engine (results, finiteness) -> chunk reply
+                                                     any ServeError on the way -> error reply
+
+A transport is framing around it: it says who called and how (a :class:`Call`), what its
+wire is (a :class:`Wire`: csp.v1 protobuf, :data:`CSP_V1`, or openpi's msgpack), and sends
+what ``handle`` yields. The service owns the sessions (:meth:`PolicyService.forget`) and
+readiness (:meth:`PolicyService.unavailable`, also for a transport's connection-level check).
 
 Off the event loop: every transport and every robot share one loop, so a request's CPU work
 there delays every other robot's reply. Two things go to a small pool
@@ -19,28 +28,117 @@ pool's backlog a request is RESOURCE_EXHAUSTED.
 
 from __future__ import annotations
 
+import contextlib
 import hmac
 import logging
 import math
 import os
 import time
 from collections.abc import AsyncIterator, Mapping
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 from google.protobuf import json_format
 
+from csp_core.contract import Stage
 from csp_core.ratelimit import RateLimitedLog
-from csp_protos.codec import Limits, ObservationSchema, pb, spec_to_proto, to_tensor
+from csp_protos.codec import (
+    Limits,
+    ObservationSchema,
+    Timings,
+    encode_chunk,
+    encode_error,
+    pb,
+    spec_to_proto,
+)
 from csp_protos.reply_auth import root_key
 from csp_server.decode_pool import DecodePool
 from csp_server.engine import PolicyEngine
 from csp_server.errors import ServeError, as_serve_error, cap
+from csp_server.memory import MessageMemory
 from csp_server.requests import ChunkResult, InferRequest
 
-__all__ = ["PolicyService"]
+__all__ = ["CSP_V1", "Call", "Mapped", "PolicyService", "Wire"]
 
 log = logging.getLogger("csp_server.service")
+
+
+R = TypeVar("R")
+
+
+@dataclass(frozen=True, slots=True)
+class Call:
+    """One observation as a transport received it: who sent it, when, and how to answer.
+
+    ``session``: the session an observation without ``session_id`` belongs to (the
+    connection, stream or robot). ``echo``: the ``session_id`` replies carry when the
+    observation names none; ``error_echo`` the one errors carry (None: ``echo``).
+    ``unary``: only the final chunk, never a coarse one. ``memory``/``size``: the message's
+    bytes are held against the in-flight budget (``--max-inflight-mb``) while it is handled.
+    """
+
+    transport: str
+    session: str
+    arrival: float
+    deadline: float | None = None
+    unary: bool = False
+    echo: str = ""
+    error_echo: str | None = None
+    memory: MessageMemory | None = None
+    size: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class Mapped:
+    """An observation as a plain ``{key: array}`` and its instruction (openpi's dicts)."""
+
+    obs: Mapping[str, Any]
+    instruction: str
+
+
+Parsed = pb.Observation | Mapped
+
+
+class Wire(Protocol, Generic[R]):
+    """How one wire reads an observation and writes replies; the pipeline is the same."""
+
+    def parse(self, data: bytes | str) -> Parsed:
+        """The message -> an observation; a ServeError (INVALID_ARGUMENT) when it is none."""
+        ...
+
+    def chunk(self, service: PolicyService, res: ChunkResult, parsed: Parsed, call: Call) -> R: ...
+
+    def error(self, service: PolicyService, err: ServeError, parsed: Parsed | None, call: Call) -> R: ...
+
+
+class _CspV1:
+    """csp.v1 protobuf: ``Observation`` bytes in; ``ActionChunk`` and ``Error`` out."""
+
+    def parse(self, data: bytes | str) -> pb.Observation:
+        msg = pb.Observation()
+        try:
+            if not data or not isinstance(data, bytes):
+                raise ValueError("empty")
+            msg.ParseFromString(data)
+        except Exception:
+            n = len(data or b"")
+            raise ServeError(
+                "INVALID_ARGUMENT", f"{n} bytes that are not a csp.v1.Observation", "payload"
+            ) from None
+        return msg
+
+    def chunk(self, service: PolicyService, res: ChunkResult, parsed: Parsed, call: Call) -> pb.ActionChunk:
+        assert isinstance(parsed, pb.Observation)
+        return service.chunk_message(res, parsed, call.echo)
+
+    def error(self, service: PolicyService, err: ServeError, parsed: Parsed | None, call: Call) -> pb.Error:
+        msg = parsed if isinstance(parsed, pb.Observation) else None
+        return service.error_message(err, msg, call.echo if call.error_echo is None else call.error_echo)
+
+
+#: The csp.v1 wire (gRPC, Zenoh).
+CSP_V1: Wire[Any] = _CspV1()
 
 
 class PolicyService:
@@ -95,24 +193,49 @@ class PolicyService:
             return False
         return hmac.compare_digest(raw[len(prefix) :].strip(), self._token)
 
-    # -- requests -------------------------------------------------------------------------------
-    def received(self, transport: str) -> None:
-        """Count one request as it arrives (after the token check), whatever becomes of it."""
-        self.metrics.requests.labels(transport).inc()
+    # -- readiness and sessions -------------------------------------------------------------------
+    def unavailable(self) -> ServeError | None:
+        """Why no observation can be served now (UNAVAILABLE), or None when ready. ``handle``
+        asks it of every observation; a transport may ask it once per connection too."""
+        engine = self.engine
+        if engine.ready:
+            return None
+        return ServeError("UNAVAILABLE", engine.not_ready_reason)
 
-    def parse(self, data: bytes | None, transport: str) -> pb.Observation:
-        """Wire bytes -> ``Observation``; a malformed message is INVALID_ARGUMENT naming the payload."""
-        msg = pb.Observation()
+    @property
+    def providers(self) -> list[str]:
+        """The execution providers the model actually runs on (``/v1/spec``)."""
+        return self.engine.providers
+
+    def forget(self, session: str) -> None:
+        """A connection's or stream's default session is over: its state goes now."""
+        self.engine.sessions.forget(session)
+
+    # -- the pipeline ---------------------------------------------------------------------------
+    async def handle(self, call: Call, data: bytes | str, wire: Wire[R]) -> AsyncIterator[R]:
+        """The one per-observation path (module doc): yields each reply in ``wire``'s form,
+        the coarse chunk (when asked and available), then the final one, or one error."""
+        self.metrics.requests.labels(call.transport).inc()  # whatever becomes of it
+        parsed: Parsed | None = None
         try:
-            if not data:
-                raise ValueError("empty")
-            msg.ParseFromString(data)
-        except Exception:
-            n = len(data or b"")
-            raise ServeError(
-                "INVALID_ARGUMENT", f"{n} bytes that are not a csp.v1.Observation", "payload"
-            ) from None
-        return msg
+            with contextlib.nullcontext() if call.memory is None else call.memory.held(call.size):
+                parsed = wire.parse(data)
+                if (err := self.unavailable()) is not None:
+                    raise err
+                if isinstance(parsed, Mapped):
+                    req = await self.prepare_mapping_async(
+                        parsed.obs, call.transport, call.session, parsed.instruction, call.arrival
+                    )
+                else:
+                    req = await self.prepare_async(
+                        parsed, call.transport, call.session, call.deadline, call.arrival
+                    )
+                if call.unary:
+                    req.want_coarse = False
+                async for res in self._results(req, call.transport):
+                    yield wire.chunk(self, res, parsed, call)
+        except ServeError as exc:  # not kept: its traceback holds this frame, which holds data
+            yield wire.error(self, self.failed(call.transport, exc), parsed, call)
 
     @staticmethod
     def deadline(timeout_s: float | None, timeout_ms: int = 0) -> float | None:
@@ -255,7 +378,7 @@ class PolicyService:
         nothing left in it); its threads end after their current item."""
         self.pool.close()
 
-    async def results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
+    async def _results(self, req: InferRequest, transport: str) -> AsyncIterator[ChunkResult]:
         """Submit, then yield the coarse chunk (when asked and available) and the final one."""
         rec = self.recorder
         try:
@@ -273,7 +396,9 @@ class PolicyService:
                 except ServeError:
                     coarse = None  # the final future carries the same error
                 if coarse is not None:
-                    self.metrics.latency.labels(transport, "COARSE").observe(coarse.total_ms / 1000.0)
+                    self.metrics.latency.labels(transport, Stage.COARSE.name).observe(
+                        coarse.total_ms / 1000.0
+                    )
                     if rec is not None:
                         rec.replied(req, coarse, self.engine.manifest.model_version)
                     yield coarse
@@ -286,19 +411,10 @@ class PolicyService:
                     rec.failed(req, err)
                 raise err from None
             raise
-        self.metrics.latency.labels(transport, "FINAL").observe(final.total_ms / 1000.0)
+        self.metrics.latency.labels(transport, Stage.FINAL.name).observe(final.total_ms / 1000.0)
         if rec is not None:
             rec.replied(req, final, self.engine.manifest.model_version)
         yield final
-
-    async def final(self, req: InferRequest, transport: str) -> ChunkResult:
-        """Only the final chunk (unary calls)."""
-        req.want_coarse = False
-        last: ChunkResult | None = None
-        async for res in self.results(req, transport):
-            last = res
-        assert last is not None
-        return last
 
     def failed(self, transport: str, exc: BaseException) -> ServeError:
         """Count an error and return its ServeError form (unexpected ones are logged)."""
@@ -313,48 +429,39 @@ class PolicyService:
 
     # -- replies --------------------------------------------------------------------------------
     def chunk_message(
-        self,
-        res: ChunkResult,
-        msg: pb.Observation | None = None,
-        session_id: str = "",
-        with_coeffs: bool = False,
+        self, res: ChunkResult, msg: pb.Observation | None = None, session_id: str = ""
     ) -> pb.ActionChunk:
-        out = pb.ActionChunk(
+        """A result as ``ActionChunk``, echoing the observation's ids (``session_id`` when it
+        names no session); coefficients when the observation asked for them."""
+        coeffs = msg is not None and msg.return_coefficients
+        return encode_chunk(
+            res.actions,
+            stage=res.stage,
+            timings=Timings(res.queue_ms, res.infer_ms, res.total_ms, res.batch_size),
             start_tick=msg.tick if msg is not None else 0,
-            stage=pb.COARSE if res.stage == "COARSE" else pb.FINAL,
             model_version=res.model_version or self.engine.manifest.model_version,
-            session_id=(msg.session_id if msg is not None and msg.session_id else session_id),
+            session_id=msg.session_id if msg is not None and msg.session_id else session_id,
             request_id=msg.request_id if msg is not None else 0,
+            coeff_low=res.coeff_low if coeffs else None,
+            coeff_high=res.coeff_high if coeffs else None,
         )
-        to_tensor(res.actions, out.actions)
-        if with_coeffs or (msg is not None and msg.return_coefficients):
-            if res.coeff_low is not None:
-                to_tensor(res.coeff_low, out.coeff_low)
-            if res.coeff_high is not None:
-                to_tensor(res.coeff_high, out.coeff_high)
-        t = out.timings
-        t.queue_ms = res.queue_ms
-        t.infer_ms = res.infer_ms
-        t.total_ms = res.total_ms
-        t.batch_size = res.batch_size
-        return out
 
     @staticmethod
     def error_message(err: ServeError, msg: pb.Observation | None = None, session_id: str = "") -> pb.Error:
-        return pb.Error(
-            code=err.code,
-            message=str(err),
-            field=err.field,
-            request_id=msg.request_id if msg is not None else 0,
+        return encode_error(
+            err.code,
+            str(err),
+            err.field,
+            msg.request_id if msg is not None else 0,
             # capped: a refused 1 MiB session_id must not come back whole (errors quote <= 200 chars)
-            session_id=cap(msg.session_id if msg is not None and msg.session_id else session_id),
+            cap(msg.session_id if msg is not None and msg.session_id else session_id),
         )
 
     def openpi_reply(self, res: ChunkResult) -> dict[str, Any]:
         """The dict an openpi client gets back: ``actions`` (K, A) plus timing like openpi's server."""
         return {
             "actions": np.ascontiguousarray(res.actions, dtype=np.float32),
-            "stage": res.stage,
+            "stage": res.stage.name,
             "model_version": res.model_version or self.engine.manifest.model_version,
             "server_timing": {"infer_ms": res.infer_ms, "queue_ms": res.queue_ms, "total_ms": res.total_ms},
             "policy_timing": {"infer_ms": res.infer_ms, "batch_size": res.batch_size},

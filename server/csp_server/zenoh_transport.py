@@ -72,7 +72,7 @@ from csp_protos.reply_auth import (
 from csp_protos.zenoh_config import build_config
 from csp_server.errors import ServeError, cap
 from csp_server.memory import MEMORY
-from csp_server.service import PolicyService
+from csp_server.service import CSP_V1, Call, PolicyService
 
 __all__ = ["ZenohOptions", "ZenohTransport"]
 
@@ -342,23 +342,14 @@ class ZenohTransport:
         pub.put(payload, attachment=self._tag(caller, key_expr, payload))
 
     async def _answer_query(self, query: zenoh.Query, payload: bytes, caller: Caller, arrival: float) -> None:
-        msg: pb.Observation | None = None
+        call = Call("zenoh", f"zenoh-query-{id(query)}", arrival)
         try:
             with query:
-                try:
-                    self.service.received("zenoh")
-                    msg = self.service.parse(payload, "zenoh")
-                    if not self.service.engine.ready:
-                        raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
-                    req = await self.service.prepare_async(
-                        msg, "zenoh", f"zenoh-query-{id(query)}", arrival=arrival
-                    )
-                    async for res in self.service.results(req, "zenoh"):
-                        chunk = self.service.chunk_message(res, msg).SerializeToString()
-                        self._reply(query, caller, self.key_infer, chunk)
-                except ServeError as exc:
-                    err = self.service.failed("zenoh", exc)
-                    self._reply_err(query, self.service.error_message(err, msg).SerializeToString())
+                async for reply in self.service.handle(call, payload, CSP_V1):
+                    if isinstance(reply, pb.ActionChunk):
+                        self._reply(query, caller, self.key_infer, reply.SerializeToString())
+                    else:
+                        self._reply_err(query, reply.SerializeToString())
         except Exception:  # a reply to a vanished querier must not take the transport down
             log.debug("zenoh query reply failed", exc_info=True)
 
@@ -384,27 +375,15 @@ class ZenohTransport:
         return pub
 
     async def _answer_sample(self, robot: str, payload: bytes, caller: Caller, arrival: float) -> None:
-        self.service.received("zenoh_pubsub")
-        msg: pb.Observation | None = None
+        call = Call("zenoh_pubsub", robot, arrival, echo=robot)  # the robot id is its session id
         key = self.keys.actions(robot)
         try:
             pub = self._publisher(robot)
-            try:
-                msg = self.service.parse(payload, "zenoh_pubsub")
-                if not self.service.engine.ready:
-                    raise ServeError("UNAVAILABLE", self.service.engine.not_ready_reason)
-                if not msg.session_id:
-                    msg.session_id = robot
-                req = await self.service.prepare_async(msg, "zenoh_pubsub", robot, arrival=arrival)
-                async for res in self.service.results(req, "zenoh_pubsub"):
-                    self._publish(
-                        pub, key, caller, pb.StreamReply(chunk=self.service.chunk_message(res, msg))
-                    )
-            except ServeError as exc:
-                err = self.service.failed("zenoh_pubsub", exc)
-                self._publish(
-                    pub, key, caller, pb.StreamReply(error=self.service.error_message(err, msg, robot))
-                )
+            async for reply in self.service.handle(call, payload, CSP_V1):
+                if isinstance(reply, pb.ActionChunk):
+                    self._publish(pub, key, caller, pb.StreamReply(chunk=reply))
+                else:
+                    self._publish(pub, key, caller, pb.StreamReply(error=reply))
         except Exception:
             log.warning("zenoh pub/sub answer for %r failed", robot, exc_info=True)
 

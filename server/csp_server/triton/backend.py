@@ -72,6 +72,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from csp_core.bundle import Manifest, load_language_table
 from csp_core.cli import UsageError
+from csp_core.runtime import BackendHealth, BackendInfo
 from csp_server.errors import ServeError
 from csp_server.triton import DEFAULT_NAME, model_name
 
@@ -414,6 +415,17 @@ class TritonBackend:
         raise ServeError(code, f"no Triton host could run {model}: {detail}")
 
     # -- what the engine and the server ask -------------------------------------------------------
+    def info(self) -> BackendInfo:
+        """What it runs on and takes, from the first ready host's model configs (read at open)."""
+        return BackendInfo(
+            {"remote": tuple(self.loaded_providers())}, self.gpu_loaded(), self.max_batch, self.max_inflight
+        )
+
+    def health(self) -> BackendHealth:
+        """Up while one host can take traffic; else why not, host by host."""
+        ok = self.healthy()
+        return BackendHealth(ok, "" if ok else self.unhealthy_reason(), tuple(self.status()))
+
     @contextlib.contextmanager
     def batch_context(self, first: float | None = None, last: float | None = None) -> Iterator[_Chunk]:
         """One batch's stages on this thread: deadlines, and one host/version for low -> high."""
