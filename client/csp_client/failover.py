@@ -94,6 +94,11 @@ class FailoverLink:
         names: how the logs name each link (default: its target or endpoint).
     """
 
+    #: The longest the failover waits for a thread of its own: a link's background close
+    #: before that link is opened again, and the failover thread when ``close`` is called
+    #: (a close or an open that hangs must not hang the robot's client).
+    JOIN_S = 5.0
+
     def __init__(
         self, links: Sequence[Link], *, open_timeout_s: float = 1.0, names: Sequence[str] | None = None
     ) -> None:
@@ -147,7 +152,7 @@ class FailoverLink:
             self._closed = True
             self._cv.notify_all()
         if self._worker is not None and self._worker is not threading.current_thread():
-            self._worker.join(timeout=5.0)
+            self._worker.join(timeout=self.JOIN_S)
         i, self._active = self._active, None
         if i is not None:
             with contextlib.suppress(Exception):
@@ -174,7 +179,7 @@ class FailoverLink:
         link = self.links[i]
         closing = self._closing.pop(i, None)
         if closing is not None:
-            closing.join(timeout=5.0)  # a link closed in the background is opened again
+            closing.join(timeout=self.JOIN_S)  # a link closed in the background is opened again
         self._active = i  # its tap may report while it opens
         try:
             spec = link.open(self._taps[i], timeout_s)
