@@ -175,7 +175,11 @@ TARGETS: dict[str, Target] = {
         extra_args=("-m", "not slow"),
     ),
     "failover": Target(
-        CLIENT, "csp_client/failover.py", ("tests/test_client_failover.py",), extra_args=("-m", "not slow")
+        CLIENT,
+        "csp_client/failover.py",
+        # the scripted links first: they fail in milliseconds where the live-loop tests take seconds
+        ("tests/test_client_failover_mutants.py", "tests/test_client_failover.py"),
+        extra_args=("-m", "not slow"),
     ),
     "engine_guard": Target(
         "server/csp_server",
