@@ -3,17 +3,30 @@
 import numpy as np
 import pytest
 
-from csp_client.merges import CrossfadeMerge, EnsembleMerge, ReplaceMerge, SpectralMerge, make_merge
+from csp_client.merges import (
+    CrossfadeMerge,
+    EnsembleMerge,
+    Junction,
+    ReplaceMerge,
+    SpectralMerge,
+    make_merge,
+)
 from csp_core.spectral import dct, idct
 
 A = 7
+
+
+def junction(prefix, old, new, out, w_old, w_out, head=None):
+    """The scheduler's aligned inputs; no ``head``: the new chunk predicted no executed tick."""
+    head = np.zeros((0, new.shape[1])) if head is None else head
+    return Junction(prefix=prefix, head=head, old=old, weights_old=w_old, new=new, out=out, weights_out=w_out)
 
 
 def _run(merge, prefix, old, new, w_old=None):
     out = np.zeros_like(new)
     w_out = np.zeros(new.shape[0])
     w_old = np.ones(old.shape[0]) if w_old is None else w_old
-    merge.merge(prefix, old, new, out, w_old, w_out)
+    merge.merge(junction(prefix, old, new, out, w_old, w_out))
     return out, w_out
 
 
@@ -65,7 +78,7 @@ def test_ensemble_weighs_older_predictions_more_with_positive_m():
 def _spectral(prefix, old, new, head, split=4, high_gain=0.0):
     out = np.zeros_like(new)
     SpectralMerge(range(6), split=split, high_gain=high_gain).merge(
-        prefix, old, new, out, np.ones(old.shape[0]), np.zeros(new.shape[0]), head=head
+        junction(prefix, old, new, out, np.ones(old.shape[0]), np.zeros(new.shape[0]), head=head)
     )
     return out
 
@@ -134,7 +147,7 @@ def test_no_overlap_gives_the_new_chunk_and_unit_weights(merge):
     prefix, _, new = _chunks()
     out = np.full_like(new, np.nan)
     w = np.full(new.shape[0], np.nan)
-    merge.merge(prefix, np.zeros((0, A)), new, out, np.zeros(0), w, head=prefix + 1.0)
+    merge.merge(junction(prefix, np.zeros((0, A)), new, out, np.zeros(0), w, head=prefix + 1.0))
     np.testing.assert_array_equal(out, new)  # nothing executed or planned to blend with
     assert np.all(w == 1.0)
 
@@ -185,7 +198,7 @@ def test_spectral_on_a_single_dim_leaves_the_others_to_the_new_chunk():
     prefix, old, new = _chunks(p=3, n=9, m=13)
     out = np.zeros_like(new)
     SpectralMerge([2], split=4, high_gain=1.0).merge(
-        prefix, old, new, out, np.ones(9), np.zeros(13), head=prefix
+        junction(prefix, old, new, out, np.ones(9), np.zeros(13), head=prefix)
     )
     fade = 0.5 * (1 + np.cos(np.pi * np.arange(1, 10) / 10))
     np.testing.assert_allclose(out[:9, 2], new[:9, 2] + fade * (old[:, 2] - new[:9, 2]), atol=1e-12)

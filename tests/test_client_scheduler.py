@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from csp_client.merges import CrossfadeMerge, EnsembleMerge, ReplaceMerge, SpectralMerge, make_merge
+from csp_client.merges import CrossfadeMerge, EnsembleMerge, Junction, ReplaceMerge, SpectralMerge, make_merge
 from csp_client.messages import Chunk, ObservationField, PolicySpec, ReplyError, Stage, Ticket
 from csp_client.scheduler import ChunkScheduler, LatencyTracker, Verdict
 
@@ -194,7 +194,7 @@ def _plan(s, ticks):
 
 def _expected_spectral(merge, prefix, old, new, head):
     out = np.zeros_like(new)
-    merge.merge(prefix, old, new, out, np.ones(old.shape[0]), np.zeros(new.shape[0]), head=head)
+    merge.merge(Junction(prefix, head, old, np.ones(old.shape[0]), new, out, np.zeros(new.shape[0])))
     return out
 
 

@@ -1,14 +1,17 @@
 """How a newly arrived chunk is combined with the plan the robot is already executing.
 
-Every merge sees the same aligned inputs, prepared by the scheduler (``a`` is the first
-tick not yet executed, ``s <= a`` the new chunk's start tick, ``p = a - s`` the number of
-its ticks already executed):
+Every merge sees the same aligned inputs, a :class:`Junction` prepared by the scheduler
+(``a`` is the first tick not yet executed, ``s <= a`` the new chunk's start tick, ``p = a - s``
+the number of its ticks already executed):
 
-* ``prefix``  ``(p, A)``  the actions actually executed for ticks ``[s, a)``;
-* ``old``     ``(n, A)``  the current plan for ticks ``[a, a + n)`` (``n`` may be 0);
-* ``new``     ``(m, A)``  the new chunk for ticks ``[a, a + m)``, ``n <= m``;
+* ``prefix``       ``(p, A)``  the actions actually executed for ticks ``[s, a)``;
+* ``head``         ``(p, A)``  the new chunk's own prediction for those ticks (or ``(0, A)``);
+* ``old``          ``(n, A)``  the current plan for ticks ``[a, a + n)`` (``n`` may be 0);
+* ``weights_old``  ``(n,)``    the plan's weight sums (the ensemble's state);
+* ``new``          ``(m, A)``  the new chunk for ticks ``[a, a + m)``, ``n <= m``;
 
-and writes the merged plan for ticks ``[a, a + m)`` into ``out``. Four strategies:
+and writes the merged plan for ticks ``[a, a + m)`` into ``out`` ``(m, A)`` and its weight
+sums into ``weights_out`` ``(m,)``. Four strategies:
 
 ``replace``    the new chunk wins outright: the freshest observation, but a step at the
                junction whenever old and new disagree.
@@ -33,8 +36,10 @@ All are allocation-light (they run once per chunk, not per tick) and determinist
 
 from __future__ import annotations
 
+import abc
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,6 +49,7 @@ __all__ = [
     "MERGES",
     "CrossfadeMerge",
     "EnsembleMerge",
+    "Junction",
     "Merge",
     "ReplaceMerge",
     "SpectralMerge",
@@ -51,26 +57,31 @@ __all__ = [
 ]
 
 
-class Merge:
-    """Base class; see the module doc for the meaning of the arguments."""
+@dataclass(slots=True)
+class Junction:
+    """Where a new chunk meets the plan: a merge's aligned inputs and the buffers it writes.
+
+    Views into the scheduler's preallocated arrays; the scheduler keeps one instance and
+    re-points its fields for each chunk, so a merge allocates nothing to be called.
+    """
+
+    prefix: np.ndarray
+    head: np.ndarray
+    old: np.ndarray
+    weights_old: np.ndarray
+    new: np.ndarray
+    out: np.ndarray
+    weights_out: np.ndarray
+
+
+class Merge(abc.ABC):
+    """Base class; see the module doc for the meaning of a :class:`Junction`'s arrays."""
 
     name = "merge"
 
-    def merge(
-        self,
-        prefix: np.ndarray,
-        old: np.ndarray,
-        new: np.ndarray,
-        out: np.ndarray,
-        weights_old: np.ndarray,
-        weights_out: np.ndarray,
-        head: np.ndarray | None = None,
-    ) -> None:
-        """Write the merged plan into ``out`` (m, A) and its weight sums into ``weights_out``.
-
-        ``head`` (p, A) is the new chunk's own prediction for the already executed ticks.
-        """
-        raise NotImplementedError
+    @abc.abstractmethod
+    def merge(self, j: Junction) -> None:
+        """Write the merged plan into ``j.out`` and its weight sums into ``j.weights_out``."""
 
     def describe(self) -> str:
         return self.name
@@ -79,9 +90,9 @@ class Merge:
 class ReplaceMerge(Merge):
     name = "replace"
 
-    def merge(self, prefix, old, new, out, weights_old, weights_out, head=None) -> None:  # type: ignore[override]
-        out[:] = new
-        weights_out[:] = 1.0
+    def merge(self, j: Junction) -> None:
+        j.out[:] = j.new
+        j.weights_out[:] = 1.0
 
 
 class CrossfadeMerge(Merge):
@@ -94,14 +105,14 @@ class CrossfadeMerge(Merge):
             raise ValueError("crossfade width must be >= 1")
         self.width = width
 
-    def merge(self, prefix, old, new, out, weights_old, weights_out, head=None) -> None:  # type: ignore[override]
-        out[:] = new
-        weights_out[:] = 1.0
-        n = old.shape[0] if self.width is None else min(self.width, old.shape[0])
+    def merge(self, j: Junction) -> None:
+        j.out[:] = j.new
+        j.weights_out[:] = 1.0
+        n = j.old.shape[0] if self.width is None else min(self.width, j.old.shape[0])
         if n == 0:
             return
         alpha = (np.arange(1, n + 1, dtype=np.float64) / (n + 1))[:, None]
-        out[:n] = (1.0 - alpha) * old[:n] + alpha * new[:n]
+        j.out[:n] = (1.0 - alpha) * j.old[:n] + alpha * j.new[:n]
 
     def describe(self) -> str:
         return f"crossfade(width={self.width or 'overlap'})"
@@ -117,15 +128,16 @@ class EnsembleMerge(Merge):
             raise ValueError("ensemble m must be a finite number >= 0")
         self.m = float(m)
 
-    def merge(self, prefix, old, new, out, weights_old, weights_out, head=None) -> None:  # type: ignore[override]
+    def merge(self, j: Junction) -> None:
+        old, new = j.old, j.new
         n = old.shape[0]
-        out[:] = new
-        weights_out[:] = 1.0
+        j.out[:] = new
+        j.weights_out[:] = 1.0
         if n == 0:
             return
         # weights_old holds sum_i exp(-m i) over the i predictions so far; the count i of
         # predictions follows from it, so one array carries the whole ensemble state.
-        w_sum = weights_old[:n]
+        w_sum = j.weights_old[:n]
         if self.m == 0.0:
             w_new = np.ones(n)
         else:
@@ -133,8 +145,8 @@ class EnsembleMerge(Merge):
             # sum_{i<c} q^i = (1 - q^c) / (1 - q)  =>  the c-th weight q^c = 1 - w_sum (1 - q)
             w_new = np.clip(1.0 - w_sum * (1.0 - q), 0.0, 1.0)
         total = w_sum + w_new
-        out[:n] = (old * w_sum[:, None] + new[:n] * w_new[:, None]) / total[:, None]
-        weights_out[:n] = total
+        j.out[:n] = (old * w_sum[:, None] + new[:n] * w_new[:, None]) / total[:, None]
+        j.weights_out[:n] = total
 
     def describe(self) -> str:
         return f"ensemble(m={self.m})"
@@ -180,20 +192,22 @@ class SpectralMerge(Merge):
             self._fades[n] = f
         return f
 
-    def merge(self, prefix, old, new, out, weights_old, weights_out, head=None) -> None:  # type: ignore[override]
-        out[:] = new
-        weights_out[:] = 1.0
+    def merge(self, j: Junction) -> None:
+        old, new, prefix, head = j.old, j.new, j.prefix, j.head
+        j.out[:] = new
+        j.weights_out[:] = 1.0
         n = old.shape[0]
         if n == 0 or self.dims.size == 0:
             return
         d = self.dims
-        p = prefix.shape[0] if head is not None and head.shape[0] == prefix.shape[0] else 0
+        # the executed prefix counts only with the new chunk's own prediction of those ticks
+        p = prefix.shape[0] if head.shape[0] == prefix.shape[0] else 0
         m = new.shape[0]
         e = np.zeros((p + m, d.size))
         if p:
             e[:p] = prefix[:, d] - head[:, d]
         e[p : p + n] = self._fade(n) * (old[:, d] - new[:n][:, d])
-        out[:, d] = new[:, d] + (self.filter_matrix(p + m) @ e)[p:]
+        j.out[:, d] = new[:, d] + (self.filter_matrix(p + m) @ e)[p:]
 
     def describe(self) -> str:
         return f"spectral(split={self.split}, high_gain={self.high_gain})"

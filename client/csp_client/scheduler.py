@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from .merges import EnsembleMerge, Merge
+from .merges import EnsembleMerge, Junction, Merge
 from .messages import Chunk, PolicySpec, Reply, ReplyError, Stage, Ticket
 
 __all__ = ["ChunkScheduler", "LatencyTracker", "SchedulerStats", "Verdict"]
@@ -165,6 +165,8 @@ class ChunkScheduler:
         self._out = np.zeros((k, a))
         self._w_out = np.zeros(k)
         self._prefix = np.zeros((k, a))
+        e2, e1 = np.zeros((0, a)), np.zeros(0)
+        self._junction = Junction(e2, e2, e2, e1, e2, e1, e1)  # re-pointed for each chunk
         self._hist = np.zeros((self._cap, a))
         self._hist_tick = np.full(self._cap, -1, dtype=np.int64)
         self._accumulates = isinstance(merge, EnsembleMerge)
@@ -346,12 +348,13 @@ class ChunkScheduler:
             self._coarse_rid = chunk.request_id
         elif not refine:
             self._coarse_rid = -1
-        out, w_out = self._out[:m], self._w_out[:m]
-        self.merge.merge(
-            prefix, self._plan[o : o + n], acts[first:], out, self._weights[o : o + n], w_out, head=acts[:p]
-        )
-        self._plan[o : o + m] = out
-        self._weights[o : o + m] = w_out
+        j = self._junction
+        j.prefix, j.head, j.new = prefix, acts[:p], acts[first:]
+        j.old, j.weights_old = self._plan[o : o + n], self._weights[o : o + n]
+        j.out, j.weights_out = self._out[:m], self._w_out[:m]
+        self.merge.merge(j)
+        self._plan[o : o + m] = j.out
+        self._weights[o : o + m] = j.weights_out
         self._len = o + m
         self.stats.dropped_ticks += first
 
