@@ -383,3 +383,27 @@ def test_close_waits_join_s_at_most_for_a_failover_stuck_in_a_hung_open(monkeypa
     assert link._worker.is_alive()
     gate.set()
     assert wait_for(lambda: not link._worker.is_alive())
+
+
+def test_the_callers_timeout_is_a_deadline_no_attempt_starts_when_it_is_reached(monkeypatch):
+    """With a clock the test moves: a's attempt ends exactly at the deadline, so b is not tried
+    (an attempt then would run past the caller's timeout); with time left, b gets exactly that."""
+    now = [100.0]
+    monkeypatch.setattr(failover_module, "time", types.SimpleNamespace(monotonic=lambda: now[0], sleep=None))
+    (a, b), log = links("a", "b")
+
+    def slow_refusal(events, timeout_s):
+        log.append(("open", "a"))
+        a.timeouts.append(timeout_s)
+        now[0] += timeout_s  # a's attempt uses its whole time, then fails
+        raise LinkError("a timed out")
+
+    a.open = slow_refusal
+    link = FailoverLink([a, b], open_timeout_s=0.75, names=["a", "b"])
+    with pytest.raises(LinkError, match=r"^no server answered: a: a timed out$"):
+        link.open(Events(), 0.75)
+    assert opened(log) == ["a"] and a.timeouts == [0.75]
+    log.clear()
+    link.open(Events(), 1.0)  # 0.25 s left after a's attempt: b is tried with exactly that
+    assert opened(log) == ["a", "b"] and b.timeouts == [0.25]
+    link.close()
