@@ -5,6 +5,7 @@ Fast and deterministic: each fake host computes with the bundle's real graphs in
 behaviour against real ``tritonserver`` processes is in ``test_triton_gateway.py``.
 """
 
+import logging
 import time
 from types import SimpleNamespace
 from typing import ClassVar
@@ -41,7 +42,8 @@ class FakeHost:
         self.model_version = model_version
         self.up = True
         self.hung = False  # a stopped process: calls get no answer until their deadline
-        self.fail: list[str] = []
+        self.fail: list[str | tuple[str, str]] = []  # a code, or (code, message)
+        self.probes = 0  # is_server_live calls: the health thread's probes
         self.calls: list[tuple[str, str]] = []  # (model, requested version)
 
 
@@ -63,6 +65,7 @@ class FakeClient:
             raise _err("UNAVAILABLE", "failed to connect to all addresses")
 
     def is_server_live(self, client_timeout=None):
+        self.h.probes += 1
         self._reach()
         return True
 
@@ -93,7 +96,8 @@ class FakeClient:
             time.sleep(client_timeout)
             raise _err("DEADLINE_EXCEEDED", "Deadline Exceeded")
         if self.h.fail:
-            raise _err(self.h.fail.pop(0), "injected")
+            injected = self.h.fail.pop(0)
+            raise _err(*injected) if isinstance(injected, tuple) else _err(injected, "injected")
         if model_version and model_version != self.h.version:
             raise _err(
                 "UNAVAILABLE", f"Request for unknown model: '{model}' version {model_version} is not found"
@@ -391,3 +395,107 @@ def test_the_engine_reports_the_triton_version_on_every_chunk(bundle, fleet):
     chunks = asyncio.run(main())
     assert [c.model_version for c in chunks] == ["fixture-1@1"] * 3
     assert all(np.isfinite(c.actions).all() for c in chunks)
+
+
+def _host(backend, addr):
+    return next(h for h in backend.hosts if h.addr == addr)
+
+
+def test_a_host_whose_model_is_gone_is_taken_out_until_a_probe_finds_it_again(fleet):
+    """Issue 24: a host that answers "unknown model" (it unloaded ours, or is reloading) is up as
+    a server but cannot compute: it gets no more calls (not a breaker matter: nothing is wrong
+    with the host) until the health thread sees the model ready again, and says why meanwhile."""
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001,triton://b:8001?probe_interval_s=100")
+    feeds = feeds_of(rt)
+    b = rt.backend
+    a = _host(b, "a:8001")
+    hosts["a:8001"].fail = [("UNAVAILABLE", "Request for unknown model: 'csp_fused' is not found")]
+    for _ in range(4):  # ties rotate: within two calls one lands on a and fails over to b
+        assert np.isfinite(rt.run_fused(feeds).actions).all()
+        if not hosts["a:8001"].fail:
+            break
+    assert not hosts["a:8001"].fail and a.state == CLOSED and not a.routable()
+    (entry,) = [s for s in b.status() if s["host"] == "a:8001"]
+    assert entry["up"] is False and "unknown model" in entry["reason"] and entry["breaker"] == "closed"
+    assert b.metrics.errors.labels("a:8001", "UNAVAILABLE")._value.get() == 1
+    calls = len(hosts["a:8001"].calls)
+    for _ in range(4):
+        rt.run_fused(feeds)
+    assert len(hosts["a:8001"].calls) == calls  # taken out: every call went to b
+    b._probe(a)  # what the health thread does: the model is READY there again
+    assert a.routable()
+    for _ in range(2):
+        rt.run_fused(feeds)
+    assert len(hosts["a:8001"].calls) == calls + 1  # back in the rotation
+
+
+def test_an_open_breaker_says_which_host_and_why_in_its_status_metrics_and_log(fleet, caplog):
+    """What an operator reads when a host fails (issue 24): the status (``/healthz``) shows the
+    host down with the error that opened its breaker, cut to 300 characters (a host's error
+    text is not ours to store whole); the error counter has the host and the gRPC code; the log
+    names the host when its breaker opens and when a trial request closes it again."""
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001?breaker_failures=1&probe_interval_s=100&breaker_open_s=0.2")
+    feeds = feeds_of(rt)
+    b = rt.backend
+    a = b.hosts[0]
+    long = "connection reset by peer " + "x" * 1000
+    hosts["a:8001"].fail = [("UNAVAILABLE", long)]
+    with caplog.at_level(logging.INFO, logger="csp_server.triton"), pytest.raises(ServeError) as err:
+        rt.run_fused(feeds)
+    assert err.value.code == "UNAVAILABLE" and a.state == OPEN
+    (entry,) = b.status()
+    assert entry["up"] is False and entry["breaker"] == "open"
+    assert entry["reason"] == f"UNAVAILABLE: {long}"[:300]
+    assert "a:8001: breaker open (UNAVAILABLE: connection reset by peer xxx" in b.unhealthy_reason()
+    assert b.metrics.errors.labels("a:8001", "UNAVAILABLE")._value.get() == 1
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    opened = [m for m in warned if "breaker open" in m]
+    assert len(opened) == 1 and "a:8001 breaker open for 0.2 s (UNAVAILABLE: connection reset" in opened[0]
+    caplog.clear()
+    b._probe(a)  # the health thread, once open_s has passed: the host answers, half-open
+    with caplog.at_level(logging.INFO, logger="csp_server.triton"):
+        rt.run_fused(feeds)  # the trial request succeeds
+    assert a.state == CLOSED and b.status()[0]["up"] is True
+    closed = [r.getMessage() for r in caplog.records if "breaker closed" in r.getMessage()]
+    assert len(closed) == 1 and "a:8001 breaker closed" in closed[0]
+
+
+def test_an_open_breaker_is_not_probed_before_its_time_is_up(fleet):
+    """The breaker keeps a failing host out for ``breaker_open_s``: the health thread, probing
+    the other hosts every interval, leaves it alone until then (probing it at once would let a
+    flapping host back in after every failure)."""
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001,triton://b:8001?probe_interval_s=0.01&breaker_open_s=60")
+    feeds = feeds_of(rt)
+    a = _host(rt.backend, "a:8001")
+    hosts["a:8001"].fail = ["UNAVAILABLE"]
+    for _ in range(4):
+        rt.run_fused(feeds)
+        if a.state == OPEN:
+            break
+    assert a.state == OPEN
+    probes_a, probes_b = hosts["a:8001"].probes, hosts["b:8001"].probes
+    deadline = time.monotonic() + 10
+    while hosts["b:8001"].probes < probes_b + 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert hosts["b:8001"].probes >= probes_b + 3  # the health thread went round at least twice
+    assert hosts["a:8001"].probes == probes_a and a.state == OPEN
+
+
+def test_a_failure_of_the_pinned_high_stage_still_counts_against_its_host(fleet):
+    """A high stage is pinned to the low stage's version; when its call fails for the host's
+    own sake (not "this version is gone"), that host's breaker opens like any other call's,
+    and the stage fails over to a host that has the version."""
+    hosts, runtime = fleet
+    rt = runtime("triton://a:8001,triton://b:8001?probe_interval_s=100", graph="stages")
+    feeds = feeds_of(rt)
+    with rt.backend.batch_context() as chunk:
+        coeff_low, _ = rt.run_low(feeds)
+        low_host = chunk.host
+        hosts[low_host.addr].fail = ["UNAVAILABLE"]
+        coeff_high = rt.run_high(dict(feeds), coeff_low)
+    assert np.isfinite(coeff_high).all() and chunk.failovers == 1
+    assert low_host.state == OPEN and not rt.backend.status()[rt.backend.hosts.index(low_host)]["up"]
+    assert rt.backend.metrics.errors.labels(low_host.addr, "UNAVAILABLE")._value.get() == 1
