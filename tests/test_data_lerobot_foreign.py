@@ -163,6 +163,12 @@ def test_its_rate_is_the_files_control_rate_and_frames_are_fetched_at_it(foreign
             assert frames.shape == (t, SIZE, SIZE, 3)
             levels = frames.reshape(t, -1).mean(axis=1)
             np.testing.assert_allclose(levels, [grey(e, i) for i in range(t)], atol=3.0)
+            # random frames, seeking as LeRobot's decoder does: from_timestamp + i / fps
+            some = [t - 1, 0, t // 2]
+            picked = f.frames(f"demo_{e}", "front_image", some)
+            np.testing.assert_allclose(
+                picked.reshape(3, -1).mean(axis=1), [grey(e, i) for i in some], atol=3.0
+            )
 
 
 def test_its_rate_reaches_the_training_set_and_the_checkpoint(foreign, tmp_path):
