@@ -59,5 +59,5 @@ def test_exported_bundle_served_coarse_first_and_matches_the_fused_graph(bundle)
     feeds["lang"] = load_language_table(bundle, m)[:1]
     fused = open_session(bundle / m.graphs["fused"])
     fused = fused.run(["actions"], feeds)[0][0]
-    np.testing.assert_allclose(final, fused, atol=1e-4)  # staged path + Manifest.decode
+    np.testing.assert_allclose(final, fused, atol=1e-4)  # staged path + ChunkDecoder
     np.testing.assert_allclose(unary, fused, atol=1e-5)  # fused path
