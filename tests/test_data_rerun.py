@@ -64,10 +64,10 @@ def test_open_rerun_flag():
 
 def test_csp_data_view_writes_rrd_for_both_formats(tmp_path, capsys):
     src = write_hdf5(tmp_path / "a.hdf5", episodes=2, t=6)
-    assert data_main(["convert", str(src), str(tmp_path / "v3"), "--to", "lerobot", "--quiet"]) == 0
+    assert data_main(["convert", str(src), str(tmp_path / "v3"), "--format", "lerobot", "--quiet"]) == 0
     for ds in (src, tmp_path / "v3"):
         out = tmp_path / f"{ds.name}.rrd"
-        assert data_main(["view", str(ds), "--rerun", str(out), "--episodes", "1", "--json"]) == 0
+        assert data_main(["view", str(ds), "--rerun", str(out), "--episode-ids", "1", "--json"]) == 0
         got = entities(out)
         assert {
             "/episode_1/action/vx",

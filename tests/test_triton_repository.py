@@ -113,9 +113,9 @@ def test_python_repository_and_versions(bundle, tmp_path):
 
 def test_cli_errors_are_one_line(bundle, tmp_path, capsys):
     repo = tmp_path / "repo"
-    assert main(["repo", "--bundle", str(bundle), "--out", str(repo), "--version", "3"]) == 0
+    assert main(["repo", "--bundle", str(bundle), "--out", str(repo), "--model-version", "3"]) == 0
     capsys.readouterr()
-    assert main(["repo", "--bundle", str(bundle), "--out", str(repo), "--version", "3"]) == 1
+    assert main(["repo", "--bundle", str(bundle), "--out", str(repo), "--model-version", "3"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: ") and "version 3 already exists" in err and len(err.splitlines()) == 1
     assert main(["repo", "--bundle", str(tmp_path / "nope"), "--out", str(repo)]) == 1

@@ -2,7 +2,9 @@
 
 * exit 0 on success, 2 on usage errors, 1 on runtime errors;
 * errors are one line ``error: ...`` on stderr, a traceback only with ``--debug``;
-* with ``--json`` the last line on stdout is one JSON object; progress goes to stderr.
+* with ``--json`` the last line on stdout is one JSON object; progress goes to stderr;
+* ``--version`` prints the package's version (the installed distribution's, one for all eight
+  commands) and exits 0.
 
 Commands build an :class:`argparse.ArgumentParser` with :func:`add_common_flags`, and hand
 their handler to :func:`run`, which owns the error policy so no command re-implements it.
@@ -19,16 +21,24 @@ from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
 __all__ = [
+    "DISTRIBUTION",
     "CliError",
+    "DeprecatedAlias",
     "UsageError",
     "add_common_flags",
+    "deprecated_alias",
     "dispatch",
     "emit",
     "parse_int_list",
     "parser",
+    "positive_int",
     "progress",
     "run",
+    "version",
 ]
+
+#: The distribution every console script belongs to (pyproject.toml ``[project] name``).
+DISTRIBUTION = "causal-spectral-policy"
 
 
 class CliError(Exception):
@@ -49,14 +59,37 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message}\n")
 
 
+def version() -> str:
+    """The installed package's version (``importlib.metadata``); ``unknown`` when run from a
+    source tree that was never installed."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version(DISTRIBUTION)
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """An ArgumentParser whose usage errors print one ``error:`` line and exit 2."""
-    return _Parser(prog=prog, description=description)
+    """An ArgumentParser whose usage errors print one ``error:`` line and exit 2, with
+    ``--version`` (every command has it: the CLI vocabulary, tests/test_cli_vocabulary.py)."""
+    p = _Parser(prog=prog, description=description)
+    p.add_argument(
+        "--version", action="version", version=f"{prog} {version()}", help="print the version and exit"
+    )
+    return p
 
 
-def add_common_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--json", action="store_true", help="print a JSON summary as the last line on stdout")
-    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+def add_common_flags(p: argparse.ArgumentParser, *, inherited: bool = False) -> None:
+    """``--json`` and ``--debug``. ``inherited=True`` on a sub-command whose parent parser has
+    them too: argparse copies a sub-parser's defaults over the parent's values, so there the
+    flags default to SUPPRESS and ``csp-triton --json repo`` keeps its ``--json``."""
+    default: Any = argparse.SUPPRESS if inherited else False
+    p.add_argument(
+        "--json", action="store_true", default=default, help="print a JSON summary as the last line on stdout"
+    )
+    p.add_argument("--debug", action="store_true", default=default, help="show tracebacks on errors")
 
 
 def _jsonable(obj: Any) -> Any:
@@ -90,6 +123,42 @@ def progress(iterable: Any = None, *, total: int | None = None, desc: str = "", 
     return tqdm(
         iterable, total=total, desc=desc, file=sys.stderr, disable=not enable, leave=False, dynamic_ncols=True
     )
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type`` for counts (``--episodes``, ``--workers``...): 1 or more, else a usage error."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+class DeprecatedAlias(argparse.Action):
+    """A renamed flag's old spelling: still accepted (same value, same destination), with one
+    ``warning:`` line naming the new spelling; hidden from ``--help``."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, *, new: str, **kwargs: Any) -> None:
+        self.new = new
+        super().__init__(option_strings, dest, **kwargs)
+
+    def __call__(
+        self, parser: Any, namespace: argparse.Namespace, values: Any, option_string: Any = None
+    ) -> None:
+        print(f"warning: {option_string} is deprecated, use {self.new} (same value)", file=sys.stderr)
+        setattr(namespace, self.dest, values)
+
+
+def deprecated_alias(p: Any, old: str, new: argparse.Action) -> argparse.Action:
+    """Add ``old`` to ``p`` (a parser or a group) as a :class:`DeprecatedAlias` of ``new``:
+    the value is converted and checked exactly as ``new``'s."""
+    return p.add_argument(
+        old, action=DeprecatedAlias, new=new.option_strings[-1], dest=new.dest, type=new.type,
+        nargs=new.nargs, choices=new.choices, metavar=new.metavar, default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )  # fmt: skip
 
 
 def parse_int_list(text: str, name: str) -> list[int]:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from csp_core import cli
+from csp_core.camera_names import CAMERA_NAMES, parse_camera_names
 from csp_core.dataset import DatasetError, DatasetFile
 from csp_core.noise import NOISE_CHOICES
 from csp_core.split_selection import (
@@ -21,17 +22,16 @@ from csp_core.split_selection import (
     parse_rule,
     select_split,
 )
-from csp_sim.cameras import CAMERA_NAMES
+
+_positive = cli.positive_int
 
 
-def _positive(text: str) -> int:
+def _cameras(text: str) -> tuple[str, ...]:
+    """``--cameras``: camera names (a policy key is refused naming the camera to write)."""
     try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
+        return parse_camera_names(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _writable_out(path: str, flag: str) -> Path:
@@ -81,7 +81,7 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
     words += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--noise", args.noise]
     words += ["--out", str(out), "--format", args.format]
     if args.cameras:
-        words += ["--cameras", args.cameras, "--image-size", str(args.image_size)]
+        words += ["--cameras", ",".join(args.cameras), "--image-size", str(args.image_size)]
     if args.workers > 1:
         words += ["--workers", str(args.workers)]
     return shlex.join([*words, "--resume"])
@@ -92,10 +92,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     _check_task(args.task, args.variant)
     out = _writable_out(args.out, "--out")
-    cameras = [c for c in (args.cameras.split(",") if args.cameras else []) if c]
-    for c in cameras:
-        if c not in CAMERA_NAMES:
-            raise cli.UsageError(f"unknown camera {c!r}; choose from {', '.join(CAMERA_NAMES)}")
+    cameras = list(args.cameras)
     bar = cli.progress(total=args.episodes, desc=f"record {args.task} ({args.noise})", enable=not args.quiet)
     kept = [0]
 
@@ -137,10 +134,11 @@ def cmd_record(args: argparse.Namespace) -> int:
         return 130
     if args.rerun is not None:  # the demos as recorded: actions, observations, camera frames
         try:
-            from csp_data.view import default_target, view
+            from csp_data.cli import view_target
+            from csp_data.view import view
         except ImportError as exc:
             raise cli.UsageError(f"--rerun needs the data and viz extras: {exc}") from None
-        s["rerun"] = view(out, args.rerun or default_target(out))["target"]
+        s["rerun"] = view(out, view_target(args.rerun, out))["target"]
     human = (
         f"recorded {s['episodes_kept']}/{s['episodes_attempted']} successful episodes of {s['task']} "
         f"({s['instruction']!r}, noise {s['noise']}) -> {s['out']} "
@@ -255,19 +253,24 @@ def cmd_truncate(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = cli.parser("csp-sim", "MuJoCo Franka Panda tasks: demonstrations and spectral analysis.")
+    cli.add_common_flags(p)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     t = sub.add_parser("tasks", help="list tasks, instructions and variants")
-    cli.add_common_flags(t)
+    cli.add_common_flags(t, inherited=True)
     t.set_defaults(handler=cmd_tasks)
 
-    r = sub.add_parser("record", help="record scripted-expert demonstrations to HDF5")
+    r = sub.add_parser(
+        "record", help="record scripted-expert demonstrations (HDF5, or LeRobot v3 with --format)"
+    )
     r.add_argument("--task", required=True)
     r.add_argument("--variant", default=None, help="task variant (e.g. the key for press_key)")
     r.add_argument(
         "--episodes", type=_positive, default=50, help="episodes to attempt (failures are dropped)"
     )
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument(
+        "--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i (default 0)"
+    )
     r.add_argument("--noise", choices=NOISE_CHOICES, default="none")
     r.add_argument(
         "--out", required=True, help="output .hdf5 file, or the LeRobot directory with --format lerobot"
@@ -279,8 +282,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="robomimic/LIBERO HDF5 (default) or a LeRobotDataset v3.0 directory",
     )
     cams = ", ".join(CAMERA_NAMES)
-    r.add_argument("--cameras", default="", help=f"comma-separated cameras to record: {cams}")
-    r.add_argument("--image-size", type=_positive, default=96)
+    r.add_argument(
+        "--cameras",
+        type=_cameras,
+        default=(),
+        metavar="NAME[,NAME]",
+        help=f"comma-separated camera names to record: {cams} (stored as NAME_image keys; default none)",
+    )
+    r.add_argument(
+        "--image-size", type=_positive, default=96, help="camera image side in pixels (default 96)"
+    )
     r.add_argument("--workers", type=_positive, default=1, help="parallel processes")
     r.add_argument(
         "--rerun",
@@ -288,8 +299,8 @@ def build_parser() -> argparse.ArgumentParser:
         const="",
         default=None,
         metavar="ADDR|FILE.rrd",
-        help="show the recorded demos in Rerun: a viewer (no value; without a display NAME.rrd),"
-        " an address, or a .rrd file",
+        help="show the recorded demos in Rerun: a viewer (no value), an address, or a .rrd file; a"
+        " viewer that does not answer (or no display to spawn one on) writes NAME.rrd instead",
     )
     r.add_argument(
         "--resume",
@@ -297,7 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue an interrupted recording of --out (its OUT.journal) with the same settings",
     )
     r.add_argument("--quiet", action="store_true", help="no progress bar")
-    cli.add_common_flags(r)
+    cli.add_common_flags(r, inherited=True)
     r.set_defaults(handler=cmd_record)
 
     s = sub.add_parser("spectrum", help="mean DCT power spectrum and the frequency split")
@@ -314,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dims", default=None, help="action dims through the DCT (default: all but the last)")
     s.add_argument("--stride", type=_positive, default=None, help="chunk stride (default K)")
     s.add_argument("--plot", default=None, help="write a PNG of the spectrum")
-    cli.add_common_flags(s)
+    cli.add_common_flags(s, inherited=True)
     s.set_defaults(handler=cmd_spectrum)
 
     u = sub.add_parser("truncate", help="replay demos with the highest H coefficients zeroed")
@@ -326,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--pad-short", action="store_true", help="pad demos shorter than K with their last action")
     u.add_argument("--plot", default=None, help="write a PNG of success vs cut")
     u.add_argument("--quiet", action="store_true")
-    cli.add_common_flags(u)
+    cli.add_common_flags(u, inherited=True)
     u.set_defaults(handler=cmd_truncate)
     return p
 

@@ -7,7 +7,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from csp_core.cli import CliError, UsageError, add_common_flags, emit, parser, progress, run
+from csp_core.cli import CliError, add_common_flags, emit, parser, positive_int, progress, run
 
 __all__ = ["build_parser", "main"]
 
@@ -19,8 +19,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--task", required=True, help="sim task (csp-sim tasks), or point_reach (built-in stand-in)"
     )
     p.add_argument("--variant", default=None)
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=100_000, help="episode i is reset with seed + i")
+    p.add_argument("--episodes", type=positive_int, default=50, help="episodes to run (default 50)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=100_000,
+        help="episode i is reset with seed + i (default 100000: far from csp-sim record's 0, 1, ...,"
+        " so the evaluation does not replay the training demos' scenes)",
+    )
     p.add_argument("--horizon", type=int, default=None, help="actions executed per chunk (default min(K, 8))")
     p.add_argument("--graph", choices=("fused", "stages", "fused_int8"), default="fused")
     p.add_argument(
@@ -48,8 +54,6 @@ def _handler(args: argparse.Namespace) -> int:
     from csp_core.bundle import BundleError
     from csp_training.eval import evaluate
 
-    if args.episodes < 1:
-        raise UsageError("--episodes must be >= 1")
     bar: Any = None  # created at the first finished episode, so load errors print alone
 
     def tick(done: int, total: int, ok: int) -> None:

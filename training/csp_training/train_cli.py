@@ -26,7 +26,13 @@ __all__ = ["build_parser", "main"]
 
 def build_parser() -> argparse.ArgumentParser:
     p = parser("csp-train", "Train a CSP policy (or a baseline/ablation) from demonstration files.")
-    p.add_argument("--dataset", nargs="+", required=True, metavar="FILE", help="HDF5 files, one per task")
+    p.add_argument(
+        "--dataset",
+        nargs="+",
+        required=True,
+        metavar="PATH",
+        help="datasets, one per task: HDF5 files (csp-sim record) or LeRobot v3 directories",
+    )
     p.add_argument("--method", choices=list(METHODS), default="csp")
     p.add_argument("--chunk", type=int, required=True, metavar="K", help="action chunk length")
     p.add_argument(
@@ -38,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default="small", help=f"{'|'.join(PRESETS)} or a JSON file")
     p.add_argument("--steps", type=int, default=None, help="total optimisation steps (default: the config's)")
     p.add_argument("--out", required=True, metavar="DIR", help="checkpoint directory")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="weights, batches and augmentation (default 0)")
     p.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     obs = p.add_mutually_exclusive_group()
     obs.add_argument(

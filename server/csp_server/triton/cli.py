@@ -12,11 +12,15 @@ Sub-commands:
   fingerprint against a bundle), one line per host.
 
 Errors follow :mod:`csp_core.cli`: one ``error:`` line, exit 1 (2 for usage errors).
+``--json`` and ``--debug`` go before or after the sub-command (``csp-triton --json repo ...``).
+``repo --model-version V`` was ``repo --version V``: that spelling still works, with a warning
+(``--version`` is the package's version on every command).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import time
@@ -54,7 +58,7 @@ def _repo(args: argparse.Namespace) -> int:
         max_queue_delay_us=args.max_queue_delay_us,
         tensorrt=args.tensorrt,
         tensorrt_precision=args.tensorrt_precision,
-        version=args.version,
+        version=args.model_version,
         threads=args.threads,
         execution_env=args.execution_env,
         providers=args.providers,
@@ -116,12 +120,16 @@ def _serve(args: argparse.Namespace) -> int:
         print(
             f"csp-triton serve: tritonserver ready on grpc {proc.url} (log {proc.log_path})", file=sys.stderr
         )
+        where = {"grpc": proc.url, "log": str(proc.log_path), "repository": str(args.repo)}
+        if args.json:  # as csp-server: a ready line, then the stop summary as the last line
+            print(json.dumps({"event": "ready", **where}), flush=True)
         while not stop["sig"] and proc.alive:
             time.sleep(0.2)
         if not proc.alive and not stop["sig"]:
             raise CliError(f"tritonserver exited:\n{proc.log_tail()}")
     finally:
         proc.stop()
+    cli.emit({"event": "stopped", "signal": signal.Signals(stop["sig"]).name, **where}, args.json)
     return 0
 
 
@@ -159,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser("repo", help="write a Triton model repository from a bundle")
-    cli.add_common_flags(r)
+    cli.add_common_flags(r, inherited=True)
     r.add_argument("--bundle", required=True, metavar="DIR", help="bundle directory (csp-export)")
     r.add_argument("--out", required=True, metavar="REPO", help="model repository (created or extended)")
     r.add_argument(
@@ -170,7 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
         " Python-backend model running onnxruntime (Triton builds without that backend). Default onnxruntime",
     )
     r.add_argument("--name", default="csp", help="model name prefix: NAME_low, NAME_high, ... (default csp)")
-    r.add_argument("--instances", type=int, default=1, metavar="N", help="instances per GPU / on the CPU")
+    r.add_argument(
+        "--instances",
+        type=cli.positive_int,
+        default=1,
+        metavar="N",
+        help="instances per GPU / on the CPU (default 1)",
+    )
     r.add_argument(
         "--gpus",
         metavar="LIST",
@@ -199,8 +213,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="fp16",
         help="TensorRT precision (default fp16)",
     )
-    r.add_argument(
-        "--version", type=int, metavar="V", help="model version (default: 1, or the next free one)"
+    cli.deprecated_alias(
+        r,
+        "--version",
+        r.add_argument(
+            "--model-version", type=int, metavar="V", help="model version (default: 1, or the next free one)"
+        ),
     )
     r.add_argument(
         "--threads", type=int, default=0, metavar="N", help="intra-op threads per instance (0: default)"
@@ -219,13 +237,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(handler=_repo)
 
     s = sub.add_parser("stub-env", help="make the python kind's EXECUTION_ENV_PATH virtualenv")
-    cli.add_common_flags(s)
+    cli.add_common_flags(s, inherited=True)
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--python", metavar="X.Y", help="the stub's Python version (default this interpreter's)")
     s.set_defaults(handler=_stub_env)
 
     v = sub.add_parser("serve", help="run the nvidia-pytriton wheel's tritonserver on a repository")
-    cli.add_common_flags(v)
+    cli.add_common_flags(v, inherited=True)
     v.add_argument("--repo", required=True, metavar="REPO")
     v.add_argument(
         "--grpc",
@@ -248,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(handler=_serve)
 
     c = sub.add_parser("check", help="probe Triton hosts the way the gateway does")
-    cli.add_common_flags(c)
+    cli.add_common_flags(c, inherited=True)
     c.add_argument(
         "--engine", required=True, metavar="URL", help="triton://HOST:PORT[,triton://HOST:PORT...]"
     )
