@@ -12,7 +12,12 @@ SIGINT/SIGTERM: the current tick finishes, the robot gets zero twist, the episod
 are summarised (and recorded with ``--record``) and the exit code is 130/143. With
 ``--json`` the last stdout line is the summary object; progress goes to stderr.
 
-A server that cannot be reached at the start is exit 1 with one ``error:`` line. A server
+Settings come from the flags, ``CSP_CLIENT_<FLAG>`` variables and ``--config FILE``, in
+that order of precedence (:mod:`csp_client.settings`, the server's scheme).
+
+Nothing accepting connections at ``--server``'s address is exit 1 within ``--wait-for-server``
+(1 s), one ``error:`` line naming the address, why, and what to do (:mod:`csp_core.reach`);
+a server that accepts but does not answer in ``--connect-timeout`` is exit 1 too. A server
 that stops answering during the run (longer than ``--first-chunk-timeout``) fails only the
 episode it happens in (robot stopped, the reason in its ``error``); the run goes on and is
 summarised, and then exits 1 with an ``error:`` line saying how many episodes failed so.
@@ -21,24 +26,36 @@ summarised, and then exits 1 with an ``error:`` line saying how many episodes fa
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from csp_core import settings
-from csp_core.cli import UsageError, add_common_flags, dispatch, emit, parser
+from csp_core.cli import CliError, add_common_flags, dispatch, emit, parser
 
 from .options import GROUPS, ClientOptions
 from .runner import run_client
+from .settings import ENV_PREFIX, load_options
 
 __all__ = ["build_parser", "format_table", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags, built from :class:`~csp_client.options.ClientOptions` (the one source of defaults)."""
-    p = parser("csp-client", "Drive a robot from a CSP policy server with asynchronous chunk execution.")
+    p = parser(
+        "csp-client",
+        "Drive a robot from a CSP policy server with asynchronous chunk execution. Every flag also reads"
+        f" {ENV_PREFIX}<FLAG> (e.g. {ENV_PREFIX}MAX_LIN_SPEED) and the --config file; flags win, then"
+        " environment, then the file.",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="settings file (JSON, or TOML), keys as the flag names (max_lin_speed)",
+    )
     settings.add_arguments(p, ClientOptions, group_order=GROUPS)
     _value_optional(p, "--rerun", "")
     add_common_flags(p)
@@ -59,14 +76,42 @@ def _value_optional(p: argparse.ArgumentParser, flag: str, const: str) -> None:
     raise KeyError(flag)
 
 
-def _options(args: argparse.Namespace) -> ClientOptions:
-    """The parsed flags as nested options, checked across fields (a UsageError otherwise)."""
-    opts = settings.from_args(ClientOptions, args)
-    try:
-        opts.validate()
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
-    return opts
+def _options(args: argparse.Namespace, env: Mapping[str, str] = os.environ) -> ClientOptions:
+    """The parsed flags (over ``env`` and ``--config``) as nested options, checked across fields."""
+    return load_options(args, env, getattr(args, "config", None))
+
+
+#: What to do when nothing answers at --server (the error's hint).
+_HINT = {
+    "grpc": "start one with: csp-server --bundle DIR (gRPC on 127.0.0.1:50051; --grpc HOST:PORT), or"
+    " pass --server grpc://HOST:PORT",
+    "zenoh": "start one with: csp-server --bundle DIR (Zenoh on tcp/127.0.0.1:7447; --zenoh-listen EP) or a"
+    " Zenoh router in front of it, or pass --server zenoh://tcp/HOST:PORT",
+}
+
+
+def _require_servers(opts: ClientOptions) -> None:
+    """Fail at once, naming the address, when nothing accepts connections at any ``--server``
+    (the transports would wait ``--connect-timeout`` in silence); with a failover list, warn
+    about each one that is down and go on while one is up."""
+    from csp_core.reach import Endpoint, unreachable, unreachable_message
+
+    from .transports.urls import parse_server_url
+
+    ends = []
+    for url in opts.servers:
+        u = parse_server_url(url)
+        if u.scheme == "grpc" or (u.scheme == "zenoh" and u.endpoint.split("/")[0] in ("tcp", "tls", "ws")):
+            ends.append((u.scheme, Endpoint(url, u.host, u.port)))
+    if not ends or opts.wait_for_server_s == 0:
+        return  # fake://, Zenoh over UDP: nothing to probe; 0: the check is off
+    why = unreachable([e for _, e in ends], within_s=opts.wait_for_server_s)
+    if len(why) < len(opts.servers):
+        for url, reason in why.items():
+            print(f"warning: --server {url}: nothing answers ({reason}); trying the others", file=sys.stderr)
+        return
+    scheme = ends[0][0]
+    raise CliError(unreachable_message(why, [e for _, e in ends], _HINT[scheme]))
 
 
 def _fmt(v: Any, unit: str = "", digits: int = 1) -> str:
@@ -175,6 +220,7 @@ class _Signals:
 
 def _handle(args: argparse.Namespace) -> int:
     opts = _options(args)
+    _require_servers(opts)
     stop = threading.Event()
     total = opts.episodes
 

@@ -18,6 +18,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from csp_core.camera_names import camera_key, parse_camera_names
 from csp_core.settings import option, option_meta, section_title
 
 from .loop import LoopConfig
@@ -104,11 +105,14 @@ def record_path(text: str) -> str:
 
 
 def camera_arg(text: str) -> str:
-    """``--camera KEY=SOURCE``: checked here (a usage error naming the value), kept as text."""
+    """``--camera KEY=SOURCE``: checked here (a usage error naming the value), kept as text;
+    a camera name for KEY (``agentview=uvc:0``) becomes its policy key (``agentview_image``,
+    csp_core.camera_names), so both spellings name the same camera."""
     from .cameras.spec import parse_camera_arg
 
     parse_camera_arg(text)
-    return text
+    key, _, source = text.partition("=")
+    return f"{camera_key(key.strip())}={source}"
 
 
 @dataclass
@@ -168,15 +172,17 @@ class FaultOptions:
 class ClientOptions:
     """One ``csp-client`` run (see the module doc); the CLI's flags are built from these fields."""
 
-    robot: str = option("mock", choices=ROBOTS, required=True, help="which robot to drive", group="run")
+    #: Required on the command line, from a flag, CSP_CLIENT_ROBOT or --config (csp_client.settings).
+    robot: str = option(
+        "mock", choices=ROBOTS, default_text="", help="which robot to drive (required)", group="run"
+    )
     server: str = option(
         "grpc://127.0.0.1:50051",
         parse=parse_servers,
         metavar="URL[,URL...]",
-        required=True,
         default_text="",
         help="grpc://HOST:PORT, zenoh://tcp/HOST:PORT (or fake://); a comma-separated list fails over"
-        " to the next server when the link is down",
+        " to the next server when the link is down (required)",
         group="run",
     )
     task: str | None = option(
@@ -187,7 +193,7 @@ class ClientOptions:
         None, help="language instruction (default: the task's, or the policy's only one)", group="run"
     )
     episodes: int = option(1, minimum=1, help="episodes to run", group="run")
-    seed: int = option(0, help="seed of the first episode (episode i uses seed+i)", group="run")
+    seed: int = option(0, help="seed of the first episode (episode i uses seed + i)", group="run")
     loop: LoopConfig = field(default_factory=LoopConfig)
     record: str | None = option(
         None,
@@ -216,9 +222,10 @@ class ClientOptions:
     camera: list[str] = field(
         default_factory=list,
         metadata=option_meta(
-            help="a camera for the policy's image KEY (repeatable): SOURCE is uvc:INDEX, uvc:/dev/videoN,"
-            " realsense:SERIAL or file:PATH (options after commas: size=WxH, fps=N, fourcc=MJPG);"
-            " --robot panda needs one per image key, the sim and the mock render theirs",
+            help="a camera for the policy's image KEY (repeatable); KEY is a camera name (agentview,"
+            " eye_in_hand: its NAME_image key) or the policy's image key itself: SOURCE is uvc:INDEX,"
+            " uvc:/dev/videoN, realsense:SERIAL or file:PATH (options after commas: size=WxH, fps=N,"
+            " fourcc=MJPG); --robot panda needs one per image key, the sim and the mock render theirs",
             parse=camera_arg,
             metavar="KEY=SOURCE",
             group="cameras",
@@ -237,7 +244,10 @@ class ClientOptions:
     #: None: the cameras the spec's image keys need.
     cameras: tuple[str, ...] | None = option(
         None,
-        help="sim: comma-separated cameras to render (default: what the policy observes)",
+        parse=parse_camera_names,
+        metavar="NAME[,NAME]",
+        help="sim: comma-separated camera names to render, agentview, eye_in_hand (default: what the"
+        " policy observes)",
         group="cameras",
     )
     image_size: int | None = option(
@@ -252,7 +262,7 @@ class ClientOptions:
         group="network",
     )
     token: str | None = option(
-        None, flag="--token-file", dest="token", parse=read_token, metavar="F",
+        None, flag="--token-file", parse=read_token, metavar="F",
         help="file holding the server's bearer token", group="network",
     )  # fmt: skip
     zenoh_mode: str = option(
@@ -276,7 +286,16 @@ class ClientOptions:
         flag="--connect-timeout",
         above=0,
         metavar="S",
-        help="seconds to reach the server",
+        help="seconds for a server that accepts connections to answer (one still loading its model)",
+        group="network",
+    )
+    wait_for_server_s: float = option(
+        1.0,
+        flag="--wait-for-server",
+        minimum=0,
+        metavar="S",
+        help="csp-client: seconds for something to accept connections at --server's address before"
+        " the run fails naming it (raise it for a server that is still starting; 0: no check)",
         group="network",
     )
     faults: FaultOptions = field(

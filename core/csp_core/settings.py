@@ -65,6 +65,7 @@ __all__ = [
     "leaves",
     "option",
     "option_meta",
+    "read_file",
     "section_title",
 ]
 
@@ -466,6 +467,38 @@ def file_layer(cls: type, data: Mapping[str, Any], source: str) -> dict[str, Any
 
     walk(data, ())
     return out
+
+
+def read_file(path: str, flag: str = "--config") -> dict[str, Any]:
+    """A settings file (``.toml``: TOML, anything else: JSON) -> its object, for :func:`file_layer`;
+    a usage error naming ``flag`` and the file when it is missing, unreadable or not an object."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise UsageError(f"{flag} {path}: no such file")
+    try:
+        text = p.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"{flag} {path}: cannot read it ({exc})") from None
+    if p.suffix == ".toml":
+        try:
+            import tomllib
+        except ImportError:  # pragma: no cover - Python 3.10
+            raise UsageError(f"{flag} {path}: TOML settings files need Python >= 3.11; use JSON") from None
+        try:
+            data: Any = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise UsageError(f"{flag} {path}: invalid TOML ({exc})") from None
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise UsageError(f"{flag} {path}: invalid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"{flag} {path}: expected an object of settings, got {type(data).__name__}")
+    return data
 
 
 def flag_rows(cls: type) -> list[tuple[str, str, str]]:

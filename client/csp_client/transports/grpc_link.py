@@ -180,6 +180,12 @@ class GrpcLink:
                 if code == "UNAVAILABLE" and time.monotonic() + 0.1 < deadline and not self._closed.is_set():
                     time.sleep(0.1)  # up but not ready (model loading / warming up)
                     continue
+                if code == "DEADLINE_EXCEEDED":  # connected (csp_core.reach checked), never answered
+                    raise LinkError(
+                        f"gRPC {self.target}: no answer to GetSpec within {timeout_s:g} s"
+                        " (DEADLINE_EXCEEDED): is a csp-server listening there, and ready?"
+                        " (--connect-timeout S waits longer for one still loading its model)"
+                    ) from None
                 raise LinkError(f"gRPC {self.target}: GetSpec failed: {code}: {detail}") from None
         try:
             return spec_from_proto(msg)
