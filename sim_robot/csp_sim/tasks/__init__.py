@@ -3,14 +3,25 @@
 from __future__ import annotations
 
 from .base import ExpertAction, Task, TaskInfo
+from .conveyor_pick import ConveyorPickTask
 from .dart import DartTask
+from .intercept import InterceptTask
 from .peg_insert import PegInsertTask
 from .press_key import PressKeyTask
 from .reach import ReachTask
 from .stack_thin import StackThinTask
 
 TASKS: dict[str, type[Task]] = {
-    cls.name: cls for cls in (ReachTask, PressKeyTask, StackThinTask, PegInsertTask, DartTask)
+    cls.name: cls
+    for cls in (
+        ReachTask,
+        PressKeyTask,
+        StackThinTask,
+        PegInsertTask,
+        DartTask,
+        InterceptTask,
+        ConveyorPickTask,
+    )
 }
 
 __all__ = ["TASKS", "ExpertAction", "Task", "TaskInfo", "get_task_class", "list_tasks", "make_task"]
