@@ -141,6 +141,27 @@ def test_random_shift_keeps_size_and_content_moves_by_at_most_pad():
     assert random_shift(img, 0, rng) is img
 
 
+def test_random_shift_by_one_pixel_shifts_too():
+    """The smallest shift, ``aug_shift: 1``, moves the images by -1, 0 or +1 on each axis (a
+    shift that only starts at 2 trained a pad-1 config on unshifted frames)."""
+    img = np.zeros((64, 16, 16, 3), np.uint8)
+    img[:, 8, 8] = 255
+    out = random_shift(img, 1, np.random.default_rng(2))
+    n, ys, xs = np.nonzero(out[..., 0] == 255)
+    assert n.tolist() == list(range(64))
+    assert set((ys - 8).tolist()) == set((xs - 8).tolist()) == {-1, 0, 1}
+
+
+def test_random_shift_repeats_the_edges_and_keeps_each_sample_its_own():
+    """DrQ pads by repeating the edge pixels: a shifted plain image is the same plain image
+    (never a black frame that no camera shows), and each sample of the batch is shifted from
+    its own image, never from its neighbour's."""
+    colours = np.arange(1, 65, dtype=np.uint8) * 3  # sample i: one colour of its own, none black
+    img = np.broadcast_to(colours[:, None, None, None], (64, 16, 16, 3)).copy()
+    out = random_shift(img, 4, np.random.default_rng(3))
+    np.testing.assert_array_equal(out, img)
+
+
 def _source(cams, shift, seed=0):
     req = TrainRequest([str(cams)], "csp", 8, "unused", split=3, config="tiny", obs_keys=obs_preset("vision"))
     cfg = load_config("tiny", {"aug_shift": shift})
