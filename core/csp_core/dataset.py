@@ -41,6 +41,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from .contract import IMAGE_SUFFIX
+
 __all__ = [
     "DEFAULT_IMAGE_FILTER",
     "IMAGE_FILTERS",
@@ -49,10 +51,29 @@ __all__ = [
     "DatasetFile",
     "DatasetWriter",
     "Demo",
+    "camera_problem",
+    "meant_as_camera",
     "read_array",
 ]
 
-IMAGE_SUFFIX = "_image"
+def meant_as_camera(key: str, arr: np.ndarray) -> bool:
+    """An observation meant as a camera: named ``*_image`` or shaped ``(T, H, W, C)``.
+
+    The one rule of every dataset reader (training, conversion to LeRobot): whether it *is* a
+    valid image is :func:`camera_problem`'s question, so a float or single-channel camera is
+    an error, never silently a low-dim vector of H*W*C numbers.
+    """
+    return key.endswith(IMAGE_SUFFIX) or np.ndim(arr) == 4
+
+
+def camera_problem(key: str, arr: np.ndarray) -> str | None:
+    """Why camera ``key`` is not a uint8 ``(T, H, W, 3)`` RGB sequence (None: it is)."""
+    if arr.dtype == np.uint8 and arr.ndim == 4 and arr.shape[-1] == 3:
+        return None
+    return (
+        f"{key} is a camera but has dtype {arr.dtype} and shape {tuple(arr.shape)};"
+        " images must be uint8 (T, H, W, 3) RGB"
+    )
 
 #: HDF5 filters for image datasets, all built into h5py (no plugin: any robomimic/LIBERO
 #: reader opens the file): name -> ``create_dataset`` keyword arguments.

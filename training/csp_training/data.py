@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from csp_core.contract import IMAGE_SUFFIX, ObservationField
-from csp_core.dataset import DatasetError, DatasetFile
+from csp_core.contract import ObservationField
+from csp_core.dataset import DatasetError, DatasetFile, camera_problem, meant_as_camera
 from csp_core.formats.convert import open_dataset
 from csp_core.spectral import chunk_actions
 
@@ -105,23 +105,10 @@ class DemoSet:
         return self.instructions.index(text)
 
 
-def _is_image(key: str, arr: np.ndarray) -> bool:
-    """Meant as a camera: named ``*_image`` or a ``(T, H, W, C)`` array.
-
-    Whether it *is* a valid image (uint8 ``(T, H, W, 3)``, the contract's rule) is checked
-    by :func:`_field`, so a float or single-channel camera is an error, never silently a
-    low-dim vector of 12288 floats.
-    """
-    return key.endswith(IMAGE_SUFFIX) or arr.ndim == 4
-
-
 def _field(where: str, name: str, key: str, arr: np.ndarray) -> ObservationField:
-    if _is_image(key, arr):
-        if arr.dtype != np.uint8 or arr.ndim != 4 or arr.shape[-1] != 3:
-            raise DatasetError(
-                f"{where}: {name}/obs/{key} is a camera but has dtype {arr.dtype} and shape"
-                f" {tuple(arr.shape)}; images must be uint8 (T, H, W, 3) RGB"
-            )
+    if meant_as_camera(key, arr):
+        if why := camera_problem(f"{name}/obs/{key}", arr):
+            raise DatasetError(f"{where}: {why}")
         return ObservationField(key, tuple(int(x) for x in arr.shape[1:]), "uint8")
     return ObservationField(key, tuple(int(x) for x in arr.shape[1:]), "float32")
 

@@ -52,6 +52,8 @@ from csp_core.dataset import (
     DatasetWriter,
     Demo,
     _attr_value,
+    camera_problem,
+    meant_as_camera,
 )
 from csp_core.formats.lerobot import (
     INFO_PATH,
@@ -73,10 +75,6 @@ __all__ = [
 ]
 
 CSP_META_PATH = "meta/csp.json"
-
-
-def _is_image(key: str, arr: np.ndarray) -> bool:
-    return arr.dtype == np.uint8 and arr.ndim == 4 and (arr.shape[-1] == 3 or key.endswith(IMAGE_SUFFIX))
 
 
 def _cam_name(key: str) -> str:
@@ -214,7 +212,9 @@ class LeRobotDemoWriter:
         vec("action", "actions", actions, _action_names(env_args, actions.shape[1]))
         for key in sorted(obs):
             arr = np.asarray(obs[key])
-            if _is_image(key, arr):
+            if meant_as_camera(key, arr):
+                if why := camera_problem(f"obs/{key}", arr):
+                    raise DatasetError(why)
                 name = f"observation.images.{_cam_name(key)}"
                 feats[name] = {
                     "dtype": "video",
