@@ -69,8 +69,34 @@ def test_an_observation_on_an_open_stream_is_refused_unavailable_before_its_sess
             outbox.put(obs_msg(bundle, session_id="late", request_id=3))
             again = next(replies)
             assert again.WhichOneof("body") == "chunk" and again.chunk.session_id == "late"
+            outbox.put(obs_msg(bundle, request_id=4, tick=-1))  # refused (tick), no session_id
+            bad = next(replies)
+            outbox.put(obs_msg(bundle, request_id=5))  # served, no session_id
+            plain = next(replies)
             outbox.put(None)
             assert list(replies) == []
+    # a stream's errors name its own session when the observation names none; chunks echo
+    # only what the observation sent (as before issue 27)
+    assert bad.error.code == "INVALID_ARGUMENT" and bad.error.request_id == 4
+    assert bad.error.session_id.endswith("#1"), bad.error
+    assert plain.WhichOneof("body") == "chunk" and plain.chunk.session_id == ""
+
+
+def test_a_unary_call_gets_the_final_chunk_even_when_it_asks_for_coarse_first(bundle):
+    """Infer answers once: a coarse_first observation gets its FINAL chunk, never the COARSE one."""
+    cfg = ServerConfig.of(
+        bundle=str(bundle), grpc="127.0.0.1:0", http="off", openpi="off", no_zenoh=True, warmup_iters=1
+    )
+    with ServerThread(cfg) as srv:
+        assert srv.app.engine.has_stages  # the bundle could send a coarse chunk
+        with grpc.insecure_channel(srv.endpoints["grpc"].removeprefix("grpc://")) as ch:
+            stub = pb_grpc.PolicyServiceStub(ch)
+            asked = stub.Infer(obs_msg(bundle, coarse_first=True), timeout=30)
+            plain = stub.Infer(obs_msg(bundle), timeout=30)
+    assert asked.stage == pb.FINAL
+    np.testing.assert_allclose(
+        decode_chunk(asked).actions, decode_chunk(plain).actions, atol=1e-4
+    )  # the staged FINAL chunk is the fused one
 
 
 # -- what a backend states once -------------------------------------------------------------------

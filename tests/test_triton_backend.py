@@ -22,7 +22,7 @@ grpcclient = pytest.importorskip(
 from csp_core.bundle import load_language_table, read_manifest  # noqa: E402
 from csp_core.cli import UsageError  # noqa: E402
 from csp_core.onnx_backend import OnnxRuntimeBackend  # noqa: E402
-from csp_core.runtime import BundleRuntime  # noqa: E402
+from csp_core.runtime import BackendInfo, BundleRuntime  # noqa: E402
 from csp_server.errors import ServeError  # noqa: E402
 from csp_server.triton.backend import CLOSED, HALF_OPEN, OPEN, parse_engine_url  # noqa: E402
 from csp_server.triton.backend import triton_backend_factory as factory  # noqa: E402
@@ -176,6 +176,9 @@ def test_results_match_local_onnxruntime_and_carry_the_triton_version(bundle, fl
     assert chunk.model_version == "fixture-1@1"
     assert rt.backend.loaded_providers() == ["Triton KIND_CPU"] and not rt.backend.gpu_loaded()
     assert rt.backend.max_inflight == 4 and rt.backend.max_batch == 16
+    # what the engine reads, stated once (issue 27): the same figures as one value
+    assert rt.backend.info() == BackendInfo({"remote": ("Triton KIND_CPU",)}, False, 16, 4)
+    assert rt.backend.health().ok and rt.backend.health().hosts
 
 
 def test_least_outstanding_routing_alternates_and_avoids_the_busy_host(fleet):

@@ -115,6 +115,10 @@ class BatchScope(Protocol):
     model_version: str | None
 
 
+#: A backend that can compute (the default health; one value, not one per request).
+HEALTHY = BackendHealth()
+
+
 @dataclass
 class _LocalScope:
     model_version: str | None = None
@@ -148,7 +152,7 @@ class ComputeBackend(Protocol):
 
     def health(self) -> BackendHealth:
         """Whether it can compute now (a remote backend: at least one host is up)."""
-        return BackendHealth()
+        return HEALTHY
 
     def batch_context(
         self, first: float | None = None, last: float | None = None
