@@ -149,7 +149,10 @@ def _paired(a: list[dict[str, Any]], b: list[dict[str, Any]] | None) -> Any:
     seeds = sorted({r["seed"] for r in a} & {r["seed"] for r in b})
     if not seeds:
         return None
-    pick = lambda rs: [record_outcomes(r) for r in rs if r["seed"] in seeds]  # noqa: E731
+
+    def pick(records: list[dict[str, Any]]) -> list[list[int]]:
+        return [record_outcomes(r) for r in records if r["seed"] in seeds]
+
     try:
         return paired_difference(pick(a), pick(b))
     except ValueError:
