@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Sequence
 
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
     os.environ.setdefault("MUJOCO_GL", "egl")  # must precede the first ``import mujoco``
@@ -81,7 +82,9 @@ class CameraRenderer:
     ``s x s`` block (what the env's policy cameras use, see the module docstring).
     """
 
-    def __init__(self, model: mujoco.MjModel, size: int, supersample: int = 1) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, size: int, supersample: int = 1, names: Sequence[str] = CAMERA_NAMES
+    ) -> None:
         if size <= 0:
             raise ValueError(f"image_size must be positive, got {size}")
         if supersample < 1:
@@ -89,6 +92,7 @@ class CameraRenderer:
         self.model = model
         self.size = int(size)
         self.supersample = int(supersample)
+        self.names = tuple(names)  # the model's cameras this renderer may draw (another suite's too)
         self._renderer: mujoco.Renderer | None = None
 
     def _get(self) -> mujoco.Renderer:
@@ -110,9 +114,9 @@ class CameraRenderer:
         return self._renderer
 
     def render(self, data: mujoco.MjData, camera: str) -> np.ndarray:
-        """HxWx3 uint8 image from ``camera`` (one of ``CAMERA_NAMES``)."""
-        if camera not in CAMERA_NAMES:
-            raise ValueError(f"unknown camera {camera!r}; valid: {list(CAMERA_NAMES)}")
+        """HxWx3 uint8 image from ``camera`` (one of ``names``)."""
+        if camera not in self.names:
+            raise ValueError(f"unknown camera {camera!r}; valid: {list(self.names)}")
         renderer = self._get()
         renderer.update_scene(data, camera=camera)
         flags = renderer.scene.flags
@@ -155,13 +159,15 @@ class StateRenderer:
     control thread only copies :func:`render_state` and an encoder thread draws the frame.
     """
 
-    def __init__(self, model: mujoco.MjModel, size: int, camera: str) -> None:
-        if camera not in CAMERA_NAMES:
-            raise ValueError(f"unknown camera {camera!r}; valid: {list(CAMERA_NAMES)}")
+    def __init__(
+        self, model: mujoco.MjModel, size: int, camera: str, names: Sequence[str] = CAMERA_NAMES
+    ) -> None:
+        if camera not in names:
+            raise ValueError(f"unknown camera {camera!r}; valid: {list(names)}")
         self.model = model
         self.camera = camera
         self._data = mujoco.MjData(model)
-        self._cam = CameraRenderer(model, size)
+        self._cam = CameraRenderer(model, size, names=names)
         self._size = mujoco.mj_stateSize(model, RENDER_STATE)
 
     def frame(self, state: np.ndarray) -> np.ndarray:

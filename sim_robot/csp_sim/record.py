@@ -176,7 +176,10 @@ def record_episode(
     """
     obs = env.reset(seed)
     scale = np.maximum(np.abs(env.action_low), np.abs(env.action_high))
-    teleop = TeleopNoise(noise_regime(noise), scale, noise_stream_seed)
+    # the twist dims the env actuates (limits [0, 0]: none, as Meta-World's rotation) get noise
+    dims = np.flatnonzero(scale[:-1] > 0)
+    scale = np.where(scale > 0, scale, 1.0)
+    teleop = TeleopNoise(noise_regime(noise), scale, noise_stream_seed, dims=dims)
     obs_log: dict[str, list[np.ndarray]] = {k: [] for k in obs}
     actions, states, rewards, dones = [], [], [], []
     pert_sq = 0.0
@@ -193,7 +196,7 @@ def record_episode(
         executed = np.clip(
             teleop(expert.action, expert.progress, expert.critical), env.action_low, env.action_high
         )
-        pert_sq += float(np.sum(((executed - expert.action)[:-1] / scale[:-1]) ** 2))
+        pert_sq += float(np.sum(((executed - expert.action)[dims] / scale[dims]) ** 2))
         obs, reward, done, info = env.step(executed)
         actions.append(executed)
         rewards.append(reward)
@@ -211,7 +214,7 @@ def record_episode(
         obs={k: np.stack(v) for k, v in obs_log.items()},
         noise=teleop.params.to_json() if teleop.params is not None else None,
         noise_stream_seed=noise_stream_seed,
-        perturbation_rms=float(np.sqrt(pert_sq / max(1, t * (len(scale) - 1)))),
+        perturbation_rms=float(np.sqrt(pert_sq / max(1, t * len(dims)))),
     )
 
 
@@ -220,9 +223,9 @@ _WORKER_ENV: Any = None
 
 
 def _make_env(env_kwargs: dict[str, Any]) -> Any:
-    from csp_sim.env import PandaEnv
+    from csp_sim.suites import make_env
 
-    return PandaEnv(**env_kwargs)
+    return make_env(**env_kwargs)
 
 
 def _worker_init(env_kwargs: dict[str, Any]) -> None:
@@ -446,6 +449,7 @@ def record_dataset(
     on_episode: Callable[[EpisodeRecord], None] | None = None,
     format: str = "hdf5",
     resume: bool = False,
+    suite: str = "csp",
 ) -> RecordSummary:
     """Attempt episodes ``0 .. episodes-1``; write the successful ones to ``out`` atomically.
 
@@ -453,17 +457,27 @@ def record_dataset(
     directory (``csp_core.formats``), cameras as H.264 videos. Each finished episode is in the
     journal before the next one starts. On Ctrl-C / SIGTERM the demos so far are written to
     ``out`` and the summary says ``interrupted`` (the journal stays for ``resume``, which
-    continues at the first episode not attempted, with the same settings).
+    continues at the first episode not attempted, with the same settings). ``suite`` picks the
+    simulation (:mod:`csp_sim.suites`: ``csp``, our own; ``metaworld``).
     """
     noise_regime(noise)  # validate before any work
     out = Path(out)
-    env_kwargs = {"task": task, "variant": variant, "cameras": tuple(cameras), "image_size": image_size}
+    env_kwargs = {
+        "suite": suite,
+        "task": task,
+        "variant": variant,
+        "cameras": tuple(cameras),
+        "image_size": image_size,
+    }
     probe = _make_env(env_kwargs)  # validates task/variant/cameras with the env's own errors
     probe_open = True
     try:
-        env_args = env_args_for(probe)
+        from csp_sim.suites import get_suite
+
+        env_args = get_suite(suite).env_args(probe)
         instruction = probe.instruction
-        settings = RecordSettings(task, probe.variant, noise, seed, tuple(cameras), image_size, format)
+        named = task if suite == "csp" else f"{suite}/{task}"  # a resume in another suite is refused
+        settings = RecordSettings(named, probe.variant, noise, seed, tuple(cameras), image_size, format)
         journal = EpisodeJournal(out)
         resumed = _resume_from(journal, settings, resume, out)
         jobs = [(seed + i, noise, noise_seed(seed, i)) for i in range(resumed, episodes)]

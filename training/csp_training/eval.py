@@ -91,21 +91,27 @@ def _camera_for(key: str) -> str:
 
 
 def make_env(
-    task: str, variant: str | None, control_hz: float, cameras: Sequence[str], image_size: int
+    task: str,
+    variant: str | None,
+    control_hz: float,
+    cameras: Sequence[str],
+    image_size: int,
+    suite: str = "csp",
 ) -> Any:
-    """The sim's ``PandaEnv`` (or the point-mass stand-in for ``point_reach``)."""
-    if task == POINT_REACH:
+    """The sim's ``PandaEnv``, another suite's env (:mod:`csp_sim.suites`), or the point-mass
+    stand-in for ``point_reach``."""
+    if task == POINT_REACH and suite == "csp":
         from csp_training.synthetic import PointReachEnv
 
         return PointReachEnv(task, variant, control_hz=control_hz, cameras=cameras, image_size=image_size)
     try:
-        from csp_sim.env import PandaEnv
+        from csp_sim.suites import make_env as make_suite_env
     except ImportError as exc:
         raise RuntimeError(
             f"the sim is not installed (pip install 'causal-spectral-policy[sim]'): {exc}"
         ) from None
-    return PandaEnv(
-        task, variant=variant, control_hz=control_hz, cameras=tuple(cameras), image_size=image_size
+    return make_suite_env(
+        suite, task, variant, control_hz=control_hz, cameras=tuple(cameras), image_size=image_size
     )
 
 
@@ -194,8 +200,11 @@ def evaluate(
     env_factory: Callable[..., Any] | None = None,
     progress: Callable[[int, int, int], None] | None = None,
     rerun: str | None = None,
+    suite: str = "csp",
 ) -> EvalResult:
     """Success rate of ``bundle`` on ``task``; episode ``i`` is reset with seed ``seed + i``.
+
+    ``suite`` picks the simulation (:mod:`csp_sim.suites`; ``env_factory`` replaces it).
 
     ``rerun`` is ``--rerun``'s value: ``None`` (off), ``""`` (spawn or connect to a viewer),
     an address, or a ``.rrd`` file to write.
@@ -211,11 +220,18 @@ def evaluate(
     size = image_specs[0].shape[0] if image_specs else 96
     frame_key = None
     if video:
-        frame_key = "agentview_image"
-        if "agentview" not in cameras:
-            cameras.append("agentview")
-    factory = env_factory or make_env
-    env = factory(task, variant, m.control_hz, cameras, size)
+        film, frame_key = "agentview", "agentview_image"
+        if suite != "csp":
+            from csp_sim.suites import get_suite
+
+            film = get_suite(suite).video_camera
+            frame_key = get_suite(suite).obs_key(film)
+        if film not in cameras:
+            cameras.append(film)
+    if env_factory is None:
+        env = make_env(task, variant, m.control_hz, cameras, size, suite)
+    else:
+        env = env_factory(task, variant, m.control_hz, cameras, size)
     if instruction is not None:
         # accepted (a table row, or the bundle's encoder for free text) or refused here
         # exactly as the server would

@@ -48,6 +48,7 @@ class SimRobot(Robot):
         video_queue: frames the video encoder may be behind before new frames are dropped.
         video_writer: ``(path, fps) -> FrameWriter`` for the episode files (None: H.264).
         expose_state: add ``_sim_state`` to observations (in-process oracle only).
+        suite: the simulation (:mod:`csp_sim.suites`: ``csp``, our Panda; ``metaworld``).
     """
 
     name = "sim"
@@ -67,15 +68,17 @@ class SimRobot(Robot):
         video_writer: Callable[[Path, float], FrameWriter] | None = None,
         expose_state: bool = False,
         max_steps: int | None = None,
+        suite: str = "csp",
     ) -> None:
-        from csp_sim.env import PandaEnv
+        from csp_sim.suites import get_suite
 
-        self.env = PandaEnv(
-            task, variant, control_hz=control_hz, cameras=tuple(cameras), image_size=image_size
-        )
+        self._suite = get_suite(suite)
+        self.env = self._suite.make(task, variant, control_hz, tuple(cameras), image_size)
+        if suite != "csp":
+            self.name = suite
         self.instruction = self.env.instruction
         self.max_steps = max_steps or self.env.max_steps
-        self.workspace = SIM_WORKSPACE
+        self.workspace = SIM_WORKSPACE if self._suite.workspace is None else self._suite.workspace
         self.video_pattern = None if video is None else str(video)
         self.video_camera = video_camera
         self.video_size = int(video_size)
@@ -95,7 +98,7 @@ class SimRobot(Robot):
         """Called on the encoder thread: the renderer (its MjData, its GL context) lives there."""
         from csp_sim.cameras import StateRenderer
 
-        return StateRenderer(self.env.model, self.video_size, self.video_camera)
+        return StateRenderer(self.env.model, self.video_size, self.video_camera, names=self._suite.cameras)
 
     def _video_frame(self) -> None:
         if self._video is not None and self._filming:
