@@ -12,7 +12,7 @@ the I/O names of :mod:`csp_core.bundle`:
 Stage graphs exist for the methods whose first trunk predicts the low band (csp and two
 counterfactuals); every input is kept in every graph's signature even when a method ignores
 it, so a server can feed all graphs the same way. Parity: the fused graph and the
-low -> high -> :meth:`Manifest.decode` path are both compared with torch eager on batches
+low -> high -> :class:`csp_core.runtime.ChunkDecoder` path are both compared with torch eager on batches
 1, 3 and 8; the worst absolute action error is reported and must be <= 1e-4.
 
 A checkpoint trained on the frozen MiniLM sentence encoder also gets the encoder itself

@@ -12,7 +12,7 @@ Three spaces are normalised:
   for every channel of ``time_chunk``.
 
 The DCT is the shared numpy one (:func:`csp_core.spectral.dct`). The layout of the
-``coeff_*`` and ``gripper_*`` fields is what :meth:`csp_core.bundle.Manifest.decode` reads.
+``coeff_*`` and ``gripper_*`` fields is what :class:`csp_core.runtime.ChunkDecoder` reads.
 """
 
 from __future__ import annotations
