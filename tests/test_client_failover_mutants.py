@@ -402,8 +402,22 @@ def test_the_callers_timeout_is_a_deadline_no_attempt_starts_when_it_is_reached(
     link = FailoverLink([a, b], open_timeout_s=0.75, names=["a", "b"])
     with pytest.raises(LinkError, match=r"^no server answered: a: a timed out$"):
         link.open(Events(), 0.75)
-    assert opened(log) == ["a"] and a.timeouts == [0.75]
+    assert opened(log) == ["a"] and a.timeouts == [0.75] and link.active is None
     log.clear()
     link.open(Events(), 1.0)  # 0.25 s left after a's attempt: b is tried with exactly that
     assert opened(log) == ["a", "b"] and b.timeouts == [0.25]
     link.close()
+    # reopened: a refuses again, b now serves another shape and its answer ends at the deadline;
+    # whichever kind of failure came last, nothing is left in use
+    b.spec, b_open = OTHER_SHAPE, b.open
+
+    def slow_other_shape(events, timeout_s):
+        now[0] += timeout_s
+        return b_open(events, timeout_s)
+
+    b.open = slow_other_shape
+    with pytest.raises(LinkError, match=r"b: serves a different policy shape \(chunk 16 -> 8\)$"):
+        link.open(Events(), 1.0)
+    assert link.active is None
+    with pytest.raises(LinkError, match=r"^failing over: no server in use$"):
+        link.send(object())
