@@ -61,8 +61,7 @@ __all__ = [
 class Junction:
     """Where a new chunk meets the plan: a merge's aligned inputs and the buffers it writes.
 
-    Views into the scheduler's preallocated arrays; the scheduler keeps one instance and
-    re-points its fields for each chunk, so a merge allocates nothing to be called.
+    Views into the scheduler's preallocated arrays (one small object per chunk, none per tick).
     """
 
     prefix: np.ndarray

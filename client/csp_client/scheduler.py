@@ -165,8 +165,6 @@ class ChunkScheduler:
         self._out = np.zeros((k, a))
         self._w_out = np.zeros(k)
         self._prefix = np.zeros((k, a))
-        e2, e1 = np.zeros((0, a)), np.zeros(0)
-        self._junction = Junction(e2, e2, e2, e1, e2, e1, e1)  # re-pointed for each chunk
         self._hist = np.zeros((self._cap, a))
         self._hist_tick = np.full(self._cap, -1, dtype=np.int64)
         self._accumulates = isinstance(merge, EnsembleMerge)
@@ -348,10 +346,15 @@ class ChunkScheduler:
             self._coarse_rid = chunk.request_id
         elif not refine:
             self._coarse_rid = -1
-        j = self._junction
-        j.prefix, j.head, j.new = prefix, acts[:p], acts[first:]
-        j.old, j.weights_old = self._plan[o : o + n], self._weights[o : o + n]
-        j.out, j.weights_out = self._out[:m], self._w_out[:m]
+        j = Junction(  # views into preallocated buffers: one small object per chunk
+            prefix=prefix,
+            head=acts[:p],
+            old=self._plan[o : o + n],
+            weights_old=self._weights[o : o + n],
+            new=acts[first:],
+            out=self._out[:m],
+            weights_out=self._w_out[:m],
+        )
         self.merge.merge(j)
         self._plan[o : o + m] = j.out
         self._weights[o : o + m] = j.weights_out
