@@ -173,7 +173,6 @@ def ps() -> Parsers:
     return Parsers()
 
 
-@pytest.mark.xfail(strict=True, reason="docs/interfaces.md corrections pending (lead): /work/notes/cli25.md")
 def test_interfaces_md_names_only_flags_the_commands_have(ps):
     found = problems(DOC.read_text(), ps)
     assert not found, "\n".join(found)
