@@ -503,3 +503,19 @@ def test_actions_and_states_keep_their_own_stored_dtypes(tmp_path):
     lerobot_to_hdf5(tmp_path / "v3", tmp_path / "back.hdf5")
     with h5py.File(tmp_path / "back.hdf5") as f:
         assert f["data/demo_0/actions"].dtype == np.float32 and f["data/demo_0/states"].dtype == np.float64
+
+
+def test_open_writer_without_a_format_is_the_hdf5_writer_given_everything(tmp_path):
+    """The other half of ``open_writer`` (issue 24: no test wrote HDF5 through it): without a
+    format it writes the robomimic HDF5 file, with the file's env_args, problem_info and attrs
+    and the writer's own options (here the image filter) all passed on."""
+    t = 5
+    kw = {"env_args": {"env_name": "x", "control_hz": 10}, "problem_info": {"language_instruction": "go"}}
+    with open_writer(tmp_path / "roll.hdf5", attrs={"operator": "me"}, image_filter="lzf", **kw) as w:
+        w.add(actions=np.ones((t, 4)), states=None, obs={"agentview_image": np.zeros((t, 8, 8, 3), np.uint8)})
+        w.commit()
+    with DatasetFile(tmp_path / "roll.hdf5") as f:
+        assert f.env_args["control_hz"] == 10 and f.problem_info["language_instruction"] == "go"
+        assert f.attrs["operator"] == "me" and f.demo_names == ["demo_0"]
+    with h5py.File(tmp_path / "roll.hdf5", "r") as h:
+        assert h["data/demo_0/obs/agentview_image"].compression == "lzf"
