@@ -35,13 +35,18 @@ def camera_name(key: str) -> str | None:
     return _NAME_OF_KEY.get(key)
 
 
-def parse_camera_names(text: str, flag: str = "--cameras") -> tuple[str, ...]:
+def parse_camera_names(
+    text: str, flag: str = "--cameras", cameras: tuple[str, ...] = CAMERA_NAMES
+) -> tuple[str, ...]:
     """``"agentview,eye_in_hand"`` -> the names; ValueError naming the flag, the value and what
-    to write instead (the camera name for a policy key, the known names otherwise)."""
+    to write instead (the camera name for a policy key, the known names otherwise).
+
+    ``cameras``: the names the simulation has (our sim's by default; another suite's, e.g.
+    Meta-World's ``corner,gripperPOV``, where the command runs that suite)."""
     names = tuple(t.strip() for t in text.split(",") if t.strip())
-    known = ", ".join(CAMERA_NAMES)
+    known = ", ".join(cameras)
     for n in names:
-        if n in CAMERA_KEYS:
+        if n in cameras:
             continue
         if n in _NAME_OF_KEY:
             raise ValueError(

@@ -27,9 +27,13 @@ _positive = cli.positive_int
 
 
 def _cameras(text: str) -> tuple[str, ...]:
-    """``--cameras``: camera names (a policy key is refused naming the camera to write)."""
+    """``--cameras``: camera names of any suite (a policy key is refused naming the camera to
+    write); :func:`cmd_record` checks them against the chosen ``--suite``."""
+    from csp_sim.suites import SUITES
+
+    every = tuple(dict.fromkeys(c for s in SUITES.values() for c in s.cameras))
     try:
-        return parse_camera_names(text)
+        return parse_camera_names(text, cameras=every)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -76,6 +80,8 @@ def _check_task(task: str, variant: str | None) -> None:
 def _resume_command(args: argparse.Namespace, out: Path) -> str:
     """The command that continues this recording (the settings a resume must repeat)."""
     words = ["csp-sim", "record", "--task", args.task]
+    if args.suite != "csp":
+        words += ["--suite", args.suite]
     if args.variant is not None:
         words += ["--variant", args.variant]
     words += ["--episodes", str(args.episodes), "--seed", str(args.seed), "--noise", args.noise]
@@ -89,10 +95,16 @@ def _resume_command(args: argparse.Namespace, out: Path) -> str:
 
 def cmd_record(args: argparse.Namespace) -> int:
     from csp_sim.record import RecordError, RecordUsageError, record_dataset
+    from csp_sim.suites import get_suite
 
-    _check_task(args.task, args.variant)
+    suite = get_suite(args.suite)
+    if args.suite == "csp":
+        _check_task(args.task, args.variant)  # another suite's env names its own tasks
+    try:
+        cameras = list(parse_camera_names(",".join(args.cameras), cameras=suite.cameras))
+    except ValueError as exc:
+        raise cli.UsageError(f"{exc} (suite {args.suite})") from None
     out = _writable_out(args.out, "--out")
-    cameras = list(args.cameras)
     bar = cli.progress(total=args.episodes, desc=f"record {args.task} ({args.noise})", enable=not args.quiet)
     kept = [0]
 
@@ -115,6 +127,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             on_episode=tick,
             format=args.format,
             resume=args.resume,
+            suite=args.suite,
         )
     except RecordUsageError as exc:
         raise cli.UsageError(str(exc)) from None
@@ -264,6 +277,13 @@ def build_parser() -> argparse.ArgumentParser:
         "record", help="record scripted-expert demonstrations (HDF5, or LeRobot v3 with --format)"
     )
     r.add_argument("--task", required=True)
+    r.add_argument(
+        "--suite",
+        choices=("csp", "metaworld"),
+        default="csp",
+        help="the simulation: csp (our own sim, default) or metaworld (the metaworld extra: its"
+        " v3 task names, cameras corner, corner2, corner3, topview, behindGripper, gripperPOV)",
+    )
     r.add_argument("--variant", default=None, help="task variant (e.g. the key for press_key)")
     r.add_argument(
         "--episodes", type=_positive, default=50, help="episodes to attempt (failures are dropped)"

@@ -19,6 +19,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--task", required=True, help="sim task (csp-sim tasks), or point_reach (built-in stand-in)"
     )
     p.add_argument("--variant", default=None)
+    p.add_argument(
+        "--suite",
+        choices=("csp", "metaworld"),
+        default="csp",
+        help="the simulation: csp (our own sim, default) or metaworld (the metaworld extra)",
+    )
     p.add_argument("--episodes", type=positive_int, default=50, help="episodes to run (default 50)")
     p.add_argument(
         "--seed",
@@ -69,6 +75,7 @@ def _handler(args: argparse.Namespace) -> int:
             args.bundle,
             args.task,
             variant=args.variant,
+            suite=args.suite,
             episodes=args.episodes,
             seed=args.seed,
             horizon=args.horizon,
