@@ -7,10 +7,10 @@ wrote a LeRobot dataset with a 12,288-wide ``observation.agentview_image`` vecto
 
 import numpy as np
 import pytest
+from support.demo_data import ENV_ARGS
 
 from csp_core.dataset import DatasetError, DatasetWriter, camera_problem, meant_as_camera
 from csp_core.formats.convert import hdf5_to_lerobot
-from support.demo_data import ENV_ARGS
 
 T = 6
 

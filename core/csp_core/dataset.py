@@ -56,6 +56,7 @@ __all__ = [
     "read_array",
 ]
 
+
 def meant_as_camera(key: str, arr: np.ndarray) -> bool:
     """An observation meant as a camera: named ``*_image`` or shaped ``(T, H, W, C)``.
 
@@ -74,6 +75,7 @@ def camera_problem(key: str, arr: np.ndarray) -> str | None:
         f"{key} is a camera but has dtype {arr.dtype} and shape {tuple(arr.shape)};"
         " images must be uint8 (T, H, W, 3) RGB"
     )
+
 
 #: HDF5 filters for image datasets, all built into h5py (no plugin: any robomimic/LIBERO
 #: reader opens the file): name -> ``create_dataset`` keyword arguments.
