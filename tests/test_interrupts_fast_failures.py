@@ -98,3 +98,32 @@ def test_csp_export_shows_each_stage_in_order(small, tmp_path, capsys):
     assert json.loads(out.strip().splitlines()[-1])["bundle"] == str(tmp_path / "b")
     assert main(["--checkpoint", small["ck"], "--out", str(tmp_path / "q")]) == 0  # not a terminal
     assert "csp-export [" not in capsys.readouterr().err
+
+
+SERVER_PROBE = """
+import json, sys
+from csp_server.cli import main
+code = main({argv!r})
+heavy = [m for m in ("onnxruntime", "uvicorn", "fastapi", "csp_server.app") if m in sys.modules]
+print(json.dumps({{"code": code, "heavy": heavy}}))
+"""
+
+
+@pytest.mark.parametrize(
+    ("bundle", "text"),
+    [("/nonexistent/bundle", "not a bundle directory"), ("{dir}", "no manifest.json")],
+    ids=["missing", "not-a-bundle"],
+)
+def test_csp_server_refuses_a_wrong_bundle_before_loading_its_runtime(tmp_path, bundle, text):
+    """The wrong path is named before onnxruntime, uvicorn and the server app are imported."""
+    argv = ["--bundle", bundle.format(dir=tmp_path), "--grpc", "127.0.0.1:0", "--http", "off", "--no-zenoh"]
+    p = subprocess.run(
+        [sys.executable, "-c", SERVER_PROBE.format(argv=argv)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )
+    out = json.loads(p.stdout.strip().splitlines()[-1])
+    assert out == {"code": 1, "heavy": []}
+    assert p.stderr.startswith("error: ") and text in p.stderr

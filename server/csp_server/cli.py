@@ -105,6 +105,9 @@ async def _serve(cfg: ServerConfig, as_json: bool) -> int:
 
 def _handler(args: argparse.Namespace) -> int:
     cfg = load_config(vars(args), os.environ, args.config)  # --json, --debug, --config: not settings
+    from csp_core.bundle import read_manifest
+
+    read_manifest(cfg.bundle)  # a wrong --bundle is refused before onnxruntime, grpc's server, uvicorn load
     level = "debug" if args.debug else cfg.log_level
     logging.basicConfig(
         level=getattr(logging, level.upper()),
