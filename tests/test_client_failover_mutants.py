@@ -421,3 +421,35 @@ def test_the_callers_timeout_is_a_deadline_no_attempt_starts_when_it_is_reached(
     assert link.active is None
     with pytest.raises(LinkError, match=r"^failing over: no server in use$"):
         link.send(object())
+
+
+def test_servers_that_refuse_at_once_are_retried_in_paused_rounds_never_in_a_spin(monkeypatch):
+    """Every server refuses instantly (nobody listening): each failed round is followed by one
+    ROUND_PAUSE_S pause until the caller's deadline, instead of 96,000 attempts in 0.2 s."""
+    now, pauses = [0.0], []
+
+    def sleep(s):
+        pauses.append(s)
+        now[0] += s
+
+    monkeypatch.setattr(failover_module, "time", types.SimpleNamespace(monotonic=lambda: now[0], sleep=sleep))
+    (a, b), log = links("a", "b")
+    for x in (a, b):
+        x.alive = False
+        real_open = x.open
+
+        def counted(events, timeout_s, _open=real_open):
+            if len(log) > 1000:  # no pause: the clock never moves; end the spin, let the asserts say so
+                now[0] = 1e9
+            return _open(events, timeout_s)
+
+        x.open = counted
+    link = FailoverLink([a, b], names=["a", "b"])
+    with pytest.raises(LinkError, match=r"^no server answered: a: a refused; b: b refused$"):
+        link.open(Events(), 0.97)
+    rounds = len(opened(log)) / 2
+    assert opened(log)[:4] == ["a", "b", "a", "b"]
+    assert 19 <= rounds <= 21  # 0.97 s of 0.05 s pauses
+    assert all(0 < p <= FailoverLink.ROUND_PAUSE_S for p in pauses)
+    assert sum(pauses) == pytest.approx(0.97)  # the last pause ends at the deadline, not past it
+    assert len(pauses) in (rounds - 1, rounds)

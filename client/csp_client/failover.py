@@ -98,6 +98,9 @@ class FailoverLink:
     #: before that link is opened again, and the failover thread when ``close`` is called
     #: (a close or an open that hangs must not hang the robot's client).
     JOIN_S = 5.0
+    #: The pause after a whole round of servers failed, before the next round: servers that
+    #: refuse at once (a Zenoh session with nobody there) must not make the client spin a core.
+    ROUND_PAUSE_S = 0.05
 
     def __init__(
         self, links: Sequence[Link], *, open_timeout_s: float = 1.0, names: Sequence[str] | None = None
@@ -140,6 +143,9 @@ class FailoverLink:
                     self.spec = spec
                     self._worker = start_thread(self._run, name="FailoverLink")
                     return spec
+            left = deadline - time.monotonic()  # a whole round failed: pause, never spin
+            if left > 0:
+                time.sleep(min(self.ROUND_PAUSE_S, left))
 
     def send(self, request: Request) -> None:
         i = self._active
@@ -232,7 +238,7 @@ class FailoverLink:
                     self._events.link_up()
                 return
             if k > n:  # a whole round failed: try again, without spinning
-                time.sleep(0.05)
+                time.sleep(self.ROUND_PAUSE_S)
 
     @staticmethod
     def _close_quietly(link: Link) -> None:
