@@ -79,10 +79,10 @@ def test_something_listening_that_never_answers_is_named_after_the_connect_timeo
 
 def test_csp_data_replay_names_a_closed_port(tmp_path, capsys):
     pytest.importorskip("grpc")
-    from csp_data.cli import main
+    from csp_data.cli import MCAP_MAGIC, main
 
     rec = tmp_path / "r.mcap"
-    rec.write_bytes(b"")
+    rec.write_bytes(MCAP_MAGIC)  # looks like a recording: the server is what is missing
     port = closed_port()
     assert main(["replay", str(rec), "--server", f"grpc://127.0.0.1:{port}"]) == 1
     err = capsys.readouterr().err

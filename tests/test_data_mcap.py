@@ -13,6 +13,7 @@ import pytest
 from support import FixtureConfig, ServerThread, build_bundle, sample_inputs
 
 from csp_core.bundle import read_manifest
+from csp_core.contract import Stage
 from csp_data.cli import main as data_main
 from csp_data.replay import read_recording, replay
 from csp_protos.codec import from_tensor, make_observation, pb
@@ -25,7 +26,7 @@ mcap_reader = pytest.importorskip("mcap.reader")
 
 def _chunk(stage="FINAL", k=4, a=3, v=0.5):
     return SimpleNamespace(
-        stage=stage, actions=np.full((k, a), v, np.float32), coeff_low=None, coeff_high=None,
+        stage=Stage[stage], actions=np.full((k, a), v, np.float32), coeff_low=None, coeff_high=None,
         queue_ms=0.1, infer_ms=1.0, total_ms=1.2, batch_size=1, model_version=None,
     )  # fmt: skip
 

@@ -99,6 +99,13 @@ def _require_servers(opts: ClientOptions) -> None:
     from .transports.urls import parse_server_url
 
     ends = []
+    if opts.zenoh_config and any(parse_server_url(url).scheme == "zenoh" for url in opts.servers):
+        from csp_protos.zenoh_config import build_config
+
+        try:  # a broken file is the first thing to fix, whether or not a server answers
+            build_config(config_file=opts.zenoh_config)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
     for url in opts.servers:
         u = parse_server_url(url)
         if u.scheme == "grpc" or (u.scheme == "zenoh" and u.endpoint.split("/")[0] in ("tcp", "tls", "ws")):

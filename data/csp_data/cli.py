@@ -145,6 +145,10 @@ def _require_server(url: str) -> None:
         )
 
 
+#: The first bytes of every MCAP file (the MCAP specification's magic, version 0).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
 def _replay(args: argparse.Namespace) -> int:
     from csp_data.replay import replay
 
@@ -154,6 +158,16 @@ def _replay(args: argparse.Namespace) -> int:
             token = Path(args.token_file).read_text().strip() or None
         except OSError as exc:
             raise UsageError(f"--token-file {args.token_file}: {exc.strerror or exc}") from None
+    # a wrong file is named before the server is looked for (a --server that is not
+    # grpc://HOST:PORT is replay()'s usage error, exit 2, before either)
+    for path in args.recordings if args.server.startswith("grpc://") else ():
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(len(MCAP_MAGIC))
+        except OSError as exc:
+            raise CliError(f"{path}: {exc.strerror or exc}") from None
+        if magic != MCAP_MAGIC:
+            raise CliError(f"{path}: not a readable MCAP recording (no MCAP magic)")
     _require_server(args.server)
     s = replay(
         args.recordings, args.server, compare=args.compare, token=token, limit=args.limit,
