@@ -169,3 +169,35 @@ def test_eval_runs_any_instruction_on_a_free_text_bundle(bundles, tmp_path, caps
             assert json.loads(out.strip().splitlines()[-1])["instruction"] == text
         else:
             assert err.strip().splitlines()[-1].startswith("error: unknown instruction")
+
+
+def _raises(exc):
+    def write(*args, **kwargs):
+        raise exc
+
+    return write
+
+
+@pytest.mark.parametrize("where", ["read-only", "missing-parent", "full-disk"])
+def test_a_video_that_cannot_be_written_keeps_the_evaluation(bundles, tmp_path, capsys, monkeypatch, where):
+    """--video is optional: a read-only file system, a path under a file, or a full disk warns
+    once, and the exit code and the --json summary are those of the evaluation itself."""
+    from csp_core.formats import video as video_format
+
+    target = tmp_path / "ep.mp4"
+    if where == "read-only":  # the encoder's open fails as on a read-only mount (root ignores chmod)
+        monkeypatch.setattr(video_format, "write_video", _raises(OSError(30, "Read-only file system")))
+    elif where == "missing-parent":
+        (tmp_path / "afile").write_text("x")
+        target = tmp_path / "afile" / "ep.mp4"  # a parent that is a file: mkdir fails for real
+    else:
+        full = video_format.VideoError(f"{target}: encoding failed (No space left on device)")
+        monkeypatch.setattr(video_format, "write_video", _raises(full))
+    argv = ["--bundle", str(bundles["trained"]), "--task", "point_reach", "--episodes", "3", "--quiet"]
+    assert main([*argv, "--json", "--video", str(target)]) == 0
+    out, err = capsys.readouterr()
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["episodes"] == 3 and summary["video"] is None
+    assert summary["video_error"].startswith(f"--video {target}: not written")
+    assert err.count("warning: --video") == 1 and "error:" not in err
+    assert not target.exists()

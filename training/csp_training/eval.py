@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from csp_core.contract import InstructionError
+from csp_core.dataset import DatasetError
 from csp_core.runtime import BundleRuntime
 
 __all__ = ["EpisodeResult", "EvalResult", "evaluate", "make_env", "rollout", "wilson_interval", "write_video"]
@@ -66,6 +68,7 @@ class EvalResult:
     infer_ms_p50: float
     seconds: float
     video: str | None = None
+    video_error: str | None = None  # why --video was not written (the evaluation still counts)
     instruction: str | None = None  # the spelling sent to the policy (None: its only one)
     per_episode: list[EpisodeResult] = field(default_factory=list)
     rerun: dict[str, Any] | None = None  # where --rerun went (and why, if not where asked)
@@ -186,6 +189,17 @@ def write_video(frames: list[np.ndarray], path: str | os.PathLike[str], fps: flo
     return str(write_mp4(out, frames, fps))
 
 
+def _film(frames: list[np.ndarray], path: str, fps: float) -> tuple[str | None, str | None]:
+    """(written path, None) or (None, why): an optional video never fails the evaluation it
+    films (a read-only or full disk, a missing folder), it warns once on stderr instead."""
+    try:
+        return write_video(frames, path, fps), None
+    except (OSError, RuntimeError, DatasetError) as exc:
+        why = f"--video {path}: not written ({exc}); the evaluation's result is kept"
+        print(f"warning: {why}", file=sys.stderr, flush=True)
+        return None, why
+
+
 def evaluate(
     bundle: str | os.PathLike[str],
     task: str,
@@ -290,7 +304,7 @@ def evaluate(
             rr.close()
         if hasattr(env, "close"):
             env.close()
-    video_path = write_video(frames, video, m.control_hz) if video else None
+    video_path, video_error = _film(frames, video, m.control_hz) if video else (None, None)
     k = sum(r.success for r in results)
     errs = [r.precision_error for r in results if math.isfinite(r.precision_error)]
     return EvalResult(
@@ -308,6 +322,7 @@ def evaluate(
         infer_ms_p50=float(np.median(timings) * 1e3) if timings else 0.0,
         seconds=time.perf_counter() - t_start,
         video=video_path,
+        video_error=video_error,
         instruction=instruction,
         per_episode=results,
         rerun=rr.summary() if rr is not None else None,
